@@ -1,0 +1,93 @@
+"""mu(I) rheology and the quasi-static theory of the inclined layer (paper eqs 5-9).
+
+All functions take SI quantities, are pure jax.numpy, differentiable and vmappable.
+Angles are in radians unless a name ends in ``_deg``.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import optimistix as optx
+
+from .params import Material, Rheology
+
+
+def inertial_number(shear_rate, sigma_zz, material: Material = Material()):
+    """I = |du/dz| d sqrt(rho / sigma_zz)  (eq 5). shear_rate [1/s], sigma_zz [Pa]."""
+    return jnp.abs(shear_rate) * material.d * jnp.sqrt(material.rho / sigma_zz)
+
+
+def steady_velocity(z, theta, h, rheology: Rheology = Rheology(), material: Material = Material()):
+    """Steady Bagnold profile u(z) [m/s] on a slope theta [rad] (eq 6).
+
+    u(z) = 2 (tan theta - mu_s) sqrt(phi g cos theta) / (3 beta d) [h^{3/2} - (h - z)^{3/2}]
+    for tan theta > mu_s, and 0 otherwise. z, h in m; 0 <= z <= h.
+    """
+    excess = jnp.maximum(jnp.tan(theta) - rheology.mu_s, 0.0)
+    pref = 2.0 * excess * jnp.sqrt(material.phi * material.g * jnp.cos(theta)) / (3.0 * rheology.beta * material.d)
+    depth = jnp.clip(h - z, 0.0, None)
+    return pref * (h**1.5 - depth**1.5)
+
+
+def steady_surface_velocity(theta, h, rheology: Rheology = Rheology(), material: Material = Material()):
+    """u(h) of eq 6 [m/s]: the quasi-static surface velocity on a slope theta [rad]."""
+    return steady_velocity(h, theta, h, rheology, material)
+
+
+def theta_stop_qs(rheology: Rheology = Rheology()):
+    """Quasi-static stopping angle arctan(mu_s) [rad] (eq 6 with u_t = 0)."""
+    return jnp.arctan(rheology.mu_s)
+
+
+def theta_start_qs(h, u_t, rheology: Rheology = Rheology(), material: Material = Material()):
+    """Quasi-static starting angle [rad]: the root of eq 7, u(h; theta) = u_t.
+
+    h [m], u_t [m/s] > 0. u(h; theta) grows monotonically on (arctan mu_s, pi/2) (its
+    derivative is proportional to the bracket of eq 8, which is positive), so the root is
+    unique and is found by bisection in x = tan(theta) - mu_s; the gradient comes from the
+    implicit function theorem (optimistix ImplicitAdjoint).
+    """
+    h, u_t = jnp.asarray(h, dtype=float), jnp.asarray(u_t, dtype=float)
+
+    def residual(log_x, args):
+        h_, u_ = args
+        theta = jnp.arctan(rheology.mu_s + jnp.exp(log_x))
+        return jnp.log(steady_surface_velocity(theta, h_, rheology, material)) - jnp.log(u_)
+
+    def one(h_, u_):
+        zero = jnp.zeros((), h_.dtype)
+        sol = optx.root_find(
+            residual, optx.Bisection(rtol=1e-12, atol=1e-12), zero, args=(h_, u_),
+            options=dict(lower=zero - 40.0, upper=zero + 6.0), max_steps=256, throw=False,
+        )
+        return jnp.arctan(rheology.mu_s + jnp.exp(sol.value))
+
+    shape = jnp.broadcast_shapes(jnp.shape(h), jnp.shape(u_t))
+    hb, ub = jnp.broadcast_to(h, shape).ravel(), jnp.broadcast_to(u_t, shape).ravel()
+    return jax.vmap(one)(hb, ub).reshape(shape)
+
+
+def critical_thickness(theta_dot, rheology: Rheology = Rheology(), material: Material = Material()):
+    """Critical thickness h_c [m] of eq 9: h_c^{3/2} = beta d / |theta_dot| sqrt(g / phi).
+
+    theta_dot is the inclination rate in rad/s (the dimensionally consistent form). The
+    paper's Fig. 3 marks h_c as if theta_dot were entered in deg/s; to reproduce that
+    reading pass ``theta_dot = rate_deg_s`` (a number in deg/s used as if it were rad/s),
+    as :func:`critical_thickness_deg_reading` does.
+    """
+    return (rheology.beta * material.d / jnp.abs(theta_dot) * jnp.sqrt(material.g / material.phi)) ** (2.0 / 3.0)
+
+
+def critical_thickness_deg_reading(rate_deg_s, rheology: Rheology = Rheology(), material: Material = Material()):
+    """h_c [m] as the paper's Fig. 3 marks it: eq 9 with theta_dot entered in deg/s."""
+    return critical_thickness(rate_deg_s, rheology, material)
+
+
+def inertia_rate_threshold(h, theta, rheology: Rheology = Rheology(), material: Material = Material()):
+    """Rate [rad/s] above which inertia matters (eq 8, with its angular factor kept):
+
+    |theta_dot| > beta d / h^{3/2} sqrt(g / phi) sqrt(cos theta) / [1/cos theta - (tan theta - mu_s) sin theta / 2].
+    """
+    bracket = 1.0 / jnp.cos(theta) - 0.5 * (jnp.tan(theta) - rheology.mu_s) * jnp.sin(theta)
+    return rheology.beta * material.d / h**1.5 * jnp.sqrt(material.g / material.phi) * jnp.sqrt(jnp.cos(theta)) / bracket
