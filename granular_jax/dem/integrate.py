@@ -1,0 +1,207 @@
+"""Velocity Verlet with rotation, in ``lax.scan`` blocks with a neighbour rebuild per block.
+
+One step (LAMMPS nve/sphere ordering; velocity-dependent forces use half-step velocities):
+
+    v' = v + dt/2 F/m,   w' = w + dt/2 T/I,   r <- r + dt v'   (x wrapped into [0, lx))
+    F, T, s <- contact forces(r, v', w', s) + m g (sin theta(t+dt), -cos theta(t+dt))
+    v <- v' + dt/2 F/m,  w <- w' + dt/2 T/I
+
+Blocks: every block of ``block_steps`` steps starts with a rebuild of the neighbour tables
+(unconditional: under ``vmap`` a ``lax.cond`` rebuild would become a select and rebuild
+every step anyway; see benchmarks/bench_dem.py for the measurement). The skin must cover
+the motion within a block: a block whose grains moved more than skin/2 from the rebuild
+positions is reported ``stale`` and the driver redoes the chunk with shorter blocks.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from .contact import contact_forces, elastic_energy
+from .neighbors import Contacts, rebuild
+from .system import Chute, Law, wrap_x
+
+
+class State(eqx.Module):
+    """Dynamic state of one chute (internal units).
+
+    pos, vel: (N, 2); omega: (N,); force: (N, 2) incl. gravity; torque: (N,) at the current
+    positions; contacts: tables + history; step: steps since the run began (time = step dt);
+    n_sliding: contacts at the Coulomb limit in the last step.
+    """
+
+    pos: jnp.ndarray
+    vel: jnp.ndarray
+    omega: jnp.ndarray
+    force: jnp.ndarray
+    torque: jnp.ndarray
+    contacts: Contacts
+    step: jnp.ndarray
+    n_sliding: jnp.ndarray
+
+
+def gravity_vector(theta, dtype):
+    """Acceleration g (sin theta, -cos theta) in units of g."""
+    return jnp.stack([jnp.sin(theta), -jnp.cos(theta)]).astype(dtype)
+
+
+def forces(pos, vel, omega, contacts: Contacts, chute: Chute, law: Law, gvec):
+    """Total force (N, 2), torque (N,), new history (N,K), (P,) and number of sliding contacts."""
+    n = chute.n
+    rad = chute.radius
+    idx = contacts.nbrs.idx
+    packed = jnp.concatenate([pos, vel, omega[:, None]], axis=1)
+    pj = packed[idx]
+    valid = idx < n
+    dx = wrap_x(pj[..., 0] - pos[:, 0:1], chute.lx)
+    dz = pj[..., 1] - pos[:, 1:2]
+    dux = pj[..., 2] - vel[:, 0:1]
+    duz = pj[..., 3] - vel[:, 1:2]
+    w_sum = (rad * omega)[:, None] + contacts.r_j * pj[..., 4]
+    fx, fz, ft, shear, _, slide = contact_forces(dx, dz, dux, duz, w_sum, contacts.r_sum, contacts.m_eff,
+                                                 contacts.shear, valid, law)
+    fxs = jnp.sum(fx, axis=1)
+    fzs = jnp.sum(fz, axis=1)
+    fts = jnp.sum(ft, axis=1)
+    # grain-base pairs (sparse, scatter-add onto the mobile grain)
+    bi, bk = contacts.bi, contacts.bk
+    bvalid = bi < n
+    pb = packed[bi]
+    rk = pos[bk]
+    dxb = wrap_x(rk[:, 0] - pb[:, 0], chute.lx)
+    dzb = rk[:, 1] - pb[:, 1]
+    rad_i = rad[bi]
+    m_b = 1.0 / jnp.where(bvalid, chute.inv_mass[bi], 1.0)
+    bx, bz, bt, bshear, _, bslide = contact_forces(dxb, dzb, -pb[:, 2], -pb[:, 3], rad_i * pb[:, 4],
+                                                   rad_i + rad[bk], m_b, contacts.bshear, bvalid, law)
+    fxs = fxs.at[bi].add(bx, mode="drop")
+    fzs = fzs.at[bi].add(bz, mode="drop")
+    fts = fts.at[bi].add(bt, mode="drop")
+    mob = chute.inv_mass > 0
+    mass = jnp.where(mob, jnp.pi / 6.0 * (2.0 * rad) ** 3, 0.0)
+    f = jnp.stack([fxs + mass * gvec[0], fzs + mass * gvec[1]], axis=1)
+    f = jnp.where(mob[:, None], f, 0.0)
+    torque = jnp.where(mob, rad * fts, 0.0)
+    n_slide = (jnp.sum(slide) // 2 + jnp.sum(bslide)).astype(jnp.int32)
+    return f, torque, shear, bshear, n_slide
+
+
+def _theta(protocol, step, law, time_unit):
+    return protocol.theta((step * law.dt) * time_unit)
+
+
+def initial_state(pos, vel, omega, contacts: Contacts, chute: Chute, law: Law, protocol, time_unit,
+                  step=0) -> State:
+    """State with forces evaluated at ``pos`` (history as stored: this evaluation does not
+    advance it)."""
+    dtype = pos.dtype
+    stepa = jnp.asarray(step, jnp.int32)
+    g = gravity_vector(_theta(protocol, stepa, law, time_unit), dtype)
+    f, t, _, _, ns = forces(pos, vel, omega, contacts, chute, law, g)
+    return State(pos, vel, omega, f, t, contacts, stepa, ns)
+
+
+def verlet_step(state: State, chute: Chute, law: Law, protocol, time_unit) -> State:
+    """One velocity-Verlet step (see module docstring)."""
+    dt = law.dt
+    im = chute.inv_mass[:, None]
+    vh = state.vel + 0.5 * dt * state.force * im
+    wh = state.omega + 0.5 * dt * state.torque * chute.inv_inertia
+    p = state.pos + dt * vh
+    pos = jnp.stack([jnp.mod(p[:, 0], chute.lx), p[:, 1]], axis=1)
+    step = state.step + 1
+    g = gravity_vector(_theta(protocol, step, law, time_unit), pos.dtype)
+    f, t, shear, bshear, ns = forces(pos, vh, wh, state.contacts, chute, law, g)
+    vel = vh + 0.5 * dt * f * im
+    omega = wh + 0.5 * dt * t * chute.inv_inertia
+    contacts = eqx.tree_at(lambda c: (c.shear, c.bshear), state.contacts, (shear, bshear))
+    return State(pos, vel, omega, f, t, contacts, step, ns)
+
+
+def max_displacement(pos, ref_pos, lx):
+    d = pos - ref_pos
+    dx = wrap_x(d[:, 0], lx)
+    return jnp.sqrt(jnp.max(dx * dx + d[:, 1] ** 2))
+
+
+def _rebuild_state(state: State, chute: Chute, skin: float) -> State:
+    return eqx.tree_at(lambda s: s.contacts, state, rebuild(state.contacts, state.pos, chute, skin))
+
+
+def run_blocks(state: State, chute: Chute, law: Law, protocol, time_unit, observe, *, n_blocks: int,
+               block_steps: int, skin: float, schedule: str = "fixed"):
+    """Advance ``n_blocks * block_steps`` steps. Single system (vmap it for a batch).
+
+    observe(state) -> pytree of per-block observables (recorded after every block).
+    schedule "fixed": rebuild at the start of each block; "cond": rebuild inside the step
+    whenever a grain moved more than skin/2 (jax-md's own criterion), for comparison.
+    Returns (state, series, flags) with flags = dict(overflow, stale, nonfinite, escaped).
+    """
+    lim = 0.5 * skin
+
+    def step_fixed(st, _):
+        return verlet_step(st, chute, law, protocol, time_unit), None
+
+    def step_cond(st, _):
+        need = max_displacement(st.pos, st.contacts.ref_pos, chute.lx) > lim
+        st = lax.cond(need, lambda s: _rebuild_state(s, chute, skin), lambda s: s, st)
+        return verlet_step(st, chute, law, protocol, time_unit), None
+
+    def block(carry, _):
+        st, stale = carry
+        if schedule == "fixed":
+            st = _rebuild_state(st, chute, skin)
+            st, _ = lax.scan(step_fixed, st, None, length=block_steps)
+        else:
+            st, _ = lax.scan(step_cond, st, None, length=block_steps)
+        stale = stale | (max_displacement(st.pos, st.contacts.ref_pos, chute.lx) > lim)
+        return (st, stale), observe(st)
+
+    (state, stale), series = lax.scan(block, (state, jnp.zeros((), bool)), None, length=n_blocks)
+    mob = chute.inv_mass > 0
+    z = state.pos[:, 1]
+    flags = dict(
+        overflow=state.contacts.overflow,
+        stale=stale,
+        nonfinite=~jnp.all(jnp.isfinite(state.pos)) | ~jnp.all(jnp.isfinite(state.vel)),
+        escaped=jnp.any(mob & ((z < 0.0) | (z > chute.lz - 3.0))),
+    )
+    return state, series, flags
+
+
+def energy(state: State, chute: Chute, law: Law, theta):
+    """Total mechanical energy [rho d^4 g]: kinetic (translation + rotation), gravitational
+    (-m g.r, z from 0, x included only through the tilt) and elastic springs."""
+    mob = chute.inv_mass > 0
+    m = jnp.where(mob, jnp.pi / 6 * (2 * chute.radius) ** 3, 0.0)
+    inertia = m * (2 * chute.radius) ** 2 / 10
+    ke = 0.5 * jnp.sum(m[:, None] * state.vel**2) + 0.5 * jnp.sum(inertia * state.omega**2)
+    g = gravity_vector(theta, state.pos.dtype)
+    pe = -jnp.sum(m * (g[0] * state.pos[:, 0] + g[1] * state.pos[:, 1]))
+    c = state.contacts
+    n = chute.n
+    pj = state.pos[c.nbrs.idx]
+    dx = wrap_x(pj[..., 0] - state.pos[:, 0:1], chute.lx)
+    dz = pj[..., 1] - state.pos[:, 1:2]
+    ee = 0.5 * jnp.sum(elastic_energy(dx, dz, c.r_sum, c.shear, c.nbrs.idx < n, law))
+    pb, pk = state.pos[c.bi], state.pos[c.bk]
+    eb = jnp.sum(elastic_energy(wrap_x(pk[:, 0] - pb[:, 0], chute.lx), pk[:, 1] - pb[:, 1],
+                                chute.radius[c.bi] + chute.radius[c.bk], c.bshear, c.bi < n, law))
+    return ke + pe + ee + eb
+
+
+run_blocks_jit = jax.jit(run_blocks, static_argnames=("observe", "n_blocks", "block_steps", "skin", "schedule"))
+
+
+@partial(jax.jit, static_argnames=("observe", "n_blocks", "block_steps", "skin", "schedule"))
+def run_blocks_batch(state, chute, law, protocol, time_unit, observe, *, n_blocks, block_steps, skin,
+                     schedule="fixed"):
+    """:func:`run_blocks` vmapped over a leading batch axis of state, chute, law and protocol."""
+    f = partial(run_blocks, observe=observe, n_blocks=n_blocks, block_steps=block_steps, skin=skin,
+                schedule=schedule)
+    return jax.vmap(f, in_axes=(0, 0, 0, 0, None))(state, chute, law, protocol, time_unit)

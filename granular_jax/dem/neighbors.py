@@ -1,0 +1,248 @@
+"""Neighbour tables and contact history that survives rebuilds.
+
+Two tables, both rebuilt together at the start of every block of steps:
+
+- grain-grain: ``jax_md.partition.neighbor_list`` in Dense format, a full table (row i lists
+  every mobile j within r_cut = 2 R_max + skin, so forces are row sums: no scatter). The box
+  given to jax-md is periodic in both directions but tall (``Chute.lz``); our displacement is
+  periodic in x only, so pairs that the cell list finds across the z wrap are rejected by
+  distance, and the driver asserts that no grain ever gets near z = lz.
+- grain-base: the base is fixed and evenly spaced in x (pitch p = lx / n_base), so the base
+  grains a mobile grain can touch are found arithmetically; the pairs within reach
+  (R_i + R_k + skin) are compacted into a short sparse list (i, k) of static capacity.
+
+History (the tangential spring s of eq A5) is stored per slot and carried to the new table
+by matching the pair (i, j), never the slot position. A list that would need more slots
+than allocated sets ``overflow``; the driver then reallocates and redoes the chunk.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax_md import partition
+
+from .system import Chute, wrap_x
+
+
+def displacement_periodic_x(lx: float):
+    """jax-md style (displacement_fn, shift_fn), periodic in x only.
+
+    displacement(Ra, Rb) = Ra - Rb with x taken as the minimum image; shift wraps x into
+    [0, lx) and leaves z unbounded.
+    """
+
+    def displacement(ra, rb, **unused):
+        d = ra - rb
+        return jnp.stack([wrap_x(d[..., 0], lx), d[..., 1]], axis=-1)
+
+    def shift(r, dr, **unused):
+        r = r + dr
+        return jnp.stack([jnp.mod(r[..., 0], lx), r[..., 1]], axis=-1)
+
+    return displacement, shift
+
+
+def grain_cutoff(chute_or_rmax, skin: float) -> float:
+    rmax = float(jnp.max(chute_or_rmax.radius[..., chute_or_rmax.n_base:])) if isinstance(
+        chute_or_rmax, Chute) else float(chute_or_rmax)
+    return 2.0 * rmax + float(skin)
+
+
+@functools.lru_cache(maxsize=64)
+def grain_neighbor_fns(lx: float, lz: float, n_base: int, r_cut: float, capacity_multiplier: float = 1.25):
+    """jax-md neighbour-list functions for mobile-mobile pairs (base rows and columns masked)."""
+    displacement, _ = displacement_periodic_x(lx)
+
+    def mask_base(idx):
+        n = idx.shape[0]
+        row = jnp.arange(n)[:, None]
+        return jnp.where((row < n_base) | (idx < n_base), n, idx)
+
+    return partition.neighbor_list(
+        displacement, jnp.array([lx, lz]), r_cut, dr_threshold=0.0,
+        capacity_multiplier=capacity_multiplier, format=partition.NeighborListFormat.Dense,
+        custom_mask_function=mask_base)
+
+
+class Contacts(eqx.Module):
+    """Neighbour tables with their history.
+
+    nbrs: jax-md NeighborList, idx (N, K), pad value N; shear: (N, K) s of slot (i, idx[i,k]);
+    r_sum, m_eff, r_j: (N, K) slot constants (R_i + R_j, 1/(1/m_i+1/m_j), R_j);
+    bi, bk: (P,) base pairs (mobile i, base k), pad N; bshear: (P,); ref_pos: (N, 2) positions
+    at the last rebuild; overflow: sticky flag.
+    """
+
+    nbrs: partition.NeighborList
+    shear: jnp.ndarray
+    r_sum: jnp.ndarray
+    m_eff: jnp.ndarray
+    r_j: jnp.ndarray
+    bi: jnp.ndarray
+    bk: jnp.ndarray
+    bshear: jnp.ndarray
+    ref_pos: jnp.ndarray
+    overflow: jnp.ndarray
+
+    @property
+    def capacity(self) -> tuple[int, int]:
+        return int(self.nbrs.idx.shape[-1]), int(self.bi.shape[-1])
+
+
+def match_dense(old_idx, old_shear, new_idx):
+    """History of row i, slot k' of the new table = that of the old slot holding the same j.
+
+    old_idx, new_idx: (N, K_old), (N, K_new) int; old_shear: (N, K_old). O(N K_old K_new).
+    """
+    n = old_idx.shape[0]
+    same = (old_idx[:, :, None] == new_idx[:, None, :]) & (new_idx[:, None, :] < n)
+    return jnp.sum(jnp.where(same, old_shear[:, :, None], 0.0), axis=1)
+
+
+def _pair_key(i, k, n):
+    return i.astype(jnp.int64 if jax.config.jax_enable_x64 else jnp.int32) * (n + 1) + k
+
+
+def match_sparse(old_i, old_k, old_s, new_i, new_k, n: int):
+    """Sparse-list analogue of :func:`match_dense`: sort old keys (i, k), binary-search new ones."""
+    old_key = _pair_key(old_i, old_k, n)
+    order = jnp.argsort(old_key)
+    sorted_key = old_key[order]
+    new_key = _pair_key(new_i, new_k, n)
+    pos = jnp.clip(jnp.searchsorted(sorted_key, new_key), 0, old_key.shape[0] - 1)
+    hit = (sorted_key[pos] == new_key) & (new_i < n)
+    return jnp.where(hit, old_s[order][pos], 0.0)
+
+
+def _base_window(chute: Chute, skin: float) -> int:
+    pitch = chute.lx / chute.n_base
+    reach = 0.6 * 1.0 + 1.5 + skin  # max mobile radius (0.6 d) + max base radius (1.5 d)
+    return int(math.ceil(2 * reach / pitch)) + 2
+
+
+def base_candidates(pos, chute: Chute, skin: float, capacity: int):
+    """(bi, bk, count): pairs (mobile i, base k) with |r_k - r_i| < R_i + R_k + skin, compacted
+    into ``capacity`` slots (pad N); count > capacity means overflow."""
+    n, nb = chute.n, chute.n_base
+    if nb == 0:  # no base (unit tests of the contact law)
+        return jnp.full((capacity,), n, jnp.int32), jnp.full((capacity,), n, jnp.int32), jnp.zeros((), jnp.int32)
+    pitch = chute.lx / nb
+    w = _base_window(chute, skin)
+    x = pos[:, 0]
+    k0 = jnp.floor(x / pitch - 0.5).astype(jnp.int32) - (w // 2 - 1)
+    ks = jnp.mod(k0[:, None] + jnp.arange(w)[None, :], nb)  # (N, w) base indices
+    d = pos[ks] - pos[:, None, :]
+    dx = wrap_x(d[..., 0], chute.lx)
+    reach = chute.radius[:, None] + chute.radius[ks] + skin
+    ok = (dx * dx + d[..., 1] ** 2 < reach**2) & (jnp.arange(n) >= nb)[:, None]
+    ok = ok.reshape(-1)
+    rows = jnp.broadcast_to(jnp.arange(n)[:, None], ks.shape).reshape(-1)
+    cols = ks.reshape(-1)
+    count = jnp.sum(ok)
+    slot = jnp.where(ok, jnp.cumsum(ok) - 1, capacity)
+    bi = jnp.full((capacity + 1,), n, jnp.int32).at[slot].set(jnp.where(ok, rows, n), mode="drop")[:capacity]
+    bk = jnp.full((capacity + 1,), n, jnp.int32).at[slot].set(jnp.where(ok, cols, n), mode="drop")[:capacity]
+    return bi, bk, count
+
+
+def slot_constants(chute: Chute, idx):
+    """(r_sum, m_eff, r_j) of every slot of a Dense table idx (N, K)."""
+    n = chute.n
+    rad = jnp.concatenate([chute.radius, jnp.zeros((1,), chute.radius.dtype)])
+    im = jnp.concatenate([chute.inv_mass, jnp.ones((1,), chute.inv_mass.dtype)])
+    r_j = rad[idx]
+    r_sum = chute.radius[:, None] + r_j
+    isum = chute.inv_mass[:, None] + im[idx]
+    m_eff = jnp.where(idx < n, 1.0 / jnp.where(isum > 0, isum, 1.0), 0.0)
+    return r_sum, m_eff, r_j
+
+
+def rebuild(contacts: Contacts, pos, chute: Chute, skin: float) -> Contacts:
+    """Rebuild both tables at ``pos`` keeping capacities, carry history by pair (jit-able)."""
+    nbrs = contacts.nbrs.update(pos)
+    shear = match_dense(contacts.nbrs.idx, contacts.shear, nbrs.idx)
+    bi, bk, count = base_candidates(pos, chute, skin, contacts.bi.shape[0])
+    bshear = match_sparse(contacts.bi, contacts.bk, contacts.bshear, bi, bk, chute.n)
+    r_sum, m_eff, r_j = slot_constants(chute, nbrs.idx)
+    overflow = contacts.overflow | (nbrs.did_buffer_overflow != 0) | (count > contacts.bi.shape[0])
+    return Contacts(nbrs, shear, r_sum, m_eff, r_j, bi, bk, bshear, pos, overflow)
+
+
+_CELL_FNS: dict = {}
+
+
+def allocate(pos, chute: Chute, skin: float, capacity_multiplier: float = 1.25, old: Contacts | None = None,
+             min_capacity: tuple[int, int, int] | None = None):
+    """Allocate tables for ``pos`` (N, 2) or a batch (B, N, 2) (Python, not jit-able).
+
+    Capacities: the max over the batch of the occupancy found now, times capacity_multiplier,
+    and at least ``min_capacity`` = (K, P, cell capacity) when given (used to resume
+    exactly). History is carried over from ``old`` by pair matching.
+    Returns (contacts, fns): fns are the jax-md functions (static).
+    """
+    batched = pos.ndim == 3
+    posb = pos if batched else pos[None]
+    cb = chute if batched else jax.tree_util.tree_map(lambda a: a[None], chute)
+    r_cut = grain_cutoff(float(jnp.max(cb.radius[:, chute.n_base:])), skin)
+    fns = grain_neighbor_fns(chute.lx, chute.lz, chute.n_base, r_cut, capacity_multiplier)
+    occ, cells, bcount = [], [], []
+    for b in range(posb.shape[0]):
+        nb_ = fns.allocate(posb[b])
+        occ.append(nb_.max_occupancy)
+        cells.append(nb_.cell_list_capacity)
+        ch = jax.tree_util.tree_map(lambda a: a[b], cb)
+        bcount.append(int(base_candidates(posb[b], ch, skin, 1)[2]))
+    k = max(occ)
+    p = int(max(bcount) * capacity_multiplier) + 4
+    c = max(cells)
+    if min_capacity is not None:
+        k, p, c = max(k, min_capacity[0]), max(p, min_capacity[1]), max(c, min_capacity[2])
+    k = min(k, chute.n - 1)
+    first = fns.allocate(posb[0])
+    # jax-md makes a new cell-list closure per allocation; reuse one so that shapes, not
+    # function identities, decide when a jitted chunk is retraced.
+    cl_fn = _CELL_FNS.setdefault(id(fns), first.cell_list_fn)
+    template = dataclasses.replace(first, max_occupancy=int(k), cell_list_capacity=int(c), cell_list_fn=cl_fn)
+    dtype = pos.dtype
+
+    def build(p_, ch, old_c):
+        nbrs = template.update(p_)
+        bi, bk, _ = base_candidates(p_, ch, skin, p)
+        if old_c is None:
+            shear = jnp.zeros(nbrs.idx.shape, dtype)
+            bshear = jnp.zeros(bi.shape, dtype)
+        else:
+            shear = match_dense(old_c.nbrs.idx, old_c.shear, nbrs.idx)
+            bshear = match_sparse(old_c.bi, old_c.bk, old_c.bshear, bi, bk, ch.n)
+        r_sum, m_eff, r_j = slot_constants(ch, nbrs.idx)
+        ovf = (nbrs.did_buffer_overflow != 0)
+        return Contacts(nbrs, shear, r_sum, m_eff, r_j, bi, bk, bshear, p_, ovf)
+
+    if batched:
+        if old is None:
+            out = jax.vmap(lambda p_, ch: build(p_, ch, None))(pos, chute)
+        else:
+            out = jax.vmap(build)(pos, chute, old)
+    else:
+        out = build(pos, chute, old)
+    if bool(jnp.any(out.overflow)):
+        raise RuntimeError("neighbour list allocation overflowed: this is a bug (capacities "
+                           f"K={k}, cell={c})")
+    return out, fns
+
+
+def capacities(contacts: Contacts) -> tuple[int, int, int]:
+    """(K, P, cell-list capacity) of a table, to allocate the same shapes again."""
+    return (int(contacts.nbrs.idx.shape[-1]), int(contacts.bi.shape[-1]),
+            int(contacts.nbrs.cell_list_capacity))
+
+
+__all__ = ["Contacts", "allocate", "rebuild", "match_dense", "match_sparse", "base_candidates",
+           "displacement_periodic_x", "grain_neighbor_fns", "capacities", "np"]
