@@ -137,7 +137,7 @@ def run_blocks(state: State, chute: Chute, law: Law, protocol, time_unit, observ
                block_steps: int, skin: float, schedule: str = "fixed"):
     """Advance ``n_blocks * block_steps`` steps. Single system (vmap it for a batch).
 
-    observe(state) -> pytree of per-block observables (recorded after every block).
+    observe(state, chute) -> pytree of per-block observables (recorded after every block).
     schedule "fixed": rebuild at the start of each block; "cond": rebuild inside the step
     whenever a grain moved more than skin/2 (jax-md's own criterion), for comparison.
     Returns (state, series, flags) with flags = dict(overflow, stale, nonfinite, escaped).
@@ -160,7 +160,7 @@ def run_blocks(state: State, chute: Chute, law: Law, protocol, time_unit, observ
         else:
             st, _ = lax.scan(step_cond, st, None, length=block_steps)
         stale = stale | (max_displacement(st.pos, st.contacts.ref_pos, chute.lx) > lim)
-        return (st, stale), observe(st)
+        return (st, stale), observe(st, chute)
 
     (state, stale), series = lax.scan(block, (state, jnp.zeros((), bool)), None, length=n_blocks)
     mob = chute.inv_mass > 0

@@ -143,8 +143,8 @@ def base_candidates(pos, chute: Chute, skin: float, capacity: int):
     reach = chute.radius[:, None] + chute.radius[ks] + skin
     ok = (dx * dx + d[..., 1] ** 2 < reach**2) & (jnp.arange(n) >= nb)[:, None]
     ok = ok.reshape(-1)
-    rows = jnp.broadcast_to(jnp.arange(n)[:, None], ks.shape).reshape(-1)
-    cols = ks.reshape(-1)
+    rows = jnp.broadcast_to(jnp.arange(n, dtype=jnp.int32)[:, None], ks.shape).reshape(-1)
+    cols = ks.reshape(-1).astype(jnp.int32)
     count = jnp.sum(ok)
     slot = jnp.where(ok, jnp.cumsum(ok) - 1, capacity)
     bi = jnp.full((capacity + 1,), n, jnp.int32).at[slot].set(jnp.where(ok, rows, n), mode="drop")[:capacity]
@@ -179,7 +179,7 @@ _CELL_FNS: dict = {}
 
 
 def allocate(pos, chute: Chute, skin: float, capacity_multiplier: float = 1.25, old: Contacts | None = None,
-             min_capacity: tuple[int, int, int] | None = None):
+             min_capacity: tuple[int, int, int] | None = None, exact: bool = False):
     """Allocate tables for ``pos`` (N, 2) or a batch (B, N, 2) (Python, not jit-able).
 
     Capacities: the max over the batch of the occupancy found now, times capacity_multiplier,
@@ -204,6 +204,8 @@ def allocate(pos, chute: Chute, skin: float, capacity_multiplier: float = 1.25, 
     c = max(cells)
     if min_capacity is not None:
         k, p, c = max(k, min_capacity[0]), max(p, min_capacity[1]), max(c, min_capacity[2])
+        if exact:  # resume: the very shapes of the checkpoint (so sums run in the same order)
+            k, p, c = min_capacity
     k = min(k, chute.n - 1)
     first = fns.allocate(posb[0])
     # jax-md makes a new cell-list closure per allocation; reuse one so that shapes, not

@@ -1,0 +1,195 @@
+"""Measurements: surface velocity, energies and depth profiles (internal units unless noted).
+
+Solid fraction (SPEC section 3): the monolayer's phi is the 3D-equivalent volume fraction,
+phi = (grain mass per unit x-z area) / (rho d), d the mean diameter (the slab thickness).
+For spheres of one size that is 2/3 of the disc area fraction. Stresses are per unit volume
+of the same slab (x-z area times d), so a static layer has sigma_zz = int rho phi g cos(theta) dz
+and compares directly with the continuum's rho phi g cos(theta) (h - z).
+
+Sign conventions: sigma_zz > 0 in compression; sigma_xz > 0 when the material above drags
+the material below downslope (+x), as in the continuum's sigma_xz = mu sigma_zz.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .contact import contact_forces
+from .system import Chute, Law, wrap_x
+
+SURFACE_BIN = 1.0  # d: width of the x bins for the local top
+SURFACE_DEPTH = 1.0  # d: a grain is at the surface if its top is within this of the local top
+
+
+def surface_mask(pos, chute: Chute, bin_width=SURFACE_BIN, depth=SURFACE_DEPTH):
+    """Surface grains and their x bins: the x axis is cut in bins of ~bin_width; the local top
+    is max(z_i + R_i) over the mobile grains whose centre lies in the bin; a grain is at the
+    surface if z_i + R_i >= local top - depth."""
+    nb = max(1, int(round(chute.lx / bin_width)))
+    mob = chute.inv_mass > 0
+    b = jnp.clip((pos[:, 0] / chute.lx * nb).astype(jnp.int32), 0, nb - 1)
+    top = pos[:, 1] + chute.radius
+    top_b = jax.ops.segment_max(jnp.where(mob, top, -jnp.inf), b, nb)
+    surf = mob & (top >= top_b[b] - depth)
+    return surf, b, nb
+
+
+def u_top(pos, vel, chute: Chute):
+    """Mean downslope velocity of the surface grains, averaged over x bins (each occupied bin
+    weighs the same) [sqrt(g d)]."""
+    surf, b, nb = surface_mask(pos, chute)
+    num = jax.ops.segment_sum(jnp.where(surf, vel[:, 0], 0.0), b, nb)
+    cnt = jax.ops.segment_sum(surf.astype(vel.dtype), b, nb)
+    occ = cnt > 0
+    ub = num / jnp.where(occ, cnt, 1.0)
+    return jnp.sum(jnp.where(occ, ub, 0.0)) / jnp.maximum(jnp.sum(occ), 1)
+
+
+def kinetic_energy(vel, omega, chute: Chute):
+    """Translational + rotational kinetic energy of the mobile grains [rho d^4 g]."""
+    mob = chute.inv_mass > 0
+    m = jnp.where(mob, jnp.pi / 6 * (2 * chute.radius) ** 3, 0.0)
+    return 0.5 * jnp.sum(m[:, None] * vel**2) + 0.5 * jnp.sum(m * (2 * chute.radius) ** 2 / 10 * omega**2)
+
+
+def observe(state, chute: Chute):
+    """Per-block observables recorded by the driver (internal units)."""
+    mob = chute.inv_mass > 0
+    return dict(
+        step=state.step,
+        u_top=u_top(state.pos, state.vel, chute),
+        ke=kinetic_energy(state.vel, state.omega, chute),
+        n_sliding=state.n_sliding,
+        z_max=jnp.max(jnp.where(mob, state.pos[:, 1], -jnp.inf)),
+    )
+
+
+def disc_fraction_below(zc, r, z):
+    """Fraction of the disc (centre height zc, radius r) lying below height z."""
+    y = jnp.clip((z - zc) / r, -1.0, 1.0)
+    return (y * jnp.sqrt(1 - y * y) + jnp.arcsin(y) + jnp.pi / 2) / jnp.pi
+
+
+def _segment_fraction(z0, z1, e0, e1):
+    """Fraction of the segment [z0, z1] (any order) inside the bins [e0, e1) (broadcast)."""
+    lo, hi = jnp.minimum(z0, z1), jnp.maximum(z0, z1)
+    length = hi - lo
+    inside = jnp.clip(jnp.minimum(hi, e1) - jnp.maximum(lo, e0), 0.0, None)
+    point = ((lo >= e0) & (lo < e1)).astype(z0.dtype)
+    return jnp.where(length > 1e-12, inside / jnp.where(length > 1e-12, length, 1.0), point)
+
+
+class ProfileSums(eqx.Module):
+    """Sums over one snapshot for every z bin (to be added over snapshots, then reduced by
+    :func:`profiles`). mass [rho d^3]; mom_x, mom_z; kin: Sum m v_a v_b (xx, xz, zz);
+    contact: Sum F_a dr_b w (xx, xz, zx, zz) in the tension convention; n: snapshots."""
+
+    mass: jnp.ndarray
+    mom: jnp.ndarray
+    kin: jnp.ndarray
+    contact: jnp.ndarray
+    omega: jnp.ndarray
+    n: jnp.ndarray
+
+
+def profile_sums(state, chute: Chute, law: Law, edges) -> ProfileSums:
+    """Coarse-graining of one snapshot onto z bins with ``edges`` (nb+1,) [d].
+
+    Mass: each disc is split between bins by its exact area fraction. Contact stress (method
+    of planes / Irving-Kirkwood in 1D): each contact adds F (x) dr times the fraction of its
+    branch vector lying in the bin.
+    """
+    n = chute.n
+    e0, e1 = edges[:-1], edges[1:]
+    mob = chute.inv_mass > 0
+    m = jnp.where(mob, jnp.pi / 6 * (2 * chute.radius) ** 3, 0.0)
+    z, r = state.pos[:, 1:2], chute.radius[:, None]
+    frac = disc_fraction_below(z, r, e1[None]) - disc_fraction_below(z, r, e0[None])  # (N, nb)
+    w = m[:, None] * frac
+    vx, vz = state.vel[:, 0:1], state.vel[:, 1:2]
+    mass = jnp.sum(w, 0)
+    mom = jnp.stack([jnp.sum(w * vx, 0), jnp.sum(w * vz, 0)], -1)
+    kin = jnp.stack([jnp.sum(w * vx * vx, 0), jnp.sum(w * vx * vz, 0), jnp.sum(w * vz * vz, 0)], -1)
+    omg = jnp.sum(w * state.omega[:, None], 0)
+    law0 = eqx.tree_at(lambda l: l.dt, law, jnp.zeros_like(jnp.asarray(law.dt)))
+    c = state.contacts
+    idx = c.nbrs.idx
+    pos, vel, om = state.pos, state.vel, state.omega
+    dx = wrap_x(pos[idx, 0] - pos[:, 0:1], chute.lx)
+    dz = pos[idx, 1] - pos[:, 1:2]
+    w_sum = (chute.radius * om)[:, None] + c.r_j * om[idx]
+    fx, fz, *_ = contact_forces(dx, dz, vel[idx, 0] - vel[:, 0:1], vel[idx, 1] - vel[:, 1:2], w_sum, c.r_sum,
+                                c.m_eff, c.shear, idx < n, law0)
+    seg = _segment_fraction(pos[:, 1][:, None, None], (pos[:, 1][:, None] + dz)[..., None], e0, e1)  # N,K,nb
+    half = 0.5  # full table: each pair twice
+    cxx = half * jnp.einsum("ik,ikb->b", fx * dx, seg)
+    cxz = half * jnp.einsum("ik,ikb->b", fx * dz, seg)
+    czx = half * jnp.einsum("ik,ikb->b", fz * dx, seg)
+    czz = half * jnp.einsum("ik,ikb->b", fz * dz, seg)
+    bi, bk = c.bi, c.bk
+    bv = bi < n
+    dxb = wrap_x(pos[bk, 0] - pos[bi, 0], chute.lx)
+    dzb = pos[bk, 1] - pos[bi, 1]
+    mb = 1.0 / jnp.where(bv, chute.inv_mass[bi], 1.0)
+    bx, bz, *_ = contact_forces(dxb, dzb, -vel[bi, 0], -vel[bi, 1], chute.radius[bi] * om[bi],
+                                chute.radius[bi] + chute.radius[bk], mb, c.bshear, bv, law0)
+    segb = _segment_fraction(pos[bi, 1][:, None], (pos[bi, 1] + dzb)[:, None], e0, e1)
+    cxx = cxx + jnp.einsum("p,pb->b", bx * dxb, segb)
+    cxz = cxz + jnp.einsum("p,pb->b", bx * dzb, segb)
+    czx = czx + jnp.einsum("p,pb->b", bz * dxb, segb)
+    czz = czz + jnp.einsum("p,pb->b", bz * dzb, segb)
+    contact = jnp.stack([cxx, cxz, czx, czz], -1)
+    return ProfileSums(mass, mom, kin, contact, omg, jnp.ones((), mass.dtype))
+
+
+profile_sums_jit = jax.jit(profile_sums)
+
+
+def add_sums(a: ProfileSums | None, b: ProfileSums) -> ProfileSums:
+    return b if a is None else jax.tree_util.tree_map(jnp.add, a, b)
+
+
+def profiles(s: ProfileSums, edges, lx: float, theta: float, d_mean: float = 1.0) -> dict:
+    """Depth profiles from summed snapshots (internal units: stress in rho g d, rates in
+    sqrt(g/d)). Volume of a bin: lx * dz * d_mean (the slab).
+
+    Returns numpy arrays: z (bin centres), phi, u, w (normal velocity), omega, sigma_xz, sigma_zz,
+    their kinetic and contact parts, shear_rate du/dz (centred differences), I = |du/dz| d
+    sqrt(rho/sigma_zz), mu = sigma_xz / sigma_zz, and the weight of the layer above each bin
+    centre, int_z^inf phi cos(theta) dz' (the static sigma_zz).
+    """
+    e = np.asarray(edges, float)
+    dzb = np.diff(e)
+    zc = 0.5 * (e[1:] + e[:-1])
+    n = float(s.n)
+    vol = lx * dzb * d_mean * n
+    mass = np.asarray(s.mass)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        phi = mass / vol
+        u = np.asarray(s.mom[:, 0]) / mass
+        wv = np.asarray(s.mom[:, 1]) / mass
+        om = np.asarray(s.omega) / mass
+        kin = np.asarray(s.kin)
+        # fluctuations about the time-and-x averaged velocity of the bin
+        kxx = (kin[:, 0] - mass * u * u) / vol
+        kxz = (kin[:, 1] - mass * u * wv) / vol
+        kzz = (kin[:, 2] - mass * wv * wv) / vol
+        c = np.asarray(s.contact) / vol
+        # tension-convention T = -(kinetic) + contact (1/V) Sum F_on_i (x) (r_j - r_i)
+        txz = -kxz + c[:, 1]
+        tzz = -kzz + c[:, 3]
+        sigma_zz = -tzz
+        sigma_xz = txz
+        shear = np.gradient(u, zc)
+        inertial = np.abs(shear) * d_mean / np.sqrt(np.maximum(sigma_zz, 1e-300))
+        mu = sigma_xz / sigma_zz
+    phi0 = np.nan_to_num(phi)
+    # weight above the bin centre: integral of phi cos(theta) dz from zc to the top
+    cum = np.concatenate([np.cumsum((phi0 * dzb)[::-1])[::-1], [0.0]])
+    weight = (cum[1:] + 0.5 * phi0 * dzb) * np.cos(theta)
+    return dict(z=zc, phi=phi, u=u, w=wv, omega=om, sigma_xz=sigma_xz, sigma_zz=sigma_zz,
+                sigma_xz_kinetic=-kxz, sigma_zz_kinetic=kzz, sigma_xz_contact=c[:, 1],
+                sigma_zz_contact=-c[:, 3], shear_rate=shear, I=inertial, mu=mu, weight_above=weight)

@@ -1,0 +1,146 @@
+"""Building a packing: rough base, random pour, flow at 24 deg, settle at 8 deg.
+
+Layer thickness h (a definition, used everywhere in the package): the thickness that the
+layer's mass would have at the continuum's solid fraction, h = M / (rho phi_ref d L_x) with
+phi_ref = Material.phi = 0.52 (3D-equivalent phi, SPEC section 3). The grain count is fixed
+by h alone, N = round(phi_ref L_x h / E[m]) (E[m] of the size distribution), so packings of
+different seeds have the same N and can be batched. Heights z are measured from the bottom
+of the base grains; the base surface (mean top of the base grains) is at about 1.5 d.
+
+Sizes: truncated Gaussian (paper Appendix A: mean 1 d, standard deviation 1 d, truncated to
++-20 %; with such a wide Gaussian the truncated distribution is close to uniform on
+[0.8, 1.2] d). The base alternates 0.5 d and 2.5 d (each +-20 %), evenly spaced (pitch L_x /
+n_base, n_base even, about 1.5 d), centres at their radius above z = 0.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax.numpy as jnp
+import numpy as np
+
+from .._checks import check_positive
+from .runs import Sim, advance, chunks_for, constant_angle, new_sim, series_si
+from .system import Chute, Law, Units
+
+H_MIN = 4.0  # d: thinner layers are not a chute flow
+LX_MIN = 6.0  # d: the neighbour cell list needs 3 cells of ~1.5 d and the base a few pitches
+
+
+def truncated_gaussian(rng: np.random.Generator, n: int, mean=1.0, sigma=1.0, half_width=0.2):
+    """n samples of N(mean, (sigma*mean)^2) truncated to mean (1 +- half_width) (rejection)."""
+    out = np.empty(0)
+    while out.size < n:
+        x = rng.normal(mean, sigma * mean, size=4 * n + 16)
+        out = np.concatenate([out, x[np.abs(x - mean) <= half_width * mean]])
+    return out[:n]
+
+
+def mean_mass(sigma=1.0, half_width=0.2) -> float:
+    """E[(pi/6) d^3] of the truncated Gaussian (mean 1) by quadrature [rho d^3]."""
+    x = np.linspace(1 - half_width, 1 + half_width, 20001)
+    w = np.exp(-0.5 * ((x - 1) / sigma) ** 2)
+    return float(np.trapezoid(np.pi / 6 * x**3 * w, x) / np.trapezoid(w, x))
+
+
+def grain_count(h: float, lx: float, phi_ref: float = 0.52, polydispersity: float = 0.2) -> int:
+    return int(round(phi_ref * lx * h / mean_mass(half_width=polydispersity)))
+
+
+def check_geometry(h, lx):
+    check_positive("h", h, "d")
+    check_positive("lx", lx, "d")
+    if float(h) < H_MIN:
+        raise ValueError(f"h must be >= {H_MIN:g} d (a few grains), got {float(h):g}")
+    if float(lx) < LX_MIN:
+        raise ValueError(f"lx must be >= {LX_MIN:g} d, got {float(lx):g}")
+
+
+def make_base(lx: float, rng, polydispersity=0.2):
+    """(diameters, x, z) of the rough base."""
+    nb = 2 * max(2, int(round(lx / 3.0)))
+    big = np.arange(nb) % 2 == 1
+    d = np.where(big, 2.5 * truncated_gaussian(rng, nb, half_width=polydispersity),
+                 0.5 * truncated_gaussian(rng, nb, half_width=polydispersity))
+    x = (np.arange(nb) + 0.5) * lx / nb
+    return d, x, d / 2
+
+
+def pour_positions(n: int, lx: float, diam, rng, z0=3.5, spacing=1.3):
+    """Random deposition start: a loose jittered lattice above the base, random order."""
+    per_row = max(1, int(lx // spacing))
+    rows = int(math.ceil(n / per_row))
+    sites = np.array([((c + 0.5) * lx / per_row, z0 + r * spacing) for r in range(rows) for c in range(per_row)])
+    pick = np.sort(rng.choice(len(sites), size=n, replace=False))
+    p = sites[pick]
+    jit = 0.5 * (spacing - 1.2) * 0.9
+    p = p + rng.uniform(-jit, jit, size=p.shape) * np.array([lx / per_row / spacing, 1.0])
+    p[:, 0] = np.mod(p[:, 0], lx)
+    return p
+
+
+def build_chute(h: float, lx: float, seed: int, polydispersity=0.2, phi_ref=0.52, dtype=jnp.float64,
+                lz_margin=12.0):
+    """(chute, positions) before pouring: base + grains on a loose lattice (internal units)."""
+    check_geometry(h, lx)
+    rng = np.random.default_rng(seed)
+    db, xb, zb = make_base(lx, rng, polydispersity)
+    n = grain_count(h, lx, phi_ref, polydispersity)
+    dm = truncated_gaussian(rng, n, half_width=polydispersity)
+    pm = pour_positions(n, lx, dm, rng)
+    lz = float(np.ceil(pm[:, 1].max() + lz_margin))
+    chute = Chute.build(np.concatenate([db, dm]), len(db), lx, lz, dtype)
+    pos = np.concatenate([np.stack([xb, zb], 1), pm])
+    return chute, jnp.asarray(pos, dtype)
+
+
+def _run_stage(sim: Sim, theta_deg: float, duration_s: float, until=None, on_chunk=None):
+    sim.protocol = constant_angle(theta_deg)
+    sim.state = sim.state.__class__(sim.state.pos, sim.state.vel, sim.state.omega, sim.state.force,
+                                    sim.state.torque, sim.state.contacts, jnp.zeros((), jnp.int32),
+                                    sim.state.n_sliding)
+    sim.series = {}
+    advance(sim, chunks_for(sim, duration_s), stop_when=until, on_chunk=on_chunk)
+    return series_si(sim)
+
+
+def at_rest(u_max_m_s):
+    """stop_when: the mean surface velocity of the last chunk and the rms velocity are below u_max."""
+    def f(sim):
+        s = series_si(sim)
+        n = sim.blocks_per_chunk
+        ke = s["ke"][-n:].max()
+        m_tot = float(np.sum(np.asarray(sim.chute.mass)[sim.chute.n_base:])) * sim.units.mass
+        v_rms = math.sqrt(2 * ke / m_tot)
+        return sim.chunk >= 2 and v_rms < u_max_m_s and np.abs(s["u_top"][-n:]).max() < u_max_m_s
+    return f
+
+
+def prepare(h: float, lx: float, seed: int, law: Law, units: Units, *, pour_s=0.4, flow_s=1.0,
+            settle_s=1.0, flow_deg=24.0, rest_deg=8.0, rest_u=1e-4, polydispersity=0.2, dtype=jnp.float64,
+            on_chunk=None, log=print):
+    """Pour (theta = 0, until at rest or pour_s), flow at ``flow_deg`` for flow_s, settle at
+    ``rest_deg`` until the rms and surface velocities are below rest_u [m/s] (or settle_s).
+    Returns (sim, info) with the settled state in ``sim`` (its history kept)."""
+    chute, pos = build_chute(h, lx, seed, polydispersity, dtype=dtype)
+    rng = np.random.default_rng(seed + 1)
+    vel = jnp.asarray(np.where(np.arange(chute.n)[:, None] >= chute.n_base,
+                               rng.normal(0, 0.1, size=(chute.n, 2)), 0.0), dtype)
+    law = law.__class__(*[jnp.asarray(x, dtype) for x in (law.k_n, law.k_t, law.gamma_n, law.gamma_t, law.mu_p, law.dt)])
+    sim = new_sim(pos, vel, jnp.zeros(chute.n, dtype), chute, law, constant_angle(0.0), units)
+    info = {}
+    s = _run_stage(sim, 0.0, pour_s, until=at_rest(5e-3), on_chunk=on_chunk)
+    info["pour_s"] = float(s["t"][-1])
+    log(f"poured: t = {info['pour_s']:.3f} s, z_max = {s['z_max'][-1] / units.length:.1f} d")
+    s = _run_stage(sim, flow_deg, flow_s, on_chunk=on_chunk)
+    info["flow_s"] = float(s["t"][-1])
+    info["flow_u_top_m_s"] = float(np.mean(s["u_top"][len(s["u_top"]) // 2:]))
+    log(f"flowed at {flow_deg:g} deg: {info['flow_s']:.3f} s, u_top = {info['flow_u_top_m_s']:.3f} m/s")
+    s = _run_stage(sim, rest_deg, settle_s, until=at_rest(rest_u), on_chunk=on_chunk)
+    info["settle_s"] = float(s["t"][-1])
+    info["settled_u_top_m_s"] = float(s["u_top"][-1])
+    log(f"settled at {rest_deg:g} deg: {info['settle_s']:.3f} s, u_top = {info['settled_u_top_m_s']:.2e} m/s")
+    info.update(h=float(h), lx=float(lx), seed=int(seed), n_mobile=chute.n_mobile, n_base=chute.n_base,
+                flow_deg=float(flow_deg), rest_deg=float(rest_deg))
+    return sim, info
