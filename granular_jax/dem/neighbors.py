@@ -71,6 +71,17 @@ def grain_neighbor_fns(lx: float, lz: float, n_base: int, r_cut: float, capacity
         custom_mask_function=mask_base)
 
 
+class History(eqx.Module):
+    """Stored contact history (what a packing file or checkpoint keeps): the tables' index
+    arrays and springs, to be pair-matched onto freshly built tables."""
+
+    idx: jnp.ndarray
+    shear: jnp.ndarray
+    bi: jnp.ndarray
+    bk: jnp.ndarray
+    bshear: jnp.ndarray
+
+
 class Contacts(eqx.Module):
     """Neighbour tables with their history.
 
@@ -179,7 +190,7 @@ _CELL_FNS: dict = {}
 
 
 def allocate(pos, chute: Chute, skin: float, capacity_multiplier: float = 1.25, old: Contacts | None = None,
-             min_capacity: tuple[int, int, int] | None = None, exact: bool = False):
+             min_capacity: tuple[int, int, int] | None = None, exact: bool = False, check: bool = True):
     """Allocate tables for ``pos`` (N, 2) or a batch (B, N, 2) (Python, not jit-able).
 
     Capacities: the max over the batch of the occupancy found now, times capacity_multiplier,
@@ -221,7 +232,8 @@ def allocate(pos, chute: Chute, skin: float, capacity_multiplier: float = 1.25, 
             shear = jnp.zeros(nbrs.idx.shape, dtype)
             bshear = jnp.zeros(bi.shape, dtype)
         else:
-            shear = match_dense(old_c.nbrs.idx, old_c.shear, nbrs.idx)
+            old_idx = old_c.nbrs.idx if isinstance(old_c, Contacts) else old_c.idx
+            shear = match_dense(old_idx, old_c.shear, nbrs.idx)
             bshear = match_sparse(old_c.bi, old_c.bk, old_c.bshear, bi, bk, ch.n)
         r_sum, m_eff, r_j = slot_constants(ch, nbrs.idx)
         ovf = (nbrs.did_buffer_overflow != 0)
@@ -234,7 +246,7 @@ def allocate(pos, chute: Chute, skin: float, capacity_multiplier: float = 1.25, 
             out = jax.vmap(build)(pos, chute, old)
     else:
         out = build(pos, chute, old)
-    if bool(jnp.any(out.overflow)):
+    if check and bool(jnp.any(out.overflow)):
         raise RuntimeError("neighbour list allocation overflowed: this is a bug (capacities "
                            f"K={k}, cell={c})")
     return out, fns

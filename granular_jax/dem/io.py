@@ -1,0 +1,185 @@
+"""Files: packings and checkpoints (.npz, written atomically), snapshots (extended XYZ),
+``timeseries.csv`` and ``result.json``.
+
+A packing/checkpoint .npz holds, in internal units (length d, time sqrt(d/g), mass rho d^3;
+the SI values of d, g, rho are in ``meta``): pos (N, 2), vel (N, 2), omega (N,),
+diameter (N,), force, torque, the contact history (idx, shear, bi, bk, bshear) and the
+table capacities, plus ``meta`` (JSON: kind, all parameters, package version).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import tempfile
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..params import Contact, Material
+from .neighbors import History, capacities
+from .runs import Sim, constant_angle, new_sim
+from .system import Chute, Law, Units
+
+FORMAT = "granular_jax.dem/1"
+
+
+def _version() -> str:
+    from .. import __version__
+    return __version__
+
+
+def atomic_write(path: str, write) -> None:
+    """write(tmp_path) then rename onto ``path`` (a crash leaves the old file intact)."""
+    d = os.path.dirname(os.path.abspath(path)) or "."
+    fd, tmp = tempfile.mkstemp(dir=d, prefix=".tmp_", suffix=os.path.splitext(path)[1])
+    os.close(fd)
+    try:
+        write(tmp)
+        with open(tmp, "rb") as f:
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+def save_state(path: str, sim: Sim, meta: dict, kind: str = "packing", extra: dict | None = None) -> None:
+    """Write a single-system Sim (state, grains, history, capacities) atomically."""
+    if sim.batched:
+        raise ValueError("save_state takes a single system; save batch members one by one")
+    st, c = sim.state, sim.state.contacts
+    k, p, cc = capacities(c)
+    meta = dict(meta, format=FORMAT, kind=kind, version=_version(), n_base=sim.chute.n_base, lx=sim.chute.lx,
+                lz=sim.chute.lz, capacities=[k, p, cc], block_steps=sim.block_steps, skin=sim.skin,
+                blocks_per_chunk=sim.blocks_per_chunk, chunk=sim.chunk)
+    arrays = dict(pos=st.pos, vel=st.vel, omega=st.omega, force=st.force, torque=st.torque, step=st.step,
+                  n_sliding=st.n_sliding, diameter=2 * sim.chute.radius, idx=c.nbrs.idx, shear=c.shear,
+                  bi=c.bi, bk=c.bk, bshear=c.bshear)
+    arrays = {kk: np.asarray(v) for kk, v in arrays.items()}
+    for kk, v in (extra or {}).items():
+        arrays["x_" + kk] = np.asarray(v)
+    arrays["meta"] = np.array(json.dumps(meta))
+
+    def w(tmp):
+        with open(tmp, "wb") as f:
+            np.savez(f, **arrays)
+    atomic_write(path, w)
+
+
+def read_npz(path: str):
+    """(arrays, meta) or ValueError with one line if ``path`` is not one of our files."""
+    if not os.path.isfile(path):
+        raise ValueError(f"packing: no such file {path!r}")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+        meta = json.loads(str(arrays.pop("meta")))
+    except Exception:
+        raise ValueError(f"packing: {path!r} is not a granular_jax DEM packing (.npz with meta)") from None
+    if meta.get("format") != FORMAT:
+        raise ValueError(f"packing: {path!r} is not a granular_jax DEM packing (format {meta.get('format')!r})")
+    for key in ("pos", "vel", "omega", "diameter", "idx", "shear", "bi", "bk", "bshear"):
+        if key not in arrays:
+            raise ValueError(f"packing: {path!r} lacks {key!r}")
+    return arrays, meta
+
+
+def law_from_meta(meta: dict, stiffness_scale=None, dt_over_tcol=None) -> Law:
+    mat = Material(**meta["material"])
+    con = Contact(**meta["contact"])
+    s = meta["stiffness_scale"] if stiffness_scale is None else stiffness_scale
+    r = meta["dt_over_tcol"] if dt_over_tcol is None else dt_over_tcol
+    return Law.from_si(con, mat, r, s)
+
+
+def load_sim(path: str, *, dtype=jnp.float64, protocol=None, stiffness_scale=None, dt_over_tcol=None,
+             exact: bool = False):
+    """A Sim from a packing or checkpoint. exact=True restores capacities, forces and the
+    step counter bit for bit (resume); otherwise the tables are re-sized to the packing and
+    the step counter starts at 0. Returns (sim, meta, arrays)."""
+    a, meta = read_npz(path)
+    units = Units.of(Material(**meta["material"]))
+    law = law_from_meta(meta, stiffness_scale, dt_over_tcol)
+    law = Law(*[jnp.asarray(x, dtype) for x in (law.k_n, law.k_t, law.gamma_n, law.gamma_t, law.mu_p, law.dt)])
+    chute = Chute.build(a["diameter"], meta["n_base"], meta["lx"], meta["lz"], dtype)
+    hist = History(jnp.asarray(a["idx"]), jnp.asarray(a["shear"], dtype), jnp.asarray(a["bi"]),
+                   jnp.asarray(a["bk"]), jnp.asarray(a["bshear"], dtype))
+    protocol = constant_angle(meta.get("rest_deg", 8.0)) if protocol is None else protocol
+    kw = dict(skin=meta["skin"], block_steps=meta["block_steps"], blocks_per_chunk=meta["blocks_per_chunk"],
+              history=hist)
+    if exact:
+        kw.update(min_capacity=tuple(meta["capacities"]), exact_capacity=True, force=a["force"],
+                  torque=a["torque"], n_sliding=a["n_sliding"], step=int(a["step"]))
+    sim = new_sim(jnp.asarray(a["pos"], dtype), jnp.asarray(a["vel"], dtype), jnp.asarray(a["omega"], dtype),
+                  chute, law, protocol, units, **kw)
+    if exact:
+        sim.chunk = int(meta.get("chunk", 0))
+    return sim, meta, a
+
+
+def write_xyz(path: str, sim: Sim, time_s: float, append: bool = True) -> None:
+    """Extended XYZ frame (OVITO / ParaView / ASE read it): SI positions with y = 0, radius,
+    velocity, angular velocity (about y), fixed flag."""
+    if sim.batched:
+        raise ValueError("write_xyz takes a single system")
+    u = sim.units
+    pos = np.asarray(sim.state.pos) * u.length
+    vel = np.asarray(sim.state.vel) * u.velocity
+    om = np.asarray(sim.state.omega) / u.time
+    rad = np.asarray(sim.chute.radius) * u.length
+    n = pos.shape[0]
+    lx, lz = sim.chute.lx * u.length, sim.chute.lz * u.length
+    d = 2 * rad.max()
+    lines = [str(n), f'Lattice="{lx:.9g} 0 0 0 {d:.9g} 0 0 0 {lz:.9g}" Properties=species:S:1:pos:R:3:radius:R:1:'
+             f'velo:R:3:omega:R:3:fixed:I:1 Time={time_s:.9g} pbc="T F F"']
+    for i in range(n):
+        sp = "B" if i < sim.chute.n_base else "G"
+        lines.append(f"{sp} {pos[i, 0]:.9g} 0 {pos[i, 1]:.9g} {rad[i]:.6g} {vel[i, 0]:.6g} 0 {vel[i, 1]:.6g} "
+                     f"0 {om[i]:.6g} 0 {int(i < sim.chute.n_base)}")
+    with open(path, "a" if append else "w") as f:
+        f.write("\n".join(lines) + "\n")
+
+
+def write_csv(path: str, columns: dict) -> None:
+    keys = list(columns)
+    n = len(np.asarray(columns[keys[0]]))
+
+    def w(tmp):
+        with open(tmp, "w", newline="") as f:
+            wr = csv.writer(f)
+            wr.writerow(keys)
+            cols = [np.asarray(columns[k]) for k in keys]
+            for i in range(n):
+                wr.writerow([f"{c[i]:.9g}" if np.ndim(c[i]) == 0 else str(c[i]) for c in cols])
+    atomic_write(path, w)
+
+
+def read_csv(path: str) -> dict:
+    with open(path) as f:
+        rows = list(csv.reader(f))
+    keys = rows[0]
+    data = np.array(rows[1:], dtype=float) if len(rows) > 1 else np.zeros((0, len(keys)))
+    return {k: data[:, i] for i, k in enumerate(keys)}
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {k: _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, (np.ndarray, jax.Array)):
+        x = np.asarray(x)
+        return x.item() if x.ndim == 0 else x.tolist()
+    if isinstance(x, (np.floating, np.integer, np.bool_)):
+        return x.item()
+    return x
+
+
+def write_json(path: str, obj: dict) -> None:
+    def w(tmp):
+        with open(tmp, "w") as f:
+            json.dump(_jsonable(obj), f, indent=2, allow_nan=True)
+    atomic_write(path, w)

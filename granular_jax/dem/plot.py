@@ -1,0 +1,54 @@
+"""PNG figures of a run directory: u_top(theta), u_top(t), depth profiles."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+
+def plot_run(run: str) -> list[str]:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from .io import read_csv
+    ts = read_csv(os.path.join(run, "timeseries.csv"))
+    out = []
+    fig, ax = plt.subplots(1, 2, figsize=(9, 3.5))
+    ax[0].plot(ts["theta"], ts["u_top"])
+    ax[0].set_xlabel("theta [deg]")
+    ax[0].set_ylabel("u_top [m/s]")
+    ax[1].plot(ts["t"], ts["u_top"])
+    ax[1].set_xlabel("t [s]")
+    ax[1].set_ylabel("u_top [m/s]")
+    fig.tight_layout()
+    p = os.path.join(run, "u_top.png")
+    fig.savefig(p, dpi=120)
+    plt.close(fig)
+    out.append(p)
+    prof = os.path.join(run, "profiles.csv")
+    if os.path.isfile(prof):
+        pr = read_csv(prof)
+        z = pr["z_m"] / 0.75e-3
+        fig, ax = plt.subplots(1, 4, figsize=(13, 3.5), sharey=True)
+        ax[0].plot(pr["u_m_s"], z)
+        ax[0].set_xlabel("u [m/s]")
+        ax[0].set_ylabel("z [d]")
+        ax[1].plot(pr["phi"], z)
+        ax[1].set_xlabel("phi (3D-equivalent)")
+        ax[2].plot(pr["sigma_zz_pa"], z, label="sigma_zz")
+        ax[2].plot(pr["sigma_xz_pa"], z, label="sigma_xz")
+        ax[2].plot(pr["weight_above_pa"], z, "k:", label="weight above")
+        ax[2].legend()
+        ax[2].set_xlabel("stress [Pa]")
+        ok = np.isfinite(pr["mu"]) & (pr["sigma_zz_pa"] > 0)
+        ax[3].plot(pr["I"][ok], pr["mu"][ok], "o")
+        ax[3].set_xlabel("I")
+        ax[3].set_ylabel("mu")
+        fig.tight_layout()
+        p = os.path.join(run, "profiles.png")
+        fig.savefig(p, dpi=120)
+        plt.close(fig)
+        out.append(p)
+    return out
