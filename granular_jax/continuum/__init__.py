@@ -1,0 +1,12 @@
+"""The 1D depth-resolved mu(I) continuum model of the chute (paper section II.B, eqs 1-5)."""
+
+from .model import ChuteArgs as ChuteArgs, implicit_step as implicit_step, steady_state as steady_state
+from .ramps import (
+    RampResult as RampResult,
+    SolverOptions as SolverOptions,
+    chute_args as chute_args,
+    history as history,
+    relax as relax,
+    threshold_angle as threshold_angle,
+)
+from .solver import ViscoplasticEuler as ViscoplasticEuler

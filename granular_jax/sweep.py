@@ -1,0 +1,244 @@
+"""Batched threshold-angle solves: one compiled call, vectorised, sharded over devices.
+
+A batch is a set of independent continuum solves (:func:`continuum.threshold_angle`). It is
+split evenly over every visible device (``jax.devices()``: one CPU, several GPUs, or the
+devices of all hosts after ``jax.distributed.initialize``) with ``jax.shard_map``, so each
+device integrates its own members with no cross-device traffic; within a device the
+members run either vectorised (``vmap``: every member waits for the slowest) or one after
+the other (``lax.map``). The batch is fed in fixed-size chunks so a progress bar can
+follow it; every chunk has the same shape, so the sweep compiles once.
+"""
+
+from __future__ import annotations
+
+import itertools
+import time
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from ._checks import check_choice, check_nonnegative, check_positive
+from .continuum.ramps import SolverOptions, threshold_angle
+from .params import Material, Rheology
+from .protocol import START_THETA0_DEG, STOP_THETA0_DEG, Protocol
+from .rheology import critical_thickness, critical_thickness_deg_reading, theta_start_qs, theta_stop_qs
+
+BATCH_FIELDS = ("h", "theta0", "theta_dot", "u_threshold", "is_stop", "mu_s", "beta")
+
+
+def _solve_local(cols, material: Material, options: SolverOptions, method: str):
+    def one(c):
+        h, theta0, theta_dot, u_thr, is_stop, mu_s, beta = c
+        prot = Protocol(theta0=theta0, theta_dot=theta_dot, u_threshold=u_thr, is_stop=is_stop)
+        r = threshold_angle(h, prot, Rheology(mu_s=mu_s, beta=beta), material, options)
+        return r.theta_deg, r.detected, r.t_s, r.num_steps
+
+    if method == "vmap":
+        return jax.vmap(one)(cols)
+    return jax.lax.map(one, cols)
+
+
+@partial(jax.jit, static_argnames=("options", "method", "mesh"))
+def _solve_sharded(cols, material, options, method, mesh):
+    spec = PartitionSpec("batch")
+    f = jax.shard_map(
+        lambda c, m: _solve_local(c, m, options, method),
+        mesh=mesh,
+        in_specs=(spec, PartitionSpec()),
+        out_specs=spec,
+        check_vma=False,
+    )
+    return f(cols, material)
+
+
+def default_method() -> str:
+    """``lax.map`` on CPUs (measured faster for mixed start/stop batches), ``vmap`` elsewhere."""
+    return "map" if jax.default_backend() == "cpu" else "vmap"
+
+
+def solve_batch(
+    columns: dict,
+    material: Material = Material(),
+    options: SolverOptions = SolverOptions(),
+    method: str | None = None,
+    chunk: int | None = None,
+    progress: bool | None = None,
+) -> dict:
+    """Solve a flat batch of ramps.
+
+    columns: dict of equal-length 1D arrays named ``BATCH_FIELDS`` (SI: h [m], angles
+    [rad], theta_dot [rad/s], u_threshold [m/s], is_stop 0/1, mu_s, beta).
+    Returns numpy arrays ``theta_deg``, ``detected``, ``t_s``, ``num_steps`` of that length,
+    identical on every process.
+    """
+    method = method or default_method()
+    check_choice("method", method, ("vmap", "map"))
+    n = len(np.asarray(columns["h"]))
+    devices = np.array(jax.devices())
+    mesh = Mesh(devices, ("batch",))
+    ndev = devices.size
+    nblocks = max(1, -(-n // (ndev * (chunk or 64))))
+    per_device = -(-n // (nblocks * ndev))  # balanced blocks: little padding
+    block = per_device * ndev
+    padded = nblocks * block
+    dtype = jnp.result_type(float)
+    host = {k: np.asarray(columns[k], dtype=dtype) for k in BATCH_FIELDS}
+    host = {k: np.concatenate([v, np.repeat(v[-1:], padded - n)]) for k, v in host.items()}
+    sharding = NamedSharding(mesh, PartitionSpec("batch"))
+    show = progress if progress is not None else nblocks > 1
+    bar = None
+    if show:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=n, desc="continuum solves", unit="solve", disable=jax.process_index() != 0)
+    outs = []
+    for b in range(nblocks):
+        sl = slice(b * block, (b + 1) * block)
+        cols = tuple(
+            jax.make_array_from_callback((block,), sharding, lambda idx, v=host[k][sl]: v[idx]) for k in BATCH_FIELDS
+        )
+        res = _solve_sharded(cols, material, options, method, mesh)
+        if jax.process_count() > 1:
+            from jax.experimental import multihost_utils
+
+            res = multihost_utils.process_allgather(res, tiled=True)
+        outs.append(jax.tree.map(np.asarray, res))
+        if bar is not None:
+            bar.update(min(block, n - b * block))
+    if bar is not None:
+        bar.close()
+    theta, detected, t_s, steps = (np.concatenate([o[i] for o in outs])[:n] for i in range(4))
+    return dict(theta_deg=theta, detected=detected.astype(bool), t_s=t_s, num_steps=steps)
+
+
+def sweep(
+    h_over_d,
+    rate_deg_s,
+    u_t=(0.1,),
+    protocols=("start", "stop"),
+    mu_s=None,
+    beta=None,
+    u_stop: float = 0.0,
+    material: Material = Material(),
+    options: SolverOptions = SolverOptions(),
+    method: str | None = None,
+    progress: bool | None = None,
+):
+    """theta_start and theta_stop on a grid; returns an ``xarray.Dataset``.
+
+    h_over_d: thicknesses h/d; rate_deg_s: ramp rates |theta_dot| [deg/s] (> 0); u_t:
+    start thresholds [m/s] (> 0); mu_s, beta: rheologies to sweep (default the paper's);
+    u_stop: stop threshold [m/s]. Variables: ``theta_start`` (h, rate, u_t, mu_s, beta),
+    ``theta_stop`` (h, rate, mu_s, beta), their quasi-static counterparts (eq 7 and
+    arctan mu_s), and ``h_c`` (rate) from eq 9 in both readings of the rate unit. Every
+    solve in the grid goes through one compiled, sharded call (:func:`solve_batch`).
+    """
+    import xarray as xr
+
+    material.validate()
+    hs = np.atleast_1d(np.asarray(h_over_d, dtype=float))
+    rates = np.atleast_1d(np.asarray(rate_deg_s, dtype=float))
+    uts = np.atleast_1d(np.asarray(u_t, dtype=float))
+    mus = np.atleast_1d(np.asarray(Rheology().mu_s if mu_s is None else mu_s, dtype=float))
+    betas = np.atleast_1d(np.asarray(Rheology().beta if beta is None else beta, dtype=float))
+    check_positive("h", hs, "grain diameters")
+    check_positive("rate", rates, "deg/s (a magnitude: start ramps up, stop ramps down)")
+    check_positive("mu_s", mus)
+    check_positive("beta", betas)
+    check_nonnegative("u_stop", u_stop, "m/s")
+    protocols = tuple(protocols)
+    for p in protocols:
+        check_choice("protocol", p, ("start", "stop"))
+    if "start" in protocols:
+        check_positive("u_t", uts, "m/s")
+
+    rows = []  # (protocol, ih, ir, iu, im, ib)
+    for p in protocols:
+        u_index = range(len(uts)) if p == "start" else [None]
+        rows += [(p, *idx) for idx in itertools.product(range(len(hs)), range(len(rates)), u_index,
+                                                         range(len(mus)), range(len(betas)))]
+    is_stop = np.array([r[0] == "stop" for r in rows], dtype=float)
+    cols = dict(
+        h=np.array([hs[r[1]] for r in rows]) * float(material.d),
+        theta0=np.deg2rad(np.where(is_stop > 0, STOP_THETA0_DEG, START_THETA0_DEG)),
+        theta_dot=np.deg2rad(np.array([rates[r[2]] for r in rows])) * np.where(is_stop > 0, -1.0, 1.0),
+        u_threshold=np.array([u_stop if r[3] is None else uts[r[3]] for r in rows]),
+        is_stop=is_stop,
+        mu_s=np.array([mus[r[4]] for r in rows]),
+        beta=np.array([betas[r[5]] for r in rows]),
+    )
+    t0 = time.perf_counter()
+    res = solve_batch(cols, material, options, method=method, progress=progress)
+    elapsed = time.perf_counter() - t0
+
+    coords = dict(h_over_d=hs, rate_deg_s=rates, u_t_m_s=uts, mu_s=mus, beta=betas)
+    data = {}
+    mask = np.array([r[0] == "start" for r in rows])
+    if mask.any():
+        shape = (len(hs), len(rates), len(uts), len(mus), len(betas))
+        ths = res["theta_deg"][mask].reshape(shape)
+        det = res["detected"][mask].reshape(shape)
+        qs = np.rad2deg(np.asarray(jax.vmap(lambda h, u, m, b: theta_start_qs(h, u, Rheology(m, b), material))(
+            *[a.ravel() for a in np.meshgrid(hs * material.d, uts, mus, betas, indexing="ij")]))).reshape(
+            len(hs), len(uts), len(mus), len(betas))
+        dims = ("h_over_d", "rate_deg_s", "u_t_m_s", "mu_s", "beta")
+        data["theta_start"] = (dims, ths, dict(units="deg", long_name="starting angle (continuum, transient)"))
+        data["start_detected"] = (dims, det)
+        data["theta_start_qs"] = (("h_over_d", "u_t_m_s", "mu_s", "beta"), qs,
+                                  dict(units="deg", long_name="quasi-static starting angle, eq 7"))
+    mask = ~mask
+    if mask.any():
+        shape = (len(hs), len(rates), len(mus), len(betas))
+        data["theta_stop"] = (("h_over_d", "rate_deg_s", "mu_s", "beta"), res["theta_deg"][mask].reshape(shape),
+                              dict(units="deg", long_name="stopping angle (continuum, transient)"))
+        data["stop_detected"] = (("h_over_d", "rate_deg_s", "mu_s", "beta"), res["detected"][mask].reshape(shape))
+    data["theta_stop_qs"] = (("mu_s",), np.rad2deg(np.asarray(theta_stop_qs(Rheology(mu_s=mus)))),
+                             dict(units="deg", long_name="quasi-static stopping angle arctan(mu_s)"))
+    rb = np.meshgrid(rates, mus, betas, indexing="ij")
+    hc_rad = critical_thickness(np.deg2rad(rb[0]), Rheology(rb[1], rb[2]), material) / material.d
+    hc_deg = critical_thickness_deg_reading(rb[0], Rheology(rb[1], rb[2]), material) / material.d
+    data["h_c_over_d"] = (("rate_deg_s", "mu_s", "beta"), np.asarray(hc_rad),
+                          dict(units="grain diameters", long_name="critical thickness eq 9, theta_dot in rad/s"))
+    data["h_c_over_d_deg_reading"] = (("rate_deg_s", "mu_s", "beta"), np.asarray(hc_deg),
+                                      dict(units="grain diameters",
+                                           long_name="critical thickness eq 9, theta_dot entered in deg/s "
+                                                     "(as the paper's Fig. 3 marks it)"))
+    ds = xr.Dataset(data, coords=coords)
+    ds["h_over_d"].attrs.update(units="grain diameters", long_name="layer thickness h/d")
+    ds["rate_deg_s"].attrs.update(units="deg/s", long_name="inclination rate |theta_dot|")
+    ds["u_t_m_s"].attrs.update(units="m/s", long_name="start detection threshold u_t")
+    ds.attrs.update(
+        u_stop_m_s=float(u_stop), rho_kg_m3=float(material.rho), d_m=float(material.d), phi=float(material.phi),
+        g_m_s2=float(material.g), n_cells=options.n_cells, rtol=options.rtol, atol=options.atol,
+        solves=len(rows), wall_s=elapsed, devices=len(jax.devices()),
+    )
+    return ds
+
+
+def to_table(ds) -> list[dict]:
+    """One row per solve: protocol, h_over_d, rate_deg_s, u_t_m_s, mu_s, beta, theta_deg,
+    theta_qs_deg, detected (the layout of ``sweep.csv``)."""
+    rows = []
+    for p in ("start", "stop"):
+        var = f"theta_{p}"
+        if var not in ds:
+            continue
+        da = ds[var]
+        for idx in itertools.product(*(range(ds.sizes[d]) for d in da.dims)):
+            sel = dict(zip(da.dims, idx))
+            c = {d: float(ds[d][i]) for d, i in sel.items()}
+            if p == "start":
+                qs = float(ds["theta_start_qs"].isel(h_over_d=sel["h_over_d"], u_t_m_s=sel["u_t_m_s"],
+                                                     mu_s=sel["mu_s"], beta=sel["beta"]))
+                ut = c["u_t_m_s"]
+            else:
+                qs = float(ds["theta_stop_qs"].isel(mu_s=sel["mu_s"]))
+                ut = float(ds.attrs["u_stop_m_s"])
+            theta = float(da.isel(sel))
+            rows.append(dict(protocol=p, h_over_d=c["h_over_d"], rate_deg_s=c["rate_deg_s"], u_t_m_s=ut,
+                             mu_s=c["mu_s"], beta=c["beta"], theta_deg=theta, theta_qs_deg=qs,
+                             detected=bool(ds[f"{p}_detected"].isel(sel))))
+    return rows
