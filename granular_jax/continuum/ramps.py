@@ -64,11 +64,10 @@ def initial_velocity(args: ChuteArgs, protocol: Protocol, n: int):
     return jnp.where(protocol.is_stop > 0.5, u_steady, jnp.zeros_like(u_steady))
 
 
-def _ramp_span(args: ChuteArgs, protocol: Protocol, options: SolverOptions):
-    limit = jnp.where(protocol.is_stop > 0.5, -1.0, 1.0) * jnp.deg2rad(options.theta_limit_deg)
-    t1 = (limit - args.theta0) / args.theta_dot
-    dtheta = jnp.deg2rad(0.01) / jnp.abs(args.theta_dot)
-    return t1, dtheta
+def _ramp_steps(args: ChuteArgs):
+    """(first step, largest step) of a ramp: 0.01 deg and 0.5 deg of inclination."""
+    rate = jnp.abs(args.theta_dot)
+    return jnp.deg2rad(0.01) / rate, jnp.deg2rad(0.5) / rate
 
 
 def _solve(args, u0, t1, dt0, options, saveat, event=None, dtmax=None):
@@ -115,9 +114,10 @@ def threshold_angle(
         return detect.crossing(y[-1] * u_scale)
 
     event = dfx.Event(cond_fn, root_finder=optx.Bisection(rtol=1e-12, atol=1e-12))
-    t1, dt0 = _ramp_span(args, protocol, options)
-    sol = _solve(args, initial_velocity(args, protocol, n), t1, dt0, options, dfx.SaveAt(t1=True), event,
-                 dtmax=jnp.deg2rad(0.5) / jnp.abs(args.theta_dot))
+    limit = jnp.where(protocol.is_stop > 0.5, -1.0, 1.0) * jnp.deg2rad(options.theta_limit_deg)
+    t1 = (limit - args.theta0) / args.theta_dot
+    dt0, dtmax = _ramp_steps(args)
+    sol = _solve(args, initial_velocity(args, protocol, n), t1, dt0, options, dfx.SaveAt(t1=True), event, dtmax)
     detected = sol.result == dfx.RESULTS.event_occurred
     t_event = sol.ts[-1]
     theta = jnp.rad2deg(args.theta(t_event))
@@ -151,18 +151,12 @@ def history(
     if t_end <= 0:
         raise ValueError(f"theta_end must lie beyond theta0 in the ramp direction, got {theta_end_deg:g} deg")
     ts = np.linspace(0.0, t_end, num_saves)
-    t_prof = None
+    t_prof = t_end  # always one extra save, so every history has the same shape (one compile)
     if profile_at_deg is not None:
-        t_prof = (np.deg2rad(profile_at_deg) - float(args.theta0)) / float(args.theta_dot)
-        if 0 < t_prof < t_end:
-            ts = np.unique(np.append(ts, t_prof))
-        else:
-            t_prof = None
-    _, dt0 = _ramp_span(args, protocol, options)
-    sol = jax.jit(lambda a, u0: _solve(a, u0, jnp.asarray(t_end), dt0, options, dfx.SaveAt(ts=jnp.asarray(ts)),
-                                       dtmax=jnp.deg2rad(0.5) / jnp.abs(a.theta_dot)))(
-        args, initial_velocity(args, protocol, n)
-    )
+        tp = (np.deg2rad(profile_at_deg) - float(args.theta0)) / float(args.theta_dot)
+        t_prof = tp if 0 < tp < t_end else t_end
+    ts = np.sort(np.append(ts, t_prof))
+    sol = _history_solve(args, initial_velocity(args, protocol, n), jnp.asarray(ts), options)
     if sol.result != dfx.RESULTS.successful:
         raise RuntimeError(f"continuum history did not finish: {sol.result}")
     ys = np.asarray(sol.ys) * float(material.velocity_scale)
@@ -171,11 +165,17 @@ def history(
         theta_deg=np.rad2deg(float(args.theta0) + float(args.theta_dot) * ts),
         u_top_m_s=ys[:, -1],
     )
-    if t_prof is not None:
+    if profile_at_deg is not None and t_prof < t_end:
         i = int(np.argmin(np.abs(ts - t_prof)))
         out["z_m"] = np.concatenate([[0.0], np.asarray(node_heights(args.H, n))]) * float(material.d)
         out["u_profile_m_s"] = np.concatenate([[0.0], ys[i]])
     return out
+
+
+@eqx.filter_jit
+def _history_solve(args, u0, ts, options):
+    dt0, dtmax = _ramp_steps(args)
+    return _solve(args, u0, ts[-1], dt0, options, dfx.SaveAt(ts=ts), dtmax=dtmax)
 
 
 def relax(
@@ -199,3 +199,44 @@ def relax(
     y0 = jnp.zeros(n) if u0 is None else jnp.asarray(u0) / material.velocity_scale
     sol = _solve(args, y0, t1, 1e-3 * t1, options, dfx.SaveAt(t1=True))
     return node_heights(args.H, n) * material.d, sol.ys[-1] * material.velocity_scale
+
+
+def flow_development(
+    h,
+    rates_deg_s,
+    rheology: Rheology = Rheology(),
+    material: Material = Material(),
+    options: SolverOptions = SolverOptions(),
+    start_end_deg: float = 25.0,
+    stop_end_deg: float = -15.0,
+    profile_at_deg: float = 20.0,
+    num_saves: int = 400,
+):
+    """The data of the paper's Fig. 2: start and stop ramps without a threshold.
+
+    Returns (histories, qs): histories[(protocol, rate)] is a :func:`history` dict (plus
+    ``t_qs_s``, the time at which the start ramp passes arctan mu_s); qs holds eq 6 at the
+    surface against theta and the eq 6 profile at profile_at_deg. The stop ramp ends at
+    stop_end_deg (default -15 deg, just above -arctan mu_s, where a layer at rest would
+    start to slide upslope).
+    """
+    from ..rheology import steady_surface_velocity, steady_velocity, theta_stop_qs
+
+    histories = {}
+    for rate in rates_deg_s:
+        for prot, end in (("start", start_end_deg), ("stop", stop_end_deg)):
+            p = Protocol.make(prot, rate)
+            hist = history(h, p, end, rheology, material, options, num_saves, profile_at_deg)
+            hist["t_qs_s"] = float(p.time_at(theta_stop_qs(rheology)))
+            histories[(prot, float(rate))] = hist
+    theta = np.linspace(stop_end_deg, start_end_deg, 500)
+    z = np.linspace(0.0, float(h), 200)
+    qs = dict(
+        theta_deg=theta,
+        u_top_m_s=np.asarray(steady_surface_velocity(np.deg2rad(theta), h, rheology, material)),
+        z_m=z,
+        u_profile_m_s=np.asarray(steady_velocity(z, np.deg2rad(profile_at_deg), h, rheology, material)),
+        d_m=float(material.d),
+        h_over_d=float(h / material.d),
+    )
+    return histories, qs

@@ -1,0 +1,157 @@
+"""The paper's continuum figures (Figs. 2, 3, 4) from ``sweep`` datasets and ``history`` dicts."""
+
+from __future__ import annotations
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from .io import atomic_write  # noqa: E402
+
+RATE_COLOURS = {0.1: "tab:blue", 1.0: "tab:orange", 10.0: "tab:green"}
+
+
+def _colour(rate, i):
+    return RATE_COLOURS.get(float(rate), f"C{i}")
+
+
+def _save(fig, path):
+    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=130, bbox_inches="tight", format="png"))
+    plt.close(fig)
+
+
+def _mark_h_c(ax, ds, i_rate, colour, hmax):
+    """Triangles on the h axis: filled for eq 9 with theta_dot in rad/s (the consistent
+    form), open for the paper's reading (theta_dot entered in deg/s)."""
+    for var, face in (("h_c_over_d", colour), ("h_c_over_d_deg_reading", "none")):
+        hc = float(ds[var].isel(rate_deg_s=i_rate, mu_s=0, beta=0))
+        if hc <= hmax:
+            ax.plot([hc], [0.0], marker="^", ms=9, mfc=face, mec=colour, clip_on=False,
+                    transform=ax.get_xaxis_transform(), zorder=5)
+
+
+def figure3(ds, path, dem=None):
+    """Starting, stopping angles and apparent hysteresis against h/d (paper Fig. 3).
+
+    Solid: transient continuum per rate; dashed: quasi-static (eq 7 with the dataset's
+    first u_t; arctan mu_s). Triangles on the axis: h_c of eq 9, filled = theta_dot in
+    rad/s, open = theta_dot entered in deg/s (the paper's reading).
+    """
+    h = ds["h_over_d"].values
+    have_start, have_stop = "theta_start" in ds, "theta_stop" in ds
+    panels = [p for p, ok in (("start", have_start), ("stop", have_stop), ("diff", have_start and have_stop)) if ok]
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.6 * len(panels), 4.0), squeeze=False)
+    axes = axes[0]
+    hmax = float(h.max()) * 1.02
+    for ax, panel in zip(axes, panels):
+        for i, rate in enumerate(ds["rate_deg_s"].values):
+            c = _colour(rate, i)
+            if panel == "start":
+                y = ds["theta_start"].isel(rate_deg_s=i, u_t_m_s=0, mu_s=0, beta=0).values
+            elif panel == "stop":
+                y = ds["theta_stop"].isel(rate_deg_s=i, mu_s=0, beta=0).values
+            else:
+                y = (ds["theta_start"].isel(rate_deg_s=i, u_t_m_s=0, mu_s=0, beta=0).values
+                     - ds["theta_stop"].isel(rate_deg_s=i, mu_s=0, beta=0).values)
+            ax.plot(h, y, "-", color=c, lw=2, label=f"{rate:g} deg/s")
+            _mark_h_c(ax, ds, i, c, hmax)
+        if panel == "start":
+            ax.plot(h, ds["theta_start_qs"].isel(u_t_m_s=0, mu_s=0, beta=0).values, "k--", label="quasi-static (eq 7)")
+            ax.set_ylabel(r"$\theta_{start}$ [deg]")
+            ax.set_title(f"a) start, $u_t$ = {float(ds['u_t_m_s'][0]):g} m/s")
+        elif panel == "stop":
+            ax.axhline(float(ds["theta_stop_qs"][0]), color="k", ls="--", label=r"quasi-static $\arctan\mu_s$")
+            ax.axhline(0.0, color="0.7", lw=0.8)
+            ax.set_ylabel(r"$\theta_{stop}$ [deg]")
+            ax.set_title(f"b) stop, $u_t$ = {ds.attrs.get('u_stop_m_s', 0.0):g} m/s")
+        else:
+            qs = ds["theta_start_qs"].isel(u_t_m_s=0, mu_s=0, beta=0).values - float(ds["theta_stop_qs"][0])
+            ax.plot(h, qs, "k--", label="quasi-static")
+            ax.set_ylabel(r"$\Delta\theta = \theta_{start} - \theta_{stop}$ [deg]")
+            ax.set_title("c) apparent hysteresis")
+        if dem is not None:
+            _overlay_dem(ax, dem, panel)
+        ax.set_xlabel("h / d")
+        ax.set_xlim(0, hmax)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8, loc="best")
+    fig.text(0.01, -0.04, r"$\blacktriangle$ $h_c$ of eq 9 with $\dot\theta$ in rad/s;  $\triangle$ $h_c$ with "
+             r"$\dot\theta$ entered in deg/s (the paper's Fig. 3 reading). Markers beyond the axis are omitted.",
+             fontsize=8)
+    fig.tight_layout()
+    _save(fig, path)
+
+
+def _overlay_dem(ax, dem, panel):
+    """DEM markers: dem is a list of dicts with protocol, h_over_d, rate_deg_s, mean, std."""
+    for i, rate in enumerate(sorted({r["rate_deg_s"] for r in dem})):
+        rows = [r for r in dem if r["rate_deg_s"] == rate and r["protocol"] == panel]
+        if rows:
+            ax.errorbar([r["h_over_d"] for r in rows], [r["mean"] for r in rows], [r["std"] for r in rows],
+                        fmt="o", color=_colour(rate, i), mfc="white", capsize=3, label=f"DEM {rate:g} deg/s")
+
+
+def figure4(ds, path):
+    """theta_start against h/d for several thresholds u_t at one rate (paper Fig. 4)."""
+    h = ds["h_over_d"].values
+    fig, ax = plt.subplots(figsize=(5.2, 4.0))
+    for j, ut in enumerate(ds["u_t_m_s"].values):
+        y = ds["theta_start"].isel(rate_deg_s=0, u_t_m_s=j, mu_s=0, beta=0).values
+        ax.plot(h, y, "-", color=f"C{j}", lw=2, label=f"$u_t$ = {ut:g} m/s")
+        ax.plot(h, ds["theta_start_qs"].isel(u_t_m_s=j, mu_s=0, beta=0).values, ":", color=f"C{j}", lw=1)
+    ax.axhline(float(ds["theta_stop_qs"][0]), color="k", ls="--", label=r"quasi-static, $u_t$ = 0")
+    ax.set_xlabel("h / d")
+    ax.set_ylabel(r"$\theta_{start}$ [deg]")
+    ax.set_title(f"start at {float(ds['rate_deg_s'][0]):g} deg/s (dotted: eq 7 per $u_t$)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    _save(fig, path)
+
+
+def figure2(histories, qs, path, profile_deg=20.0):
+    """Flow development at h fixed (paper Fig. 2).
+
+    histories: {("start" | "stop", rate): dict from ``continuum.history``}; qs: dict with
+    ``theta_deg``, ``u_top_m_s`` (eq 6 at the surface) and ``z_m``, ``u_profile_m_s`` (eq 6
+    at profile_deg). Rows: start (a-c), stop (d-f); columns: u(z) at profile_deg, u_top(theta),
+    u_top(t). For the start, t = 0 where theta = arctan(mu_s); for the stop, at the initial
+    steady state.
+    """
+    fig, axes = plt.subplots(2, 3, figsize=(13, 7.5))
+    rates = sorted({k[1] for k in histories})
+    for row, prot in enumerate(("start", "stop")):
+        ax_p, ax_th, ax_t = axes[row]
+        for i, rate in enumerate(rates):
+            hist = histories.get((prot, rate))
+            if hist is None:
+                continue
+            c = _colour(rate, i)
+            if "u_profile_m_s" in hist:
+                ax_p.plot(hist["u_profile_m_s"], hist["z_m"] / qs["d_m"], color=c, lw=2, label=f"{rate:g} deg/s")
+            ax_th.plot(hist["theta_deg"], hist["u_top_m_s"], color=c, lw=2)
+            t = hist["t_s"] - (hist["t_qs_s"] if prot == "start" else 0.0)
+            ax_t.plot(t, hist["u_top_m_s"], color=c, lw=2)
+        ax_p.plot(qs["u_profile_m_s"], qs["z_m"] / qs["d_m"], "k--", label="quasi-static (eq 6)")
+        th = qs["theta_deg"]
+        keep = th >= 8.0 if prot == "start" else th <= 24.0
+        ax_th.plot(th[keep], qs["u_top_m_s"][keep], "k--")
+        if prot == "start":
+            ax_t.set_xlim(left=-5.0)
+        ax_p.set_xlabel("u [m/s]")
+        ax_p.set_ylabel("z / d")
+        ax_p.set_title(f"{'ad'[row]}) profile at θ = {profile_deg:g}°, {prot}")
+        ax_th.set_xlabel("θ [deg]")
+        ax_th.set_ylabel(r"$u_{top}$ [m/s]")
+        ax_th.set_title(f"{'be'[row]}) {prot}: $u_{{top}}$ against θ")
+        ax_t.set_xlabel("t [s]" + (r" (0 at θ = arctan $\mu_s$)" if prot == "start" else " (0 at steady state)"))
+        ax_t.set_ylabel(r"$u_{top}$ [m/s]")
+        ax_t.set_title(f"{'cf'[row]}) {prot}: $u_{{top}}$ against t")
+        for ax in (ax_p, ax_th, ax_t):
+            ax.grid(alpha=0.3)
+        ax_p.legend(fontsize=8)
+    fig.suptitle(f"h = {qs['h_over_d']:g} d", y=1.0)
+    fig.tight_layout()
+    _save(fig, path)
