@@ -117,9 +117,7 @@ def advance(sim: Sim, n_chunks: int, *, on_chunk: Callable | None = None,
             fn = run_blocks_batch if sim.batched else run_blocks_jit
             new, ser, flags = fn(sim.state, sim.chute, sim.law, sim.protocol, tu, **kw)
             flags = jax.device_get(flags)
-            if np.any(flags["nonfinite"]) or np.any(flags["escaped"]):
-                raise BlowUpError(_blowup_message(sim, flags))
-            if np.any(flags["overflow"]):
+            if np.any(flags["overflow"]):  # checked first: an overflowed chunk is not physics
                 k, p, c = capacities(sim.state.contacts)
                 grow = (int(math.ceil(1.25 * k)) + 1, int(math.ceil(1.25 * p)) + 2, int(math.ceil(1.25 * c)) + 1)
                 contacts, _ = allocate(sim.state.pos, sim.chute, sim.skin, old=sim.state.contacts,
@@ -132,6 +130,8 @@ def advance(sim: Sim, n_chunks: int, *, on_chunk: Callable | None = None,
                     raise BlowUpError("grains move more than skin/2 in one step: blow-up or skin too small")
                 sim.block_steps = max(1, sim.block_steps // 2)
                 continue
+            if np.any(flags["nonfinite"]) or np.any(flags["escaped"]):
+                raise BlowUpError(_blowup_message(sim, flags))
             break
         sim.state = new
         sim.chunk += 1

@@ -1,0 +1,110 @@
+"""DEM speed: particle-steps per second (mobile grains x steps / wall time, after compile)
+of a 24 deg chute flow, single systems of about 400, 4000 and 20000 grains in float32 and
+float64, and a vmapped batch of 8 packings of 400; peak memory. Prints `key: value` lines.
+
+    python benchmarks/bench_dem.py [--quick] [--steps 2000] [--schedule-study]
+
+Start configuration: a jittered lattice (no overlaps) over the rough base at the
+stiffness used by the CLI (k / 100), warmed up (it compacts and starts to flow, tables
+reallocated as needed), then timed. --schedule-study also times the "cond" rebuild
+schedule (jax-md style: rebuild when a grain moved skin/2) single and vmapped.
+"""
+
+from __future__ import annotations
+
+import argparse
+import resource
+import sys
+import time
+
+import jax
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--steps", type=int, default=2000)
+    ap.add_argument("--warmup", type=int, default=3000)
+    ap.add_argument("--schedule-study", action="store_true")
+    ap.add_argument("--stiffness-scale", type=float, default=100.0)
+    a = ap.parse_args(argv)
+    jax.config.update("jax_enable_x64", True)  # float32 runs cast their arrays explicitly
+    import jax.numpy as jnp
+    import numpy as np
+
+    from granular_jax.params import Contact, Material
+    from granular_jax.dem.prepare import build_chute, make_base, truncated_gaussian
+    from granular_jax.dem.runs import advance, constant_angle, new_sim, stack_members
+    from granular_jax.dem.system import Chute, Law, Units
+
+    mat = Material()
+    units = Units.of(mat)
+
+    def lattice(h, lx, seed, dtype):
+        chute, _ = build_chute(h, lx, seed, dtype=dtype)
+        rng = np.random.default_rng(seed)
+        n = chute.n_mobile
+        per_row = int(lx // 1.22)
+        rows = -(-n // per_row)
+        i = np.arange(n)
+        x = ((i % per_row) + 0.5 * ((i // per_row) % 2) + 0.5) * lx / per_row + rng.uniform(-0.05, 0.05, n)
+        z = 3.6 + (i // per_row) * 1.06
+        base = np.asarray(jax.device_get(chute.radius[: chute.n_base]))
+        xb = (np.arange(chute.n_base) + 0.5) * lx / chute.n_base
+        pos = np.concatenate([np.stack([xb, base], 1), np.stack([np.mod(x, lx), z], 1)])
+        lz = float(np.ceil(z.max() + 12))
+        chute = Chute(chute.radius, chute.inv_mass, chute.inv_inertia, chute.n_base, chute.lx, lz)
+        return chute, jnp.asarray(pos, dtype)
+
+    def make(h, lx, seed, dtype):
+        law = Law.from_si(Contact(), mat, 0.1, a.stiffness_scale)
+        law = Law(*[jnp.asarray(v, dtype) for v in (law.k_n, law.k_t, law.gamma_n, law.gamma_t, law.mu_p, law.dt)])
+        chute, pos = lattice(h, lx, seed, dtype)
+        return chute, pos, law
+
+    def timed(sim, n_mobile, label):
+        spc = sim.steps_per_chunk
+        advance(sim, max(1, a.warmup // spc))  # compile + compaction + reallocations
+        n = max(1, a.steps // spc)
+        advance(sim, 1)  # compile of the final shapes
+        jax.block_until_ready(sim.state.pos)
+        t0 = time.perf_counter()
+        advance(sim, n)
+        jax.block_until_ready(sim.state.pos)
+        wall = time.perf_counter() - t0
+        rate = n_mobile * n * spc / wall
+        print(f"particle_steps_per_s_{label}: {rate:.4g}", flush=True)
+        print(f"#   {label}: K={sim.state.contacts.capacity} block_steps={sim.block_steps} "
+              f"reallocs={sim.n_realloc} wall={wall:.2f}s", file=sys.stderr, flush=True)
+        return rate
+
+    def single(h, lx, dtype, label, schedule="fixed"):
+        chute, pos, law = make(h, lx, 0, dtype)
+        z = jnp.zeros_like(pos)
+        sim = new_sim(pos, z, jnp.zeros(chute.n, dtype), chute, law, constant_angle(24.0), units,
+                      schedule=schedule)
+        return timed(sim, chute.n_mobile, label)
+
+    def batch(b, h, lx, dtype, label, schedule="fixed"):
+        items = [make(h, lx, s, dtype) for s in range(b)]
+        chute = stack_members([it[0] for it in items])
+        pos = stack_members([it[1] for it in items])
+        law = stack_members([it[2] for it in items])
+        prot = stack_members([constant_angle(24.0)] * b)
+        sim = new_sim(pos, jnp.zeros_like(pos), jnp.zeros(pos.shape[:2], dtype), chute, law, prot, units,
+                      schedule=schedule)
+        return timed(sim, b * items[0][0].n_mobile, label)
+
+    sizes = [("N400", 20, 20), ("N4000", 20, 200)] + ([] if a.quick else [("N20000", 40, 500)])
+    for dt_name, dtype in (("f32", jnp.float32), ("f64", jnp.float64)):
+        for name, h, lx in sizes:
+            single(h, lx, dtype, f"{name}_{dt_name}")
+    batch(8, 20, 20, jnp.float32, "batch8x400_f32")
+    if a.schedule_study:
+        single(20, 20, jnp.float32, "N400_f32_cond", schedule="cond")
+        batch(8, 20, 20, jnp.float32, "batch8x400_f32_cond", schedule="cond")
+    print(f"peak_rss_mb: {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,76 @@
+"""DEM command line: bad input exits 2 with one line and writes nothing; SIGKILL + resume
+reproduces the uninterrupted final state bit for bit."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from granular_jax.dem.cli import main
+
+BAD = [
+    ["prepare", "--h", "-5", "--out", "{d}/p"],
+    ["prepare", "--h", "2", "--out", "{d}/p"],
+    ["prepare", "--lx", "0", "--out", "{d}/p"],
+    ["prepare", "--dt", "0.9", "--out", "{d}/p"],
+    ["prepare", "--stiffness-scale", "-1", "--out", "{d}/p"],
+    ["run", "{d}/notapacking.npz", "--out", "{d}/r"],
+    ["run", "{d}/garbage.npz", "--out", "{d}/r"],
+]
+
+
+@pytest.mark.parametrize("argv", BAD)
+def test_bad_input_exits_2_with_one_line_and_writes_nothing(argv, tmp_path, capsys):
+    (tmp_path / "garbage.npz").write_bytes(b"not a zip")
+    before = sorted(os.listdir(tmp_path))
+    rc = main([a.format(d=tmp_path) for a in argv])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2
+    assert len(err.splitlines()) == 1 and err.startswith("error: ")
+    assert sorted(os.listdir(tmp_path)) == before
+
+
+def test_run_bad_numbers_on_real_packing(small_packing, tmp_path, capsys):
+    path, _ = small_packing
+    for extra in (["--protocol", "sideways"], ["--rate", "-1"], ["--dt", "2"], ["--duration", "0"]):
+        rc = main(["run", path, "--out", str(tmp_path / "r")] + extra)
+        err = capsys.readouterr().err.strip()
+        assert rc == 2 and len(err.splitlines()) == 1, extra
+        assert not (tmp_path / "r").exists()
+
+
+def _run(args, **kw):
+    return subprocess.Popen([sys.executable, "-m", "granular_jax.dem.cli", *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, **kw)
+
+
+def test_sigkill_and_resume_gives_the_same_final_state(small_packing, tmp_path):
+    path, _ = small_packing
+    common = ["run", path, "--protocol", "steady", "--angle", "22", "--duration", "0.06", "--quiet"]
+    full = _run(common + ["--out", str(tmp_path / "full"), "--checkpoint-every", "1000"])
+    part_dir = tmp_path / "part"
+    part = _run(common + ["--out", str(part_dir), "--checkpoint-every", "1e-9"])
+    ck = part_dir / "checkpoint.npz"
+    t0 = time.time()
+    while not ck.exists() and time.time() - t0 < 120:
+        time.sleep(0.05)
+    assert ck.exists(), part.communicate()
+    time.sleep(0.5)  # let it get further than the first checkpoint
+    part.send_signal(signal.SIGKILL)
+    part.wait()
+    assert not (part_dir / "result.json").exists()  # really killed mid-run
+    res = _run(common + ["--out", str(part_dir), "--resume"])
+    out, err = res.communicate(timeout=300)
+    assert res.returncode == 0, err.decode()[-2000:]
+    out, err = full.communicate(timeout=300)
+    assert full.returncode == 0, err.decode()[-2000:]
+    with np.load(tmp_path / "full" / "final.npz") as a, np.load(part_dir / "final.npz") as b:
+        for k in ("pos", "vel", "omega", "force", "torque", "shear", "idx", "step"):
+            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    ta = np.loadtxt(tmp_path / "full" / "timeseries.csv", delimiter=",", skiprows=1)
+    tb = np.loadtxt(part_dir / "timeseries.csv", delimiter=",", skiprows=1)
+    np.testing.assert_array_equal(ta, tb)

@@ -1,0 +1,181 @@
+"""Integrator, neighbour tables and the chute: analytic and independent checks."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from granular_jax.params import Contact, Material
+from granular_jax.dem.integrate import energy, initial_state, run_blocks_jit
+from granular_jax.dem.measure import observe, profile_sums_jit, add_sums, profiles
+from granular_jax.dem.neighbors import allocate, match_dense, rebuild
+from granular_jax.dem.runs import advance, constant_angle, new_sim, series_si, steady_measure
+from granular_jax.dem.system import Chute, Law, Units
+from granular_jax.dem.io import load_sim
+
+MAT = Material()
+U = Units.of(MAT)
+
+
+def _collide(dt_ratio, n_phase=8):
+    """Head-on collisions of 8 isolated equal pairs whose contact starts at 8 phases of the
+    time step (the outcome depends on where the contact onset falls within a step)."""
+    law = Law.from_si(Contact(), MAT, dt_ratio)
+    ch = Chute.build(np.ones(2 * n_phase), 0, 10.0, 30.0)
+    z = 5.0 + 2.0 * np.arange(n_phase)
+    gap = 0.001 + np.arange(n_phase) / n_phase * float(law.dt)
+    pos = jnp.asarray(np.stack([np.r_[np.full(n_phase, 3.0), 4.0 + gap], np.r_[z, z]], 1))
+    vel = jnp.asarray(np.stack([np.r_[np.full(n_phase, 0.5), np.full(n_phase, -0.5)], np.zeros(2 * n_phase)], 1))
+    c, _ = allocate(pos, ch, 0.3)
+    prot = constant_angle(0.0)
+    st = initial_state(pos, vel, jnp.zeros(2 * n_phase), c, ch, law, prot, U.time)
+    nsteps = int(0.004 / law.dt)
+    st, ser, fl = run_blocks_jit(st, ch, law, prot, U.time, observe, n_blocks=1, block_steps=nsteps, skin=0.3)
+    assert not any(bool(v) for v in fl.values())
+    v = np.asarray(st.vel[:, 0])
+    return v[n_phase:] - v[:n_phase]  # e = -(u_j - u_i)_after / (u_j - u_i)_before, before = -1
+
+
+def test_two_grain_restitution_matches_analytic():
+    m_eff = 0.5 * np.pi / 6 * MAT.rho * MAT.d**3
+    e_an = float(Contact().restitution(m_eff))
+    assert abs(e_an - 0.57) < 0.01  # Table I: about 0.57
+    e = _collide(0.1)
+    assert np.abs(e - e_an).max() / e_an < 0.01  # every phase within 1 %
+    # the remaining bias is first order in dt (damping uses half-step velocities):
+    # the phase-averaged error shrinks as dt -> 0 (independent numpy check: -0.76 %, -0.13 %)
+    e_fine = _collide(0.01)
+    bias, bias_fine = e.mean() / e_an - 1, e_fine.mean() / e_an - 1
+    assert abs(bias_fine) < 0.25 * abs(bias)
+
+
+@pytest.mark.parametrize("dt_ratio", [0.02])
+def test_frictionless_elastic_gas_conserves_energy(dt_ratio):
+    """gamma_n = 0, mu* = 0: 48 grains bouncing on the base under gravity, 1e4 steps.
+
+    Velocity Verlet conserves a shadow energy, but the linear spring has a kink at contact
+    onset, so each collision leaves an O(dt^2) energy error of random sign (about 1e-3 of
+    the pair's energy at dt = 0.1 t_col, 16 steps per contact; a 1D numpy check gives the
+    same). Hundreds of collisions at 0.1 t_col random-walk to ~2e-4 of the total; at
+    0.02 t_col the drift is far below 1e-4. The test runs at 0.02 t_col."""
+    law = Law.from_si(Contact(gamma_n=0.0, mu_p=0.0), MAT, dt_ratio)
+    rng = np.random.default_rng(3)
+    from granular_jax.dem.prepare import make_base
+    db, xb, zb = make_base(12.0, rng)
+    n = 48
+    xs = (np.arange(n) % 8 + 0.5) * 1.5 + rng.uniform(-0.1, 0.1, n)
+    zs = 5.0 + (np.arange(n) // 8) * 1.5 + rng.uniform(-0.1, 0.1, n)
+    pos = jnp.asarray(np.concatenate([np.stack([xb, zb], 1), np.stack([xs, zs], 1)]))
+    vel = jnp.asarray(np.concatenate([np.zeros((len(db), 2)), rng.normal(0, 2.0, (n, 2))]))
+    from granular_jax.dem.prepare import truncated_gaussian
+    ch = Chute.build(np.concatenate([db, truncated_gaussian(rng, n)]), len(db), 12.0, 60.0)
+    sim = new_sim(pos, vel, jnp.zeros(ch.n), ch, law, constant_angle(0.0), U, skin=0.5, block_steps=20,
+                  blocks_per_chunk=50)
+    e0 = float(energy(sim.state, ch, law, 0.0))
+    es = []
+    for _ in range(10):
+        advance(sim, 1)
+        es.append(float(energy(sim.state, ch, law, 0.0)))
+    assert int(sim.state.step) == 10000
+    assert max(abs(e - e0) for e in es) / e0 < 1e-4
+
+
+def test_history_follows_the_pair_not_the_slot():
+    old_idx = jnp.array([[1, 2, 3], [0, 3, 3], [0, 3, 3]])
+    old_s = jnp.array([[0.1, 0.2, 0.0], [0.1, 0.0, 0.0], [0.2, 0.0, 0.0]])
+    new_idx = jnp.array([[2, 3, 1, 3], [3, 0, 3, 3], [3, 3, 3, 0]])  # permuted, wider table
+    new_s = match_dense(old_idx, old_s, new_idx)
+    np.testing.assert_array_equal(new_s, [[0.2, 0, 0.1, 0], [0, 0.1, 0, 0], [0, 0, 0, 0.2]])
+
+
+def _advance_copy(path, n_chunks, **kw):
+    sim, meta, _ = load_sim(path, **{k: v for k, v in kw.items() if k in ("protocol",)})
+    if kw.get("tight"):  # capacities = current occupancy: the flow will overflow them
+        c, _ = allocate(sim.state.pos, sim.chute, sim.skin, capacity_multiplier=1.0, old=sim.state.contacts)
+        sim.state = sim.state.__class__(sim.state.pos, sim.state.vel, sim.state.omega, sim.state.force,
+                                        sim.state.torque, c, sim.state.step, sim.state.n_sliding)
+    for k, v in kw.items():
+        if k in ("block_steps", "blocks_per_chunk"):
+            setattr(sim, k, v)
+    if "capacity" in kw:
+        c, _ = allocate(sim.state.pos, sim.chute, sim.skin, old=sim.state.contacts, min_capacity=kw["capacity"],
+                        exact=True, check=False)
+        sim.state = sim.state.__class__(sim.state.pos, sim.state.vel, sim.state.omega, sim.state.force,
+                                        sim.state.torque, c, sim.state.step, sim.state.n_sliding)
+    advance(sim, n_chunks)
+    return sim
+
+
+def test_history_continuous_across_forced_rebuilds(small_packing):
+    """The settled layer at 8 deg is held by sticking contacts (springs loaded). Rebuilding
+    the tables every step must give the same trajectory as rebuilding every 400 steps."""
+    path, _ = small_packing
+    a = _advance_copy(path, 1, block_steps=1, blocks_per_chunk=400)
+    b = _advance_copy(path, 1, block_steps=400, blocks_per_chunk=1)
+    sa, sb = np.asarray(a.state.contacts.shear), np.asarray(b.state.contacts.shear)
+    assert np.abs(sb).max() > 0  # springs are loaded
+    # same pairs in the same slots (same positions, same capacity) -> same springs
+    np.testing.assert_allclose(sa, sb, rtol=0, atol=1e-12 * np.abs(sb).max())
+    np.testing.assert_allclose(np.asarray(a.state.pos), np.asarray(b.state.pos), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(a.state.force), np.asarray(b.state.force), rtol=1e-9,
+                               atol=1e-9 * np.abs(np.asarray(b.state.force)).max())
+
+
+def test_overflow_reallocates_and_redoes_the_chunk():
+    """Pouring: the loose lattice has few neighbours, the deposit many. A table sized to the
+    lattice (multiplier 1.0) overflows and is reallocated; the trajectory equals that of a
+    run with ample capacity from the start, to rounding: the row sums run over different
+    padding. A pour is chaotic (rounding differences grow ~1e3-fold per 1000 steps, also
+    between two ample runs of different widths), so the comparison covers 4000 steps, in
+    which the tight table is reallocated twice."""
+    from granular_jax.dem.prepare import build_chute
+    law = Law.from_si(Contact(), MAT, 0.1, 1000.0)
+    ch, pos = build_chute(8, 8, 1)
+    rng = np.random.default_rng(2)
+    vel = jnp.asarray(np.where(np.arange(ch.n)[:, None] >= ch.n_base, rng.normal(0, 0.3, (ch.n, 2)), 0.0))
+    out = []
+    for cap in (None, (20, 60, 12)):
+        sim = new_sim(pos, vel, jnp.zeros(ch.n), ch, law, constant_angle(0.0), U, min_capacity=cap)
+        if cap is None:
+            c, _ = allocate(pos, ch, sim.skin, capacity_multiplier=1.0)
+            sim.state = sim.state.__class__(sim.state.pos, sim.state.vel, sim.state.omega, sim.state.force,
+                                            sim.state.torque, c, sim.state.step, sim.state.n_sliding)
+        advance(sim, 4)
+        out.append(sim)
+    tight, ample = out
+    assert tight.n_realloc >= 1 and ample.n_realloc == 0
+    assert int(tight.state.step) == int(ample.state.step) == 4000
+    assert tight.state.contacts.capacity[0] < ample.state.contacts.capacity[0]
+    np.testing.assert_allclose(np.asarray(tight.state.pos), np.asarray(ample.state.pos), rtol=0, atol=1e-9)
+    np.testing.assert_allclose(np.asarray(tight.state.vel), np.asarray(ample.state.vel), rtol=0, atol=1e-7)
+
+
+def test_static_layer_sigma_zz_balances_weight(small_packing):
+    path, _ = small_packing
+    sim, _, _ = load_sim(path)
+    edges = jnp.arange(0.0, 16.0, 1.0)
+    s = None
+    for _ in range(3):
+        advance(sim, 1)
+        s = add_sums(s, profile_sums_jit(sim.state, sim.chute, sim.law, edges))
+    pr = profiles(jax.device_get(s), np.asarray(edges), sim.chute.lx, np.deg2rad(8.0))
+    z = pr["z"]
+    top = float(np.max(np.asarray(sim.state.pos[:, 1])))
+    bulk = (z > 3.5) & (z < top - 2.0)
+    assert bulk.sum() >= 3
+    rel = np.abs(pr["sigma_zz"][bulk] - pr["weight_above"][bulk]) / pr["weight_above"][bulk]
+    assert rel.max() < 0.03, rel
+    assert np.abs(pr["u"][bulk]).max() * U.velocity < 1e-3
+
+
+def test_rest_at_8_deg_and_flow_at_24(small_packing):
+    path, _ = small_packing
+    sim, _, _ = load_sim(path, protocol=constant_angle(8.0))
+    advance(sim, 45)
+    s = series_si(sim)
+    assert s["t"][-1] > 0.2
+    assert np.abs(s["u_top"]).max() < 1e-3
+    sim, _, _ = load_sim(path, protocol=constant_angle(24.0))
+    advance(sim, 45)
+    s = series_si(sim)
+    assert s["u_top"][-20:].mean() > 0.05
