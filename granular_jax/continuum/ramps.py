@@ -26,7 +26,10 @@ class SolverOptions(eqx.Module):
     n_cells: grid cells across the layer (the same for every h, so h vmaps);
     rtol, atol: step-size control on the node velocities (atol in units of sqrt(g d));
     max_steps: step budget per solve; theta_limit_deg: a ramp that has not crossed its
-    threshold by this |angle| gives up (reported as not detected).
+    threshold by this |angle| gives up (reported as not detected). Gradients are reverse mode
+    (``diffrax.RecursiveCheckpointAdjoint``: use jax.grad / jax.jacrev); forward mode
+    through the adaptive solve was measured to disagree with finite differences and is not
+    offered.
     """
 
     n_cells: int = eqx.field(static=True, default=64)
@@ -34,6 +37,10 @@ class SolverOptions(eqx.Module):
     atol: float = eqx.field(static=True, default=1e-7)
     max_steps: int = eqx.field(static=True, default=16384)
     theta_limit_deg: float = eqx.field(static=True, default=80.0)
+
+    def __check_init__(self):
+        if self.n_cells < 2:
+            raise ValueError(f"n_cells must be >= 2, got {self.n_cells}")
 
 
 class RampResult(eqx.Module):
