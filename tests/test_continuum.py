@@ -159,3 +159,19 @@ def test_unreachable_threshold_is_reported_not_invented():
     r = threshold_angle(20 * D, Protocol.make("start", 1.0, 0.1), options=opts)
     assert not bool(r.detected) and np.isnan(float(r.theta_deg))
     assert float(theta_start_qs(20 * D, 0.1)) > np.deg2rad(16.0)
+
+
+def test_default_settings_agree_with_an_independent_numpy_solver():
+    """benchmarks/numpy_reference.py: separate NumPy code, fixed 0.002-deg steps."""
+    import os
+    import sys
+
+    sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "benchmarks"))
+    from numpy_reference import threshold_angle_numpy
+
+    cases = [("start", 1.0, 30.0), ("stop", 1.0, 30.0), ("stop", 10.0, 60.0)]
+    solve = jax.jit(threshold_angle)
+    for prot, rate, h in cases:
+        ours = float(solve(h * D, Protocol.make(prot, rate)).theta_deg)
+        ref = threshold_angle_numpy(h, prot, rate, 0.1 if prot == "start" else 0.0)
+        assert ours == pytest.approx(ref, abs=0.05), (prot, rate, h)
