@@ -233,7 +233,8 @@ def steady_measure_resumable(sim, n_total, remaining, transient_fraction, cb):
     n_tr_total = int(round(transient_fraction * n_total))
     tr_left = max(0, n_tr_total - sim.chunk)
     frac = tr_left / max(remaining, 1)
-    res = steady_measure(sim, dur, transient_fraction=frac, on_chunk=cb)
+    res = steady_measure(sim, dur, transient_fraction=frac, on_chunk=cb,
+                         window_start_block=n_tr_total * sim.blocks_per_chunk)
     return res
 
 

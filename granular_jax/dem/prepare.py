@@ -100,7 +100,7 @@ def _run_stage(sim: Sim, theta_deg: float, duration_s: float, until=None, on_chu
     sim.state = sim.state.__class__(sim.state.pos, sim.state.vel, sim.state.omega, sim.state.force,
                                     sim.state.torque, sim.state.contacts, jnp.zeros((), jnp.int32),
                                     sim.state.n_sliding)
-    sim.series = {}
+    sim.series, sim.chunk = {}, 0
     advance(sim, chunks_for(sim, duration_s), stop_when=until, on_chunk=on_chunk)
     return series_si(sim)
 

@@ -215,7 +215,8 @@ def ramp(sim: Sim, *, window_s=0.01, max_duration_s=60.0, on_chunk=None) -> dict
     return dict(theta_detect_deg=theta_det, detected=first >= 0, u_top_window=u_win)
 
 
-def steady_measure(sim: Sim, duration_s: float, *, transient_fraction=0.5, dz=1.0, on_chunk=None):
+def steady_measure(sim: Sim, duration_s: float, *, transient_fraction=0.5, dz=1.0, on_chunk=None,
+                   window_start_block: int | None = None):
     """Steady run: advance ``duration_s``; the last (1 - transient_fraction) of it is the
     measurement window. Steady is judged by comparing the mean u_top of the two halves of the
     window (``drift`` = relative difference; reported, < 0.05 called steady). Profiles are
@@ -227,17 +228,18 @@ def steady_measure(sim: Sim, duration_s: float, *, transient_fraction=0.5, dz=1.
     edges = jnp.arange(0.0, zmax + dz, dz, dtype=sim.state.pos.dtype)
     acc = {"sums": None}
 
+    start_chunk = sim.chunk
+    n_before = sum(len(v) for v in sim.series.get("u_top", []))
+
     def cb(s, ser):
-        if s.chunk > n_tr and not s.batched:
+        if s.chunk > start_chunk + n_tr and not s.batched:
             acc["sums"] = add_sums(acc["sums"], profile_sums_jit(s.state, s.chute, s.law, edges))
         if on_chunk is not None:
             on_chunk(s, ser)
 
-    start_chunk = sim.chunk
     advance(sim, n, on_chunk=cb)
     s = series_si(sim)
-    nblk = sim.blocks_per_chunk
-    i0 = (start_chunk + n_tr) * nblk
+    i0 = n_before + n_tr * sim.blocks_per_chunk if window_start_block is None else window_start_block
     u = s["u_top"][i0:]
     half = len(u) // 2
     m1, m2 = u[:half].mean(axis=0), u[half:].mean(axis=0)
