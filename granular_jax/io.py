@@ -23,6 +23,9 @@ def atomic_write(path: str, write) -> None:
         write(tmp)
         with open(tmp, "rb") as f:
             os.fsync(f.fileno())
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; results are for others to open
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):

@@ -5,6 +5,7 @@ from .ramps import (
     RampResult as RampResult,
     SolverOptions as SolverOptions,
     chute_args as chute_args,
+    flow_development as flow_development,
     history as history,
     relax as relax,
     threshold_angle as threshold_angle,
