@@ -28,7 +28,9 @@ def _values(value) -> np.ndarray:
 
 def _fmt(value) -> str:
     arr = np.atleast_1d(np.asarray(value, dtype=float))
-    return f"{arr[0]:g}" if arr.size == 1 else "[" + ", ".join(f"{v:g}" for v in arr[:6]) + (", ...]" if arr.size > 6 else "]")
+    if arr.size == 1:
+        return f"{arr[0]:g}"
+    return "[" + ", ".join(f"{v:g}" for v in arr[:6]) + (", ...]" if arr.size > 6 else "]")
 
 
 def check_finite(name: str, value) -> None:

@@ -125,7 +125,8 @@ def cmd_history(args) -> int:
         for t, th, u in zip(hist["t_s"], hist["theta_deg"], hist["u_top_m_s"]):
             rows.append(dict(protocol=prot, rate_deg_s=rate, t_s=t, theta_deg=th, u_top_m_s=u))
         for z, u in zip(hist.get("z_m", []), hist.get("u_profile_m_s", [])):
-            prof.append(dict(protocol=prot, rate_deg_s=rate, theta_deg=args.profile_deg, z_over_d=z / material.d, u_m_s=u))
+            prof.append(dict(protocol=prot, rate_deg_s=rate, theta_deg=args.profile_deg, z_over_d=z / material.d,
+                             u_m_s=u))
     write_csv(os.path.join(args.out, "history.csv"), rows)
     write_csv(os.path.join(args.out, "profiles.csv"), prof)
     figure2(histories, qs, os.path.join(args.out, "figure2.png"), args.profile_deg)

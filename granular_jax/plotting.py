@@ -6,8 +6,6 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
 from .io import atomic_write  # noqa: E402
 
 RATE_COLOURS = {0.1: "tab:blue", 1.0: "tab:orange", 10.0: "tab:green"}

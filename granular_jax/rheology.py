@@ -76,7 +76,8 @@ def critical_thickness(theta_dot, rheology: Rheology = Rheology(), material: Mat
     reading pass ``theta_dot = rate_deg_s`` (a number in deg/s used as if it were rad/s),
     as :func:`critical_thickness_deg_reading` does.
     """
-    return (rheology.beta * material.d / jnp.abs(theta_dot) * jnp.sqrt(material.g / material.phi)) ** (2.0 / 3.0)
+    h_c_32 = rheology.beta * material.d / jnp.abs(theta_dot) * jnp.sqrt(material.g / material.phi)
+    return h_c_32 ** (2.0 / 3.0)
 
 
 def critical_thickness_deg_reading(rate_deg_s, rheology: Rheology = Rheology(), material: Material = Material()):
@@ -90,4 +91,5 @@ def inertia_rate_threshold(h, theta, rheology: Rheology = Rheology(), material: 
     |theta_dot| > beta d / h^{3/2} sqrt(g / phi) sqrt(cos theta) / [1/cos theta - (tan theta - mu_s) sin theta / 2].
     """
     bracket = 1.0 / jnp.cos(theta) - 0.5 * (jnp.tan(theta) - rheology.mu_s) * jnp.sin(theta)
-    return rheology.beta * material.d / h**1.5 * jnp.sqrt(material.g / material.phi) * jnp.sqrt(jnp.cos(theta)) / bracket
+    scale = rheology.beta * material.d / h**1.5 * jnp.sqrt(material.g / material.phi)
+    return scale * jnp.sqrt(jnp.cos(theta)) / bracket

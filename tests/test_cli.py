@@ -62,7 +62,8 @@ def test_console_script_small_sweep_writes_three_files(tmp_path):
     assert {"protocol", "h_over_d", "rate_deg_s", "u_t_m_s", "theta_deg", "theta_qs_deg"} <= set(rows[0])
     ds = xr.open_dataset(out / "sweep.nc", engine="h5netcdf")
     row = next(r for r in rows if r["protocol"] == "stop" and r["h_over_d"] == "60" and r["rate_deg_s"] == "10")
-    assert float(row["theta_deg"]) == pytest.approx(float(ds.theta_stop.sel(h_over_d=60, rate_deg_s=10).squeeze()), abs=1e-8)
+    in_nc = float(ds.theta_stop.sel(h_over_d=60, rate_deg_s=10).squeeze())
+    assert float(row["theta_deg"]) == pytest.approx(in_nc, abs=1e-8)
 
 
 def test_fig4_study(tmp_path):

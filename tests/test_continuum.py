@@ -87,8 +87,10 @@ def test_thick_start_follows_free_plug():
     ds = sweep([150.0], [1.0, 10.0], protocols=("start",), options=TIGHT, progress=False)
     for i, rate in enumerate((1.0, 10.0)):
         td = np.deg2rad(rate)
-        f = lambda th: g / td * (np.cos(ths) + mu * np.sin(ths) - np.cos(th) - mu * np.sin(th)) - 0.1  # noqa: E731
-        plug = np.rad2deg(brentq(f, ths, ths + 0.5))
+        def excess(th, td=td):
+            return g / td * (np.cos(ths) + mu * np.sin(ths) - np.cos(th) - mu * np.sin(th)) - 0.1
+
+        plug = np.rad2deg(brentq(excess, ths, ths + 0.5))
         assert float(ds.theta_start.values.ravel()[i]) == pytest.approx(plug, abs=2e-3)
 
 

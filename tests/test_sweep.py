@@ -42,7 +42,8 @@ def test_mixed_batch_equals_single_solves(single_device):
 
 
 def test_bad_input_names_the_parameter():
-    for kwargs, name in [(dict(h_over_d=[-1.0], rate_deg_s=[1.0]), "h"), (dict(h_over_d=[10.0], rate_deg_s=[0.0]), "rate"),
+    for kwargs, name in [(dict(h_over_d=[-1.0], rate_deg_s=[1.0]), "h"),
+                         (dict(h_over_d=[10.0], rate_deg_s=[0.0]), "rate"),
                          (dict(h_over_d=[10.0], rate_deg_s=[1.0], u_t=[-0.1]), "u_t"),
                          (dict(h_over_d=[10.0], rate_deg_s=[1.0], mu_s=[0.0]), "mu_s")]:
         with pytest.raises(ValueError, match=rf"^{name} must be"):

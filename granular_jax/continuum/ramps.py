@@ -114,8 +114,8 @@ def threshold_angle(
     u_scale = material.velocity_scale
     # Arrest (u_stop = 0) is |u_top| <= ARREST_FLOOR: round-off, not a physical threshold.
     floor = ARREST_FLOOR * u_scale
-    detect = eqx.tree_at(lambda p: p.u_threshold, protocol,
-                         jnp.where(protocol.is_stop > 0.5, jnp.maximum(protocol.u_threshold, floor), protocol.u_threshold))
+    u_detect = jnp.where(protocol.is_stop > 0.5, jnp.maximum(protocol.u_threshold, floor), protocol.u_threshold)
+    detect = eqx.tree_at(lambda p: p.u_threshold, protocol, u_detect)
 
     def cond_fn(t, y, args, **kwargs):
         return detect.crossing(y[-1] * u_scale)
