@@ -132,11 +132,15 @@ def _term_rj(term: Term, z, names, fixed):
 
     def one(row):
         f = lambda zz: term.fn(_params(zz, names, fixed), row)
-        jac, r = jax.jacrev(lambda zz: (f(zz), f(zz)), has_aux=True)(z)
+        jac, r = jax.jacrev(lambda zz: _twice(f(zz)), has_aux=True)(z)
         return r, jac
 
     r, jac = jax.lax.map(one, term.data)
     return r.reshape(-1), jac.reshape(-1, z.shape[0])
+
+
+def _twice(v):
+    return v, v
 
 
 def _residuals_jacobian(terms, z, names, fixed):
@@ -192,6 +196,7 @@ def least_squares(
     max_iter: int | None = None,
     xtol: float = 1e-7,
     ftol: float = 1e-12,
+    rtol_loss: float = 1e-6,
     absolute_sigma: bool = False,
 ) -> FitResult:
     """Minimise 0.5 sum r^2 over the positive parameters ``fit`` (names in x0).
@@ -199,7 +204,8 @@ def least_squares(
     terms: sequence of :class:`Term`; x0: starting values (> 0); fixed: other parameters
     passed to the terms unchanged. optimizer None: Levenberg-Marquardt through
     optax.chain(clip_by_global_norm(1), sgd(1)) on z = log p, stopped when the proposed
-    log-step is below ``xtol`` (or the damping saturates); any other optax transformation
+    log-step is below ``xtol``, the damping saturates, or the loss has improved by less
+    than ``rtol_loss`` (relative) on two evaluations in a row; any other optax transformation
     gets the gradient J^T r and stops when the relative loss change is below ``ftol``.
     absolute_sigma: residuals are already in units of their true errors (no s^2 scaling).
     """
@@ -222,15 +228,20 @@ def least_squares(
     state = _State(z0, jnp.zeros(m, z0.dtype), jnp.zeros((m, n), z0.dtype), inf, jnp.asarray(1e-3, z0.dtype), z0,
                    opt.init(z0), inf)
     history, converged, it = [], False, 0
-    prev = math.inf
+    prev, stalled = math.inf, 0
     for it in range(1, max_iter + 1):
         state, loss, accept = _make_step(state, terms, names, fixed, opt, lm)
         loss, accept = float(loss), bool(accept)
         history.append(loss)
         if lm:
-            if not math.isfinite(float(state.loss)):
+            best = float(state.loss)
+            if not math.isfinite(best):
                 raise ValueError("the model is not finite at the initial parameters; give another initial guess")
-            if float(state.delta) < xtol or float(state.lam) > 1e10 or float(state.loss) == 0.0:
+            # solve-based losses have a noise floor (adaptive steps): stop when the accepted
+            # loss has not improved by a relative rtol_loss on two evaluations in a row
+            stalled = stalled + 1 if prev - best <= rtol_loss * best else 0
+            prev = best
+            if float(state.delta) < xtol or float(state.lam) > 1e10 or best == 0.0 or stalled >= 2:
                 converged = True
                 break
         else:

@@ -1,0 +1,345 @@
+"""Inertia-corrected angles of repose: infer mu_s, beta from measured start/stop angles.
+
+Each measurement i (an inclined chute ramped at |theta_dot_i| from theta0, thickness h_i,
+start threshold u_t,i) is compared with the continuum model's threshold angle at the same
+protocol (eqs 1-5, :func:`granular_jax.continuum.threshold_angle`):
+
+    r_i = (theta_model(h_i, protocol_i; mu_s, beta) - theta_i) / sigma_i     [deg / deg]
+
+and 0.5 sum r_i^2 is minimised by the least-squares core of :mod:`granular_jax.calibrate`
+(Levenberg-Marquardt steps through optax, the Jacobian by reverse-mode autodiff through
+every transient solve and its event, the dataset solved as one batch). sigma_i is the
+row's ``theta_std_deg`` (default 1 deg, i.e. unweighted). The inertia-free angle of repose
+is arctan(mu_s) (eq 6 with u_t = 0); each row's quasi-static angle is eq 7,
+u_6(h_i; theta) = u_t,i for start rows and arctan(mu_s) for stop rows (eq 6 with the stop
+threshold, arctan(mu_s) when it is 0), and the protocol bias is measured minus quasi-static.
+
+Python::
+
+    from granular_jax.debias import debias, read_angles
+    res = debias(read_angles("angles.csv"))
+    print(res.mu_s, res.mu_s_stderr, res.theta_repose_deg, res.theta_repose_stderr_deg)
+    res.rows  # per measurement: theta_model_deg, theta_qs_deg, bias_deg, residual_deg
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .calibrate import FitResult, Term, least_squares
+from .continuum.ramps import SolverOptions, threshold_angle
+from .io import read_csv
+from .params import Material, Rheology
+from .protocol import START_THETA0_DEG, STOP_THETA0_DEG, Protocol
+from .rheology import theta_start_qs
+
+REQUIRED = ("rate_deg_s", "protocol", "theta_deg")
+"""Required columns of angles.csv, plus h_m (or h_over_d with d_m) and u_t_m_s for start rows.
+Optional: theta_std_deg (> 0, weights), phi, theta0_deg, d_m (with h_m), u_t_m_s on stop rows
+(the stop threshold, default 0: arrest)."""
+
+
+def _col(cols, name, n, default=np.nan):
+    return np.asarray(cols[name], dtype=float) if name in cols else np.full(n, default, dtype=float)
+
+
+def validate_angles(cols: dict, source: str = "angles") -> dict:
+    """Check a dict of columns (as :func:`granular_jax.io.read_csv` returns) and return the
+    normalised measurement table: h_m, d_m, rate_deg_s, is_stop, theta_deg, u_t_m_s,
+    theta_std_deg, phi, theta0_deg (numpy arrays). Raises one-line ValueError."""
+    missing = [c for c in REQUIRED if c not in cols]
+    if "h_m" not in cols and not ("h_over_d" in cols and "d_m" in cols):
+        missing.append("h_m (or h_over_d and d_m)")
+    if missing:
+        raise ValueError(f"{source}: missing column(s) {', '.join(missing)}")
+    n = len(cols["protocol"])
+    if n == 0:
+        raise ValueError(f"{source}: no rows")
+    prot = np.array([str(p).strip().lower() for p in cols["protocol"]])
+    bad = [p for p in prot if p not in ("start", "stop")]
+    if bad:
+        raise ValueError(f"{source}: protocol must be start or stop, got {bad[0]!r}")
+    for k in ("rate_deg_s", "theta_deg") + tuple(k for k in ("h_m", "h_over_d", "d_m", "u_t_m_s", "theta_std_deg",
+                                                                    "phi", "theta0_deg") if k in cols):
+        if np.asarray(cols[k]).dtype == object:
+            raise ValueError(f"{source}: column {k!r} must be numeric")
+    d = _col(cols, "d_m", n, Material().d)
+    d = np.where(np.isfinite(d), d, Material().d)
+    h = _col(cols, "h_m", n) if "h_m" in cols else _col(cols, "h_over_d", n) * d
+    if np.any(~np.isfinite(h)) or np.any(h <= 0):
+        raise ValueError(f"{source}: thickness must be finite and > 0, got {h[~(np.isfinite(h) & (h > 0))][0]:g}")
+    if np.any(d <= 0):
+        raise ValueError(f"{source}: d_m must be > 0")
+    rate = _col(cols, "rate_deg_s", n)
+    if np.any(~np.isfinite(rate)) or np.any(rate <= 0):
+        raise ValueError(f"{source}: rate_deg_s must be finite and > 0 (a magnitude), got "
+                         f"{rate[~(np.isfinite(rate) & (rate > 0))][0]:g}")
+    theta = _col(cols, "theta_deg", n)
+    if np.any(~np.isfinite(theta)) or np.any(np.abs(theta) >= 90):
+        raise ValueError(f"{source}: theta_deg must be in (-90, 90) deg, got {theta[~(np.abs(theta) < 90)][0]:g}")
+    is_stop = prot == "stop"
+    ut = _col(cols, "u_t_m_s", n)
+    if np.any(is_stop == False) and ("u_t_m_s" not in cols or np.any(~np.isfinite(ut[~is_stop]))):  # noqa: E712
+        raise ValueError(f"{source}: start rows need u_t_m_s (the detection velocity [m/s])")
+    if np.any(~is_stop & ~(ut > 0)):
+        raise ValueError(f"{source}: u_t_m_s must be > 0 on start rows")
+    ut = np.where(is_stop & ~np.isfinite(ut), 0.0, ut)
+    if np.any(ut < 0):
+        raise ValueError(f"{source}: u_t_m_s must be >= 0")
+    sd = _col(cols, "theta_std_deg", n)
+    if np.any(np.isfinite(sd) & (sd <= 0)):
+        raise ValueError(f"{source}: theta_std_deg must be > 0 (empty cells mean 1 deg)")
+    sd = np.where(np.isfinite(sd), sd, 1.0)
+    phi = _col(cols, "phi", n, Material().phi)
+    if np.any(np.isfinite(phi) & ((phi <= 0) | (phi >= 1))):
+        raise ValueError(f"{source}: phi must be in (0, 1)")
+    phi = np.where(np.isfinite(phi), phi, Material().phi)
+    th0 = _col(cols, "theta0_deg", n)
+    th0 = np.where(np.isfinite(th0), th0, np.where(is_stop, STOP_THETA0_DEG, START_THETA0_DEG))
+    if np.any(np.abs(th0) >= 90):
+        raise ValueError(f"{source}: theta0_deg must be in (-90, 90) deg")
+    return dict(h_m=h, d_m=d, rate_deg_s=rate, is_stop=is_stop, theta_deg=theta, u_t_m_s=ut, theta_std_deg=sd,
+                phi=phi, theta0_deg=th0)
+
+
+def read_angles(path: str) -> dict:
+    """Read and validate angles.csv (see :data:`REQUIRED`)."""
+    if not os.path.isfile(path):
+        raise ValueError(f"{path}: no such file")
+    return validate_angles(read_csv(path), path)
+
+
+class _AngleFn(eqx.Module):
+    """Residual of one measurement: (theta_model - theta) / sigma, shape (1,)."""
+
+    options: SolverOptions = eqx.field(static=True)
+
+    def __call__(self, params, row):
+        prot = Protocol(theta0=row["theta0"], theta_dot=row["theta_dot"], u_threshold=row["u_t"],
+                        is_stop=row["is_stop"])
+        mat = Material(rho=row["rho"], d=row["d"], phi=params.get("phi", row["phi"]), g=row["g"])
+        res = threshold_angle(row["h"], prot, Rheology(mu_s=params["mu_s"], beta=params["beta"]), mat, self.options)
+        theta = jnp.where(res.detected, res.theta_deg, row["limit"])  # finite, flat where never detected
+        return ((theta - row["theta"]) / row["sigma"])[None]
+
+
+def _rows(m: dict, material: Material) -> dict:
+    sign = np.where(m["is_stop"], -1.0, 1.0)
+    n = len(m["h_m"])
+    data = dict(h=m["h_m"], theta0=np.deg2rad(m["theta0_deg"]), theta_dot=sign * np.deg2rad(m["rate_deg_s"]),
+                u_t=m["u_t_m_s"], is_stop=m["is_stop"].astype(float), d=m["d_m"], phi=m["phi"],
+                rho=np.full(n, float(material.rho)), g=np.full(n, float(material.g)), theta=m["theta_deg"],
+                sigma=m["theta_std_deg"], limit=sign * 80.0)
+    return {k: jnp.asarray(np.asarray(v, dtype=float)) for k, v in data.items()}
+
+
+def angle_term(measurements: dict, material: Material = Material(), options: SolverOptions = SolverOptions()) -> Term:
+    """The debias loss as a :class:`granular_jax.calibrate.Term` (rows solved by ``lax.map``)."""
+    return Term(_AngleFn(options), _rows(measurements, material), True, "angles")
+
+
+def initial_guess(m: dict) -> dict:
+    """Start between the stop and start angles: arctan(mu_s) lies below every start angle
+    and (for u_stop = 0) above every stop angle of a slow thin layer."""
+    st, sp = m["theta_deg"][~m["is_stop"]], m["theta_deg"][m["is_stop"]]
+    if len(st) and len(sp):
+        t = 0.5 * (np.min(st) + np.max(sp))
+    elif len(st):
+        t = np.min(st) - 1.0
+    else:
+        t = np.max(sp)
+    return dict(mu_s=float(np.clip(np.tan(np.deg2rad(t)), 0.05, 2.0)), beta=0.9)
+
+
+@dataclasses.dataclass
+class DebiasResult:
+    """mu_s, beta (+ stderr), theta_repose_deg = arctan(mu_s) and its stderr, the fit, and
+    ``rows``: the measurements with theta_model_deg, theta_qs_deg, bias_deg, residual_deg."""
+
+    fit: FitResult
+    rows: dict
+    theta_repose_deg: float
+    theta_repose_stderr_deg: float
+    material: Material
+    options: SolverOptions
+
+    @property
+    def mu_s(self):
+        return self.fit.mu_s
+
+    @property
+    def beta(self):
+        return self.fit.beta
+
+    @property
+    def mu_s_stderr(self):
+        return self.fit.stderr["mu_s"]
+
+    @property
+    def beta_stderr(self):
+        return self.fit.stderr["beta"]
+
+    @property
+    def warnings(self):
+        return self.fit.warnings
+
+    def summary(self) -> dict:
+        out = self.fit.summary()
+        out.update(theta_repose_deg=self.theta_repose_deg, theta_repose_stderr_deg=self.theta_repose_stderr_deg,
+                   residuals_deg=self.rows["residual_deg"])
+        return out
+
+
+def quasi_static_angles(m: dict, rheology: Rheology, material: Material = Material()) -> np.ndarray:
+    """Per row [deg]: eq 7 for start rows (u_6(h; theta) = u_t), arctan(mu_s) for stop rows
+    with u_stop = 0 (eq 7 with u_stop otherwise)."""
+    thr = np.where(m["u_t_m_s"] > 0, m["u_t_m_s"], 1.0)
+    out = np.empty(len(thr))
+    groups = {}
+    for i, key in enumerate(zip(m["d_m"].tolist(), m["phi"].tolist())):
+        groups.setdefault(key, []).append(i)
+    for (d, phi), idx in groups.items():  # one vectorised eq 7 solve per (d, phi)
+        mat = Material(rho=material.rho, d=d, phi=phi, g=material.g)
+        idx = np.asarray(idx)
+        out[idx] = np.asarray(theta_start_qs(m["h_m"][idx], thr[idx], rheology, mat))
+    out = np.where(m["u_t_m_s"] > 0, out, float(np.arctan(rheology.mu_s)))
+    return np.rad2deg(out)
+
+
+def debias(
+    measurements: dict,
+    *,
+    fit=("mu_s", "beta"),
+    x0: dict | None = None,
+    material: Material = Material(),
+    options: SolverOptions = SolverOptions(),
+    **kwargs,
+) -> DebiasResult:
+    """Fit mu_s, beta (and phi if in ``fit``) to measured start/stop angles.
+
+    measurements: the dict of :func:`read_angles` / :func:`validate_angles` (SI, degrees).
+    Returns a :class:`DebiasResult`; ``result.warnings`` says when the data cannot
+    constrain a parameter. kwargs go to :func:`granular_jax.calibrate.least_squares`.
+    """
+    if isinstance(measurements, str):
+        measurements = read_angles(measurements)
+    elif "is_stop" not in measurements:
+        measurements = validate_angles(measurements)
+    start = dict(initial_guess(measurements), phi=float(material.phi))
+    start.update(x0 or {})
+    term = angle_term(measurements, material, options)
+    res = least_squares([term], start, fit, {}, **kwargs)
+    r = np.asarray(res.residuals) * measurements["theta_std_deg"]
+    model = measurements["theta_deg"] + r
+    rheo = Rheology(mu_s=res.mu_s, beta=res.beta)
+    mat = material if "phi" not in fit else Material(rho=material.rho, d=material.d, phi=res.phi, g=material.g)
+    m_qs = dict(measurements, phi=np.full(len(r), res.phi)) if "phi" in fit else measurements
+    qs = quasi_static_angles(m_qs, rheo, mat)
+    rows = dict(measurements, theta_model_deg=model, theta_qs_deg=qs, bias_deg=measurements["theta_deg"] - qs,
+                residual_deg=r)
+    rep = math.degrees(math.atan(res.mu_s))
+    rep_se = math.degrees(res.stderr["mu_s"] / (1 + res.mu_s**2))
+    return DebiasResult(res, rows, rep, rep_se, mat, options)
+
+
+def table(result: DebiasResult) -> list[dict]:
+    """Rows of debias.csv: each measurement beside the model and quasi-static angles."""
+    r = result.rows
+    out = []
+    for i in range(len(r["theta_deg"])):
+        out.append(dict(protocol="stop" if r["is_stop"][i] else "start", h_m=r["h_m"][i],
+                        h_over_d=r["h_m"][i] / r["d_m"][i], rate_deg_s=r["rate_deg_s"][i], u_t_m_s=r["u_t_m_s"][i],
+                        theta_deg=r["theta_deg"][i], theta_std_deg=r["theta_std_deg"][i],
+                        theta_model_deg=r["theta_model_deg"][i], residual_deg=r["residual_deg"][i],
+                        theta_qs_deg=r["theta_qs_deg"][i], bias_deg=r["bias_deg"][i]))
+    return out
+
+
+def model_curves(result: DebiasResult, n_h: int = 12) -> dict:
+    """Fitted transient and quasi-static angles against h for each (protocol, rate, u_t) of the
+    data: {(protocol, rate, u_t): dict(h_over_d, theta_deg, theta_qs_deg)}."""
+    from .sweep import solve_batch
+
+    r, mat = result.rows, result.material
+    d = float(np.median(r["d_m"]))
+    mat = Material(rho=mat.rho, d=d, phi=float(np.median(r["phi"])) if "phi" not in result.fit.names else mat.phi,
+                   g=mat.g)
+    hd = r["h_m"] / r["d_m"]
+    hs = np.geomspace(max(2.0, 0.7 * hd.min()), 1.3 * hd.max(), n_h)
+    keys = sorted({("stop" if s else "start", float(a), float(u), float(t0)) for s, a, u, t0 in
+                   zip(r["is_stop"], r["rate_deg_s"], r["u_t_m_s"], r["theta0_deg"])})
+    cols = {k: [] for k in ("h", "theta0", "theta_dot", "u_threshold", "is_stop", "mu_s", "beta")}
+    for prot, rate, ut, t0 in keys:
+        p = Protocol.make(prot, rate, ut, t0)
+        for h in hs:
+            cols["h"].append(h * d)
+            cols["theta0"].append(float(p.theta0))
+            cols["theta_dot"].append(float(p.theta_dot))
+            cols["u_threshold"].append(float(p.u_threshold))
+            cols["is_stop"].append(float(p.is_stop))
+            cols["mu_s"].append(result.mu_s)
+            cols["beta"].append(result.beta)
+    out = solve_batch({k: np.asarray(v) for k, v in cols.items()}, mat, result.options, progress=False)
+    curves = {}
+    rheo = Rheology(mu_s=result.mu_s, beta=result.beta)
+    for j, (prot, rate, ut, t0) in enumerate(keys):
+        th = out["theta_deg"][j * n_h:(j + 1) * n_h]
+        if prot == "start":
+            qs = np.rad2deg(np.asarray(theta_start_qs(hs * d, ut, rheo, mat)))
+        elif ut > 0:
+            qs = np.rad2deg(np.asarray(theta_start_qs(hs * d, ut, rheo, mat)))
+        else:
+            qs = np.full(n_h, math.degrees(math.atan(result.mu_s)))
+        curves[(prot, rate, ut)] = dict(h_over_d=hs, theta_deg=th, theta_qs_deg=qs)
+    return curves
+
+
+def figure(result: DebiasResult, path: str, curves: dict | None = None) -> None:
+    """Measured angles against h/d per rate with the fitted transient curves (solid) and the
+    quasi-static ones (dashed), as in the paper's Figs. 3 and 6a."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from .io import atomic_write
+
+    curves = model_curves(result) if curves is None else curves
+    r = result.rows
+    rates = sorted(set(float(a) for a in r["rate_deg_s"]))
+    colors = {a: plt.cm.viridis(i / max(1, len(rates) - 1) * 0.85) for i, a in enumerate(rates)}
+    fig, ax = plt.subplots(figsize=(6.4, 4.6))
+    hd = r["h_m"] / r["d_m"]
+    for prot, marker in (("start", "^"), ("stop", "v")):
+        sel = r["is_stop"] == (prot == "stop")
+        for a in rates:
+            s = sel & (r["rate_deg_s"] == a)
+            if s.any():
+                ax.errorbar(hd[s], r["theta_deg"][s], yerr=r["theta_std_deg"][s] if np.any(r["theta_std_deg"][s] != 1)
+                            else None, fmt=marker, color=colors[a], ms=6, mfc="none" if prot == "stop" else colors[a],
+                            label=f"{prot}, {a:g} deg/s")
+    qs_done = set()
+    for (prot, rate, ut), c in curves.items():
+        ax.plot(c["h_over_d"], c["theta_deg"], "-", color=colors[rate], lw=1.2)
+        key = (prot, ut)
+        if key not in qs_done:
+            ax.plot(c["h_over_d"], c["theta_qs_deg"], "--", color="0.4", lw=1)
+            qs_done.add(key)
+    ax.axhline(result.theta_repose_deg, color="k", lw=0.6, ls=":")
+    ax.set_xscale("log")
+    ax.set_xlabel("h / d")
+    ax.set_ylabel("angle [deg]")
+    ax.set_title(f"mu_s = {result.mu_s:.4f} +- {result.mu_s_stderr:.2g}, beta = {result.beta:.3f} +- "
+                 f"{result.beta_stderr:.2g}\narctan(mu_s) = {result.theta_repose_deg:.2f} +- "
+                 f"{result.theta_repose_stderr_deg:.2f} deg (dotted); dashed: quasi-static (eqs 6, 7)", fontsize=9)
+    ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=130, format="png"))
+    plt.close(fig)
