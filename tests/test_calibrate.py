@@ -96,3 +96,43 @@ def test_phi_with_local_and_steady():
 def test_fewer_points_than_parameters():
     with pytest.raises(ValueError, match="fewer than the 2 parameters"):
         C.calibrate(local=dict(I=[0.1], mu=[0.4]))
+
+
+OPT32 = SolverOptions(n_cells=32)
+
+
+def _transient_series(noise=0.0, seed=0):
+    """u_top(t) of a start and a stop ramp at 10 deg/s from our own PDE solution."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for prot, h in (("start", 20.0), ("stop", 30.0)):
+        ts = np.linspace(0.0, 1.2, 65)[1:]
+        u = np.asarray(C.transient_u_top(ts, h * D, Protocol.make(prot, 10.0), Rheology(), Material(), OPT32))
+        sig = 0.05 * np.max(np.abs(u))
+        out.append(dict(t_s=ts, u_top_m_s=u + noise * np.max(np.abs(u)) * rng.normal(size=u.size), h_m=h * D,
+                        protocol=prot, rate_deg_s=10.0, sigma_m_s=sig))
+    return out
+
+
+def test_transient_noiseless_and_noisy_recovery():
+    r = C.calibrate(transient=_transient_series(), x0=dict(mu_s=0.3, beta=0.8), options=OPT32)
+    assert r.converged
+    assert abs(r.mu_s / 0.274 - 1) < 5e-3 and abs(r.beta / 0.93 - 1) < 5e-3
+    assert abs(r.mu_s / 0.274 - 1) < 1e-7 and abs(r.beta / 0.93 - 1) < 1e-6
+    rn = C.calibrate(transient=_transient_series(0.05, seed=2), x0=dict(mu_s=0.3, beta=0.8), options=OPT32)
+    assert 0 < rn.mu_s_stderr < 0.02 and 0 < rn.beta_stderr < 0.1
+    for k in TRUE:
+        assert abs(rn.values[k] - TRUE[k]) < 2 * rn.stderr[k], (k, rn.values[k], rn.stderr[k])
+
+
+def test_transient_gradient_matches_finite_differences():
+    opt = SolverOptions(n_cells=16, rtol=1e-7, atol=1e-9)
+    series = _transient_series(0.05, seed=4)
+    terms = [C.transient_term(series, Material(), opt, max_points=16)]
+    p = dict(mu_s=0.28, beta=0.9)
+    _, grad, _, _ = C.evaluate(terms, p)
+    for i, k in enumerate(("mu_s", "beta")):
+        eps = 1e-4 * p[k]
+        lp = C.evaluate(terms, dict(p, **{k: p[k] + eps}))[0]
+        lm = C.evaluate(terms, dict(p, **{k: p[k] - eps}))[0]
+        assert grad[i] == pytest.approx((lp - lm) / (2 * eps), rel=1e-3)
