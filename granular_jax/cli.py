@@ -16,6 +16,7 @@ import time
 import numpy as np
 
 from ._checks import check_positive, check_range, parse_numbers
+from .params import Material, Rheology
 
 
 class _Parser(argparse.ArgumentParser):
@@ -37,8 +38,6 @@ def _numbers(name):
 
 
 def _add_material(p):
-    from .params import Material, Rheology
-
     m, r = Material(), Rheology()
     p.add_argument("--mu-s", type=float, default=r.mu_s, help=f"static friction coefficient (default {r.mu_s})")
     p.add_argument("--beta", type=float, default=r.beta, help=f"mu(I) slope beta (default {r.beta})")
@@ -48,8 +47,6 @@ def _add_material(p):
 
 
 def _material(args):
-    from .params import Material, Rheology
-
     return (Rheology(mu_s=args.mu_s, beta=args.beta).validate(),
             Material(rho=args.rho, d=args.d, phi=args.phi).validate())
 
@@ -157,6 +154,37 @@ def cmd_quasi_static(args) -> int:
     return 0
 
 
+def cmd_compare(args) -> int:
+    import json
+
+    rheology, material = _material(args)
+    if args.calibration:
+        if not os.path.isfile(args.calibration):
+            raise ValueError(f"calibration: no such file {args.calibration!r}")
+        with open(args.calibration) as f:
+            cal = json.load(f)
+        for k in ("mu_s", "beta"):
+            if not isinstance(cal.get(k), (int, float)):
+                raise ValueError(f"calibration: {args.calibration} has no number {k!r}")
+        rheology = Rheology(mu_s=float(cal["mu_s"]), beta=float(cal["beta"])).validate()
+        if isinstance(cal.get("phi"), (int, float)):
+            material = Material(rho=material.rho, d=material.d, phi=float(cal["phi"])).validate()
+    _x64()
+    from .compare import compare
+    from .debias import read_angles
+    from .io import write_csv
+    from .plotting import figure3
+
+    read_angles(args.dem_angles)  # validate before any work or output
+    groups, ds = compare(args.dem_angles, rheology, material, progress=None if not args.quiet else False)
+    _prepare_out(args.out)
+    write_csv(os.path.join(args.out, "compare.csv"), groups)
+    figure3(ds, os.path.join(args.out, "compare.png"), dem=groups)
+    print(f"mu_s = {rheology.mu_s:g}, beta = {rheology.beta:g}, phi = {material.phi:g}; "
+          f"{len(groups)} DEM groups; wrote compare.csv, compare.png to {args.out}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from . import __version__
 
@@ -191,6 +219,14 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--rate", type=_numbers("rate"), default=[0.1, 1.0, 10.0], help="|theta_dot| [deg/s]")
     _add_material(q)
     q.set_defaults(func=cmd_quasi_static)
+
+    c = sub.add_parser("compare", help="DEM start/stop angles against the continuum (Fig. 3 with markers)")
+    c.add_argument("--dem-angles", required=True, help="angles.csv of DEM runs (the debias table format)")
+    c.add_argument("--calibration", help="calibration.json (mu_s, beta[, phi]) to use instead of the flags")
+    c.add_argument("--out", default="results")
+    c.add_argument("--quiet", action="store_true")
+    _add_material(c)
+    c.set_defaults(func=cmd_compare)
 
     from .dem.cli import register as register_dem
 

@@ -1,0 +1,64 @@
+"""DEM against continuum start/stop angles (the paper's central comparison, Fig. 3 with markers).
+
+The DEM angles come as an ``angles.csv`` table, the same format the debias fit reads
+(:data:`granular_jax.debias.REQUIRED`: one row per run, ``protocol, h_over_d (with d_m) or h_m,
+rate_deg_s, theta_deg, u_t_m_s``); repeated packings are rows with the same protocol, h and rate.
+The continuum is swept on a fine h grid at the same rates and thresholds, with the rheology
+given (e.g. calibrated against DEM flow curves). Stop thresholds: the DEM's (7e-4 m/s in the
+paper) is used for the continuum too, so both detect the same event.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .debias import read_angles
+from .params import Material, Rheology
+from .sweep import sweep
+
+
+def group_angles(m: dict) -> list[dict]:
+    """Mean and standard deviation over packings of each (protocol, h, rate, threshold)."""
+    keys = sorted({(bool(s), round(float(h / d), 6), float(r), float(u))
+                   for s, h, d, r, u in zip(m["is_stop"], m["h_m"], m["d_m"], m["rate_deg_s"], m["u_t_m_s"])})
+    out = []
+    for is_stop, h_over_d, rate, ut in keys:
+        sel = ((m["is_stop"] == is_stop) & np.isclose(m["h_m"] / m["d_m"], h_over_d) & (m["rate_deg_s"] == rate)
+               & (m["u_t_m_s"] == ut))
+        th = m["theta_deg"][sel]
+        out.append(dict(protocol="stop" if is_stop else "start", h_over_d=h_over_d, rate_deg_s=rate, u_t_m_s=ut,
+                        mean=float(th.mean()), std=float(th.std(ddof=1)) if th.size > 1 else 0.0, n=int(th.size)))
+    return out
+
+
+def compare(angles_path: str, rheology: Rheology = Rheology(), material: Material = Material(),
+            h_grid=None, progress=None):
+    """Continuum predictions beside grouped DEM angles.
+
+    Returns (groups, ds): ``groups`` lists each DEM group with ``theta_continuum_deg`` added;
+    ``ds`` is the continuum sweep (at the DEM's rates, first start threshold, and stop threshold)
+    on ``h_grid`` (default: 4 d to 1.2 x the thickest DEM layer).
+    """
+    m = read_angles(angles_path)
+    groups = group_angles(m)
+    rates = sorted({g["rate_deg_s"] for g in groups})
+    starts = [g for g in groups if g["protocol"] == "start"]
+    stops = [g for g in groups if g["protocol"] == "stop"]
+    uts = sorted({g["u_t_m_s"] for g in starts}) or [0.1]
+    u_stop = stops[0]["u_t_m_s"] if stops else 0.0
+    if len({g["u_t_m_s"] for g in stops}) > 1:
+        raise ValueError("angles: stop rows must share one threshold u_t_m_s")
+    hmax = max(g["h_over_d"] for g in groups)
+    hs = np.unique(np.r_[np.linspace(4.0, 1.2 * hmax, 16), [g["h_over_d"] for g in groups]]) if h_grid is None \
+        else np.asarray(h_grid, dtype=float)
+    protocols = tuple(p for p, rows in (("start", starts), ("stop", stops)) if rows)
+    ds = sweep(hs, rates, uts, protocols, mu_s=rheology.mu_s, beta=rheology.beta, u_stop=u_stop,
+               material=material, progress=progress)
+    for g in groups:
+        sel = dict(h_over_d=g["h_over_d"], rate_deg_s=g["rate_deg_s"])
+        if g["protocol"] == "start":
+            sel["u_t_m_s"] = g["u_t_m_s"]
+            g["theta_continuum_deg"] = float(ds.theta_start.sel(sel, method="nearest").squeeze())
+        else:
+            g["theta_continuum_deg"] = float(ds.theta_stop.sel(sel, method="nearest").squeeze())
+    return groups, ds

@@ -1,0 +1,50 @@
+"""DEM-versus-continuum comparison: grouping over packings and the continuum beside each group."""
+
+import csv
+
+import numpy as np
+import pytest
+
+from granular_jax import Protocol
+from granular_jax.cli import main
+from granular_jax.compare import compare
+from granular_jax.continuum import threshold_angle
+
+ROWS = """protocol,h_over_d,d_m,rate_deg_s,u_t_m_s,theta_deg
+start,20,0.00075,1,0.1,18.0
+start,20,0.00075,1,0.1,19.0
+stop,20,0.00075,1,0.0007,16.0
+stop,20,0.00075,1,0.0007,16.2
+"""
+
+
+def test_groups_and_continuum_angles(tmp_path):
+    path = tmp_path / "angles.csv"
+    path.write_text(ROWS)
+    groups, ds = compare(str(path), h_grid=[10.0, 20.0], progress=False)
+    start = next(g for g in groups if g["protocol"] == "start")
+    assert start["n"] == 2 and start["mean"] == pytest.approx(18.5) and start["std"] == pytest.approx(np.sqrt(0.5))
+    direct = float(threshold_angle(20 * 0.75e-3, Protocol.make("start", 1.0, 0.1)).theta_deg)
+    assert start["theta_continuum_deg"] == pytest.approx(direct, abs=1e-6)
+    stop = next(g for g in groups if g["protocol"] == "stop")
+    direct = float(threshold_angle(20 * 0.75e-3, Protocol.make("stop", 1.0, 7e-4)).theta_deg)
+    assert stop["theta_continuum_deg"] == pytest.approx(direct, abs=1e-6)
+
+
+def test_cli_bad_table_exits_2_and_writes_nothing(tmp_path, capsys):
+    path = tmp_path / "angles.csv"
+    path.write_text("protocol,h_over_d,d_m,rate_deg_s,theta_deg\nstart,20,0.00075,1,18\n")  # no u_t_m_s
+    out = tmp_path / "out"
+    assert main(["compare", "--dem-angles", str(path), "--out", str(out)]) == 2
+    assert "u_t_m_s" in capsys.readouterr().err and not out.exists()
+
+
+def test_cli_writes_table_and_figure(tmp_path):
+    path = tmp_path / "angles.csv"
+    path.write_text(ROWS)
+    out = tmp_path / "out"
+    assert main(["compare", "--dem-angles", str(path), "--out", str(out), "--quiet"]) == 0
+    with open(out / "compare.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 2 and "theta_continuum_deg" in rows[0]
+    assert (out / "compare.png").stat().st_size > 10000
