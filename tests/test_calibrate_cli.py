@@ -104,7 +104,8 @@ def test_calibrate_bad_input(tmp_path, capsys, case, message):
 
 def test_debias_cli(tmp_path, capsys):
     out = tmp_path / "deb"
-    rc = main(["debias", "--data", f"{DATA}/angles.csv", "--n-cells", "32", "--out", str(out)])
+    # the figure (extra solves for the curves) is exercised by the notebook test
+    rc = main(["debias", "--data", f"{DATA}/angles.csv", "--n-cells", "32", "--no-figure", "--out", str(out)])
     assert rc == 0
     js = json.loads((out / "debias.json").read_text())
     assert js["mu_s"] == pytest.approx(0.3, rel=1e-5) and js["beta"] == pytest.approx(0.8, rel=1e-4)
@@ -116,7 +117,7 @@ def test_debias_cli(tmp_path, capsys):
     for k in ("theta_deg", "theta_model_deg", "theta_qs_deg", "bias_deg"):
         assert k in tab
     np.testing.assert_allclose(tab["bias_deg"], tab["theta_deg"] - tab["theta_qs_deg"], atol=1e-8)
-    assert (out / "debias.png").stat().st_size > 10000
+    assert not (out / "debias.png").exists()
 
 
 @pytest.mark.parametrize("edit, message", [

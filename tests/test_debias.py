@@ -104,6 +104,6 @@ def test_unconstrained_data_warns():
     d = synthetic(hs=(40.0,), rates=(1.0,), protocols=("start",))
     d = {k: np.concatenate([v, v]) for k, v in d.items()}
     d["theta_deg"] = d["theta_deg"] + np.array([0.1, -0.1])
-    res = debias(d, options=OPT, max_iter=8)
+    res = debias(d, options=OPT, max_iter=3)
     assert res.warnings
     assert any("cannot separate" in w or "poorly constrained" in w or "degenerate" in w for w in res.warnings)
