@@ -297,6 +297,8 @@ def register(subparsers) -> argparse.ArgumentParser:
     pl = sub.add_parser("plot", help="u_top(theta), u_top(t), profiles as PNG")
     pl.add_argument("run")
     pl.set_defaults(func=cmd_plot)
+    from .flowcurve import register as register_flowcurve
+    register_flowcurve(sub)
     return dem
 
 

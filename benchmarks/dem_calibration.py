@@ -1,0 +1,108 @@
+"""The DEM calibration, reduced scale: DEM flow curves -> granular-jax calibrate (local and
+steady losses) -> DEM start/stop ramps -> granular-jax compare. Prints `key: value` lines.
+
+    python benchmarks/dem_calibration.py --out /tmp/demcal/run [--h 20,30] [--angle 20:26:1.5]
+        [--lx 40] [--packings 2] [--stiffness-scale 3e4] [--duration 0.5] [--rates 20,40] [--float32]
+
+Defaults are sized for a 2-core CPU (about 45 minutes): L_x = 40 d, h = 20 and 30 d,
+five angles 20-26 deg, two packings, stiffness / 3e4 (E/p about 80 at the base of the thickest
+layer), 0.5 s per ladder step (1 s for the top angle), ramps at 20 and 40 deg/s.
+Nothing is tuned towards the paper's mu_s = 0.274, beta = 0.93.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+
+
+def sh(cmd):
+    print("# $ " + " ".join(cmd), flush=True)
+    r = subprocess.run(cmd, capture_output=True, text=True)
+    sys.stdout.write("".join("# " + ln + "\n" for ln in r.stdout.splitlines()))
+    if r.returncode != 0:
+        sys.stdout.write("".join("# " + ln + "\n" for ln in r.stderr.splitlines()[-5:]))
+    sys.stdout.flush()
+    return r.returncode
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--h", default="20,30")
+    ap.add_argument("--angle", default="20:26:1.5")
+    ap.add_argument("--lx", type=float, default=40.0)
+    ap.add_argument("--packings", type=int, default=2)
+    ap.add_argument("--stiffness-scale", type=float, default=3e4)
+    ap.add_argument("--duration", type=float, default=0.5)
+    ap.add_argument("--rates", default="20,40")
+    ap.add_argument("--start-theta0", type=float, default=16.0)
+    ap.add_argument("--float32", action="store_true")
+    ap.add_argument("--skip-dem", action="store_true", help="reuse OUT/flow (runs.csv, local.csv, angles.csv)")
+    a = ap.parse_args(argv)
+    import jax
+    if not a.float32:
+        jax.config.update("jax_enable_x64", True)
+    from granular_jax._checks import parse_numbers
+    from granular_jax.dem.flowcurve import FlowCurveSettings, flow_curve, start_stop_angles
+
+    flow = os.path.join(a.out, "flow")
+    os.makedirs(flow, exist_ok=True)
+    st = FlowCurveSettings(lx=a.lx, packings=a.packings, stiffness_scale=a.stiffness_scale, duration_s=a.duration,
+                           pour_s=0.3, flow_s=0.3, settle_s=0.4, float32=a.float32)
+    h_list, angles = parse_numbers("h", a.h), parse_numbers("angle", a.angle)
+    rates = parse_numbers("rates", a.rates)
+    print(f"lx_over_d: {a.lx:g}\nh_over_d: {a.h}\nangles_deg: {a.angle}\npackings: {a.packings}\n"
+          f"stiffness_scale: {a.stiffness_scale:g}\nduration_s: {a.duration:g}\nrates_deg_s: {a.rates}", flush=True)
+    t0 = time.perf_counter()
+    if not a.skip_dem:
+        runs, local, kept = flow_curve(h_list, angles, st, out=flow, progress=False, keep=True,
+                                       log=lambda m: print("# " + m, flush=True))
+        t_flow = time.perf_counter() - t0
+        print(f"runs: {len(runs)}\nruns_flowing: {sum(r['flowing'] for r in runs)}\n"
+              f"runs_steady: {sum(r['steady'] for r in runs)}\nlocal_bins: {len(local)}\n"
+              f"wall_flow_curve_s: {t_flow:.0f}", flush=True)
+        for r in runs:
+            print(f"# run {r['run']}: h = {r['h_over_d']:g} d, theta = {r['angle_deg']:g}, packing {r['packing']}: "
+                  f"u_top = {r['u_top_m_s']:.4f} +- {r['u_top_std_m_s']:.4f} m/s, drift {r['drift']:.3f}, "
+                  f"phi = {r['phi']:.3f}, I = {r['I_mean']:.3f}, mu = {r['mu_mean']:.3f}, "
+                  f"flowing {r['flowing']}, steady {r['steady']}", flush=True)
+    for loss in ("local", "steady"):
+        cal = os.path.join(a.out, f"cal_{loss}")
+        rc = sh(["granular-jax", "calibrate", "--runs", os.path.join(flow, "runs.csv"), "--local",
+                 os.path.join(flow, "local.csv"), "--loss", loss, "--out", cal])
+        if rc == 0:
+            with open(os.path.join(cal, "calibration.json")) as f:
+                c = json.load(f)
+            for k in ("mu_s", "beta", "mu_s_stderr", "beta_stderr"):
+                print(f"{loss}_{k}: {c[k]:.4g}")
+            print(f"{loss}_points: {c['n_points']}", flush=True)
+    if not a.skip_dem:
+        t1 = time.perf_counter()
+        rows = start_stop_angles(kept, rates, st, start_theta0=a.start_theta0, out=flow, progress=False)
+        print(f"ramps: {len(rows)}\nramps_detected: {sum(r['detected'] for r in rows)}\n"
+              f"wall_ramps_s: {time.perf_counter() - t1:.0f}", flush=True)
+        for r in rows:
+            print(f"# {r['protocol']} h = {r['h_over_d']:g} d, {r['rate_deg_s']:g} deg/s, packing {r['packing']}: "
+                  f"theta = {r['theta_deg']:.2f} deg (detected {r['detected']})", flush=True)
+    for loss in ("local", "steady"):
+        cal = os.path.join(a.out, f"cal_{loss}", "calibration.json")
+        if os.path.isfile(cal) and os.path.isfile(os.path.join(flow, "angles.csv")):
+            cmp_dir = os.path.join(a.out, f"compare_{loss}")
+            if sh(["granular-jax", "compare", "--dem-angles", os.path.join(flow, "angles.csv"), "--calibration", cal,
+                   "--out", cmp_dir]) == 0:
+                from granular_jax.io import read_csv
+                g = read_csv(os.path.join(cmp_dir, "compare.csv"))
+                for i in range(len(g["protocol"])):
+                    print(f"compare_{loss}_{g['protocol'][i]}_h{g['h_over_d'][i]:g}_rate{g['rate_deg_s'][i]:g}: "
+                          f"dem {g['mean'][i]:.2f} +- {g['std'][i]:.2f} deg (n={int(g['n'][i])}), "
+                          f"continuum {g['theta_continuum_deg'][i]:.2f} deg")
+    print(f"wall_total_s: {time.perf_counter() - t0:.0f}", flush=True)
+
+
+if __name__ == "__main__":
+    main()
