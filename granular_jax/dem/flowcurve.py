@@ -211,7 +211,7 @@ def steady_batch(sim: Sim, angle_deg: float, duration_s: float, *, transient_fra
     out = []
     for i in range(b):
         flowing = bool(late[i] > u_flow)
-        pr = profiles(jax.tree_util.tree_map(lambda a: a[i], sums), np.asarray(edges), sim.chute.lx,
+        pr = profiles(jax.tree_util.tree_map(lambda a, i=i: a[i], sums), np.asarray(edges), sim.chute.lx,
                       math.radians(angle_deg))
         out.append(dict(u_top_m_s=float(mean[i]), u_top_std_m_s=float(u[:, i].std()), u_late_m_s=float(late[i]),
                         drift=float(drift[i]), flowing=flowing, steady=bool(flowing and drift[i] < steady_tol),
@@ -400,7 +400,7 @@ def start_stop_angles(kept: dict, rates, st: FlowCurveSettings, *, start_theta0=
             _reset(bsim, bsim.protocol)
             dur = max_duration_s or min(60.0, span / min(rates))
             pbar = _progress(None, f"{prot} ramps h = {h:g} d", progress)
-            res = ramp(bsim, window_s=window_s, max_duration_s=dur, on_chunk=lambda s, ser: pbar.update(1))
+            res = ramp(bsim, window_s=window_s, max_duration_s=dur, on_chunk=lambda s, ser, pb=pbar: pb.update(1))
             pbar.close()
             for k, (r, th, ok) in enumerate(zip([r for r in rates for _ in settled], res["theta_detect_deg"],
                                                res["detected"])):
