@@ -17,7 +17,7 @@ jax.config.update("jax_enable_x64", True)
 
 from granular_jax import Material, Protocol, Rheology, steady_surface_velocity  # noqa: E402
 from granular_jax import calibrate as C  # noqa: E402
-from granular_jax.continuum import SolverOptions  # noqa: E402
+from granular_jax.continuum import SolverOptions, surface_velocity  # noqa: E402
 
 TRUE = dict(mu_s=0.274, beta=0.93)
 
@@ -46,7 +46,7 @@ def main():
     r = C.calibrate(steady=dict(angle_deg=ang, h_m=h, u_top_m_s=u, d_m=d, phi=0.52), x0=dict(mu_s=0.35, beta=0.5))
     report("steady_noiseless", r, time.perf_counter() - t)
     inside, n_trials = 0, 10 if a.quick else 100
-    for seed in range(n_trials):
+    for _trial in range(n_trials):
         un = u * (1 + 0.05 * rng.normal(size=u.size))
         r = C.calibrate(steady=dict(angle_deg=ang, h_m=h, u_top_m_s=un, d_m=d, phi=0.52, sigma=0.05 * u))
         inside += all(abs(r.values[k] - TRUE[k]) < 2 * r.stderr[k] for k in TRUE)
@@ -62,7 +62,7 @@ def main():
     series_true = []
     for prot, hh in cases:
         ts = np.linspace(0.0, 1.2, 65)[1:]
-        uu = np.asarray(C.transient_u_top(ts, hh * d, Protocol.make(prot, 10.0), Rheology(), mat, opt))
+        uu = np.asarray(surface_velocity(ts, hh * d, Protocol.make(prot, 10.0), Rheology(), mat, opt))
         series_true.append(dict(t_s=ts, u_top_m_s=uu, h_m=hh * d, protocol=prot, rate_deg_s=10.0,
                                 sigma_m_s=0.05 * np.max(np.abs(uu))))
     print(f"transient_series: {len(cases)} ramps x 64 times, n_cells {opt.n_cells}")

@@ -33,16 +33,13 @@ import math
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
-import diffrax as dfx
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
 
-from .continuum.model import ChuteArgs, steady_state
-from .continuum.ramps import SolverOptions, _ramp_steps, chute_args
-from .continuum.solver import ViscoplasticEuler, acceleration
+from .continuum.ramps import SolverOptions, surface_velocity
 from .params import Material, Rheology
 from .protocol import Protocol
 from .rheology import steady_surface_velocity
@@ -229,7 +226,7 @@ def least_squares(
                    opt.init(z0), inf)
     history, converged, it = [], False, 0
     prev, stalled = math.inf, 0
-    for it in range(1, max_iter + 1):
+    for it in range(1, max_iter + 1):  # noqa: B007 (it is reported after the loop)
         state, loss, accept = _make_step(state, terms, names, fixed, opt, lm)
         loss, accept = float(loss), bool(accept)
         history.append(loss)
@@ -373,7 +370,8 @@ def steady_term(angle_deg, h_m, u_top_m_s, d_m, phi, sigma=None, g=9.81) -> Term
 def steady_guess(angle_deg, h_m, u_top_m_s, d_m, phi, g=9.81) -> dict:
     """Linearised eq 6: u 3 d / (2 sqrt(phi g cos) h^{3/2}) = tan(theta)/beta - mu_s/beta."""
     th = np.deg2rad(np.asarray(angle_deg, float))
-    y = np.asarray(u_top_m_s) * 3 * np.asarray(d_m) / (2 * np.sqrt(np.asarray(phi) * g * np.cos(th)) * np.asarray(h_m) ** 1.5)
+    scale = 2 * np.sqrt(np.asarray(phi) * g * np.cos(th)) * np.asarray(h_m) ** 1.5
+    y = np.asarray(u_top_m_s) * 3 * np.asarray(d_m) / scale
     a = np.stack([np.ones_like(th), np.tan(th)], 1)
     if len(th) < 2 or np.ptp(th) == 0:
         return dict(mu_s=0.274, beta=0.93)
@@ -385,32 +383,10 @@ def steady_guess(angle_deg, h_m, u_top_m_s, d_m, phi, g=9.81) -> dict:
 # ----------------------------------------------------------------------------- transient loss
 
 
-def transient_u_top(ts, h, protocol: Protocol, rheology: Rheology = Rheology(), material: Material = Material(),
-                    options: SolverOptions = SolverOptions()):
-    """u_top(t) [m/s] of a ramp (eqs 1-5) at times ts [s] (sorted, >= 0), no threshold.
-
-    Start ramps begin at rest, stop ramps from the discrete eq 6 steady state at theta0.
-    Differentiable in h, rheology and material (``RecursiveCheckpointAdjoint``).
-    """
-    n = options.n_cells
-    args = chute_args(h, protocol, rheology, material)
-    u_steady, _ = steady_state(args.theta0, args, n)
-    u0 = jnp.where(protocol.is_stop > 0.5, u_steady, jnp.zeros_like(u_steady))
-    tau = jnp.asarray(ts, dtype=float) / material.time_scale
-    dt0, dtmax = _ramp_steps(args)
-    sol = dfx.diffeqsolve(
-        dfx.ODETerm(acceleration), ViscoplasticEuler(), t0=jnp.zeros_like(tau[-1]), t1=tau[-1], dt0=dt0, y0=u0,
-        args=args, saveat=dfx.SaveAt(ts=tau),
-        stepsize_controller=dfx.PIDController(rtol=options.rtol, atol=options.atol, dtmax=dtmax),
-        max_steps=options.max_steps, adjoint=dfx.RecursiveCheckpointAdjoint(), throw=False,
-    )
-    return sol.ys[:, -1] * material.velocity_scale
-
-
 def _transient_fn(params, row, options):
     prot = Protocol(theta0=row["theta0"], theta_dot=row["theta_dot"], u_threshold=jnp.zeros(()), is_stop=row["is_stop"])
     mat = Material(rho=row["rho"], d=row["d"], phi=params.get("phi", row["phi"]), g=row["g"])
-    u = transient_u_top(row["t"], row["h"], prot, Rheology(mu_s=params["mu_s"], beta=params["beta"]), mat, options)
+    u = surface_velocity(row["t"], row["h"], prot, Rheology(mu_s=params["mu_s"], beta=params["beta"]), mat, options)
     return (u - row["u"]) / row["sigma"]
 
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import itertools
 import time
+import warnings
 from functools import partial
 
 import jax
@@ -34,7 +35,7 @@ def _solve_local(cols, material: Material, options: SolverOptions, method: str):
         h, theta0, theta_dot, u_thr, is_stop, mu_s, beta = c
         prot = Protocol(theta0=theta0, theta_dot=theta_dot, u_threshold=u_thr, is_stop=is_stop)
         r = threshold_angle(h, prot, Rheology(mu_s=mu_s, beta=beta), material, options)
-        return r.theta_deg, r.detected, r.t_s, r.num_steps
+        return r.theta_deg, r.detected, r.t_s, r.num_steps, r.exhausted
 
     if method == "vmap":
         return jax.vmap(one)(cols)
@@ -71,8 +72,8 @@ def solve_batch(
 
     columns: dict of equal-length 1D arrays named ``BATCH_FIELDS`` (SI: h [m], angles
     [rad], theta_dot [rad/s], u_threshold [m/s], is_stop 0/1, mu_s, beta).
-    Returns numpy arrays ``theta_deg``, ``detected``, ``t_s``, ``num_steps`` of that length,
-    identical on every process.
+    Returns numpy arrays ``theta_deg``, ``detected``, ``t_s``, ``num_steps``, ``exhausted``
+    of that length, identical on every process.
     """
     method = method or default_method()
     check_choice("method", method, ("vmap", "map"))
@@ -110,8 +111,12 @@ def solve_batch(
             bar.update(min(block, n - b * block))
     if bar is not None:
         bar.close()
-    theta, detected, t_s, steps = (np.concatenate([o[i] for o in outs])[:n] for i in range(4))
-    return dict(theta_deg=theta, detected=detected.astype(bool), t_s=t_s, num_steps=steps)
+    theta, detected, t_s, steps, exhausted = (np.concatenate([o[i] for o in outs])[:n] for i in range(5))
+    if exhausted.any():
+        warnings.warn(f"{int(exhausted.sum())} solve(s) ran out of steps (max_steps={options.max_steps}) before "
+                      "their threshold: reported as not detected; raise SolverOptions.max_steps", stacklevel=2)
+    return dict(theta_deg=theta, detected=detected.astype(bool), t_s=t_s, num_steps=steps,
+                exhausted=exhausted.astype(bool))
 
 
 def sweep(

@@ -6,7 +6,7 @@ import pytest
 
 from granular_jax import Material, Protocol, Rheology, steady_surface_velocity
 from granular_jax import calibrate as C
-from granular_jax.continuum import SolverOptions
+from granular_jax.continuum import SolverOptions, surface_velocity
 
 TRUE = dict(mu_s=0.274, beta=0.93)
 D = 0.75e-3
@@ -107,7 +107,7 @@ def _transient_series(noise=0.0, seed=0):
     out = []
     for prot, h in (("start", 20.0), ("stop", 30.0)):
         ts = np.linspace(0.0, 1.2, 65)[1:]
-        u = np.asarray(C.transient_u_top(ts, h * D, Protocol.make(prot, 10.0), Rheology(), Material(), OPT32))
+        u = np.asarray(surface_velocity(ts, h * D, Protocol.make(prot, 10.0), Rheology(), Material(), OPT32))
         sig = 0.05 * np.max(np.abs(u))
         out.append(dict(t_s=ts, u_top_m_s=u + noise * np.max(np.abs(u)) * rng.normal(size=u.size), h_m=h * D,
                         protocol=prot, rate_deg_s=10.0, sigma_m_s=sig))

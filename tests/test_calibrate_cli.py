@@ -3,7 +3,6 @@ one line before anything is written."""
 
 import json
 import os
-import shutil
 
 import numpy as np
 import pytest
@@ -33,7 +32,7 @@ def _write_dem_run(root, prot="start"):
 
     jax.config.update("jax_enable_x64", True)
     from granular_jax import Material, Protocol, Rheology
-    from granular_jax.calibrate import transient_u_top
+    from granular_jax.continuum import surface_velocity
     from granular_jax.continuum import SolverOptions
     from granular_jax.io import write_csv, write_json
 
@@ -42,7 +41,7 @@ def _write_dem_run(root, prot="start"):
     p = Protocol.make(prot, 10.0)
     h = 20.0 if prot == "start" else 30.0
     t = np.linspace(0.0, 1.2, 65)[1:]
-    u = np.asarray(transient_u_top(t, h * 7.5e-4, p, Rheology(), Material(), SolverOptions(n_cells=32)))
+    u = np.asarray(surface_velocity(t, h * 7.5e-4, p, Rheology(), Material(), SolverOptions(n_cells=32)))
     write_csv(str(run / "timeseries.csv"), dict(t=t, theta=np.rad2deg(float(p.theta0) + float(p.theta_dot) * t),
                                                u_top=u))
     write_json(str(run / "result.json"), dict(parameters=dict(protocol=prot, rate_deg_s=10.0),

@@ -8,6 +8,7 @@ from .ramps import (
     flow_development as flow_development,
     history as history,
     relax as relax,
+    surface_velocity as surface_velocity,
     threshold_angle as threshold_angle,
 )
 from .solver import ViscoplasticEuler as ViscoplasticEuler

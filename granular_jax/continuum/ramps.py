@@ -45,12 +45,16 @@ class SolverOptions(eqx.Module):
 
 class RampResult(eqx.Module):
     """theta_deg: measured angle [deg] (NaN where not detected); detected: bool;
-    t_s: time of detection since the ramp began [s]; num_steps: accepted steps."""
+    t_s: time of detection since the ramp began [s]; num_steps: accepted steps;
+    exhausted: the step budget (``SolverOptions.max_steps``) ran out before the threshold
+    or the angle limit was reached (raise max_steps) — as opposed to a threshold that the
+    ramp never reaches before ``theta_limit_deg``."""
 
     theta_deg: jax.Array
     detected: jax.Array
     t_s: jax.Array
     num_steps: jax.Array
+    exhausted: jax.Array
 
 
 def chute_args(h, protocol: Protocol, rheology: Rheology, material: Material) -> ChuteArgs:
@@ -133,6 +137,7 @@ def threshold_angle(
         detected=detected,
         t_s=t_event * material.time_scale,
         num_steps=sol.stats["num_accepted_steps"],
+        exhausted=sol.result == dfx.RESULTS.max_steps_reached,
     )
 
 
@@ -177,6 +182,27 @@ def history(
         out["z_m"] = np.concatenate([[0.0], np.asarray(node_heights(args.H, n))]) * float(material.d)
         out["u_profile_m_s"] = np.concatenate([[0.0], ys[i]])
     return out
+
+
+def surface_velocity(
+    ts,
+    h,
+    protocol: Protocol,
+    rheology: Rheology = Rheology(),
+    material: Material = Material(),
+    options: SolverOptions = SolverOptions(),
+):
+    """u_top(t) [m/s] of a ramp without threshold at times ts [s] (sorted, >= 0), shape of ts.
+
+    Start ramps begin at rest, stop ramps from the discrete eq 6 steady state at theta0.
+    Pure and differentiable in h, rheology and material (reverse mode); vmappable.
+    """
+    n = options.n_cells
+    args = chute_args(h, protocol, rheology, material)
+    t = jnp.asarray(ts, dtype=float) / material.time_scale
+    dt0, dtmax = _ramp_steps(args)
+    sol = _solve(args, initial_velocity(args, protocol, n), t[-1], dt0, options, dfx.SaveAt(ts=t), dtmax=dtmax)
+    return sol.ys[:, -1] * material.velocity_scale
 
 
 @eqx.filter_jit
