@@ -1,12 +1,13 @@
 """The DEM calibration, reduced scale: DEM flow curves -> granular-jax calibrate (local and
 steady losses) -> DEM start/stop ramps -> granular-jax compare. Prints `key: value` lines.
 
-    python benchmarks/dem_calibration.py --out /tmp/demcal/run [--h 20,30] [--angle 20:26:1.5]
-        [--lx 40] [--packings 2] [--stiffness-scale 3e4] [--duration 0.5] [--rates 20,40] [--float32]
+    python benchmarks/dem_calibration.py --out /tmp/demcal/run --float32 [--h 20,30] [--angle 21:26:2.5]
+        [--lx 20] [--packings 2] [--stiffness-scale 3e4] [--duration 0.3] [--rates 30,60]
 
-Defaults are sized for a 2-core CPU (about 45 minutes): L_x = 40 d, h = 20 and 30 d,
-five angles 20-26 deg, two packings, stiffness / 3e4 (E/p about 80 at the base of the thickest
-layer), 0.5 s per ladder step (1 s for the top angle), ramps at 20 and 40 deg/s.
+Defaults are sized for a shared 2-core CPU (about 30 minutes at ~1.5e5 particle-steps/s):
+L_x = 20 d (40 d is --lx 40, about twice the time), h = 20 and 30 d, three angles 21-26 deg,
+two packings, stiffness / 3e4 (E/p about 80 at the base of the thickest layer), 0.3 s per
+ladder step (0.6 s for the top angle), ramps at 30 and 60 deg/s (start from rest at 18 deg).
 Nothing is tuned towards the paper's mu_s = 0.274, beta = 0.93.
 """
 
@@ -34,13 +35,15 @@ def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--out", required=True)
     ap.add_argument("--h", default="20,30")
-    ap.add_argument("--angle", default="20:26:1.5")
-    ap.add_argument("--lx", type=float, default=40.0)
+    ap.add_argument("--angle", default="21:26:2.5")
+    ap.add_argument("--lx", type=float, default=20.0)
     ap.add_argument("--packings", type=int, default=2)
     ap.add_argument("--stiffness-scale", type=float, default=3e4)
-    ap.add_argument("--duration", type=float, default=0.5)
-    ap.add_argument("--rates", default="20,40")
-    ap.add_argument("--start-theta0", type=float, default=16.0)
+    ap.add_argument("--duration", type=float, default=0.3)
+    ap.add_argument("--rates", default="30,60")
+    ap.add_argument("--start-theta0", type=float, default=18.0)
+    ap.add_argument("--flow-s", type=float, default=0.15, help="preparation: flow at 24 deg [s]")
+    ap.add_argument("--settle-s", type=float, default=0.25, help="preparation: settle at 8 deg (at most) [s]")
     ap.add_argument("--float32", action="store_true")
     ap.add_argument("--skip-dem", action="store_true", help="reuse OUT/flow (runs.csv, local.csv, angles.csv)")
     a = ap.parse_args(argv)
@@ -53,7 +56,7 @@ def main(argv=None):
     flow = os.path.join(a.out, "flow")
     os.makedirs(flow, exist_ok=True)
     st = FlowCurveSettings(lx=a.lx, packings=a.packings, stiffness_scale=a.stiffness_scale, duration_s=a.duration,
-                           pour_s=0.3, flow_s=0.3, settle_s=0.4, float32=a.float32)
+                           pour_s=0.3, flow_s=a.flow_s, settle_s=a.settle_s, float32=a.float32)
     h_list, angles = parse_numbers("h", a.h), parse_numbers("angle", a.angle)
     rates = parse_numbers("rates", a.rates)
     print(f"lx_over_d: {a.lx:g}\nh_over_d: {a.h}\nangles_deg: {a.angle}\npackings: {a.packings}\n"
