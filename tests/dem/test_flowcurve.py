@@ -1,0 +1,140 @@
+"""Flow curves from the DEM: tables, flags, bulk bins, the calibrate round trip, CLI input.
+
+One tiny live campaign (h = 6 d, L_x = 6 d, 2 packings, angles 30 and 12 deg, stiffness / 3e4,
+a few hundredths of a second) is shared by the tests; the physics check (mu rising with I)
+uses the small table shipped in tests/data/flowcurve_small (made by the package, see the
+README there), which is long enough to carry it.
+"""
+
+import json
+import os
+import pathlib
+
+import numpy as np
+import pytest
+
+from granular_jax.dem.flowcurve import FlowCurveSettings, bulk, flow_curve, start_stop_angles
+from granular_jax.io import read_csv
+from granular_jax.tables import LOCAL_COLUMNS, RUNS_COLUMNS, read_local, read_runs
+
+DATA = pathlib.Path(__file__).resolve().parents[1] / "data" / "flowcurve_small"
+SETTINGS = FlowCurveSettings(lx=6.0, packings=2, stiffness_scale=3e4, duration_s=0.06, first_factor=1.0,
+                             steady_tol=1.0, pour_s=0.05, flow_s=0.03, settle_s=0.03)
+
+
+@pytest.fixture(scope="module")
+def campaign(tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("flow"))
+    runs, local, kept = flow_curve([6.0], [12.0, 30.0], SETTINGS, out=out, progress=False, keep=True)
+    return out, runs, local, kept
+
+
+def test_tables_structure(campaign):
+    out, runs, local, _ = campaign
+    assert len(runs) == 4  # 1 thickness x 2 angles x 2 packings, none dropped
+    cols = read_csv(os.path.join(out, "runs.csv"))
+    assert set(RUNS_COLUMNS) <= set(cols) and {"run", "flowing", "drift", "I_mean", "mu_mean"} <= set(cols)
+    np.testing.assert_array_equal(cols["run"], [0, 1, 2, 3])
+    np.testing.assert_array_equal(cols["angle_deg"], [30, 30, 12, 12])  # descending ladder
+    np.testing.assert_array_equal(cols["packing"], [0, 1, 0, 1])
+    assert np.all(cols["h_over_d"] == 6) and np.allclose(cols["d_m"], 7.5e-4)
+    lc = read_csv(os.path.join(out, "local.csv"))
+    assert set(LOCAL_COLUMNS) <= set(lc) and len(lc["run"]) == len(local) > 0
+    flowing_runs = {r["run"] for r in runs if r["flowing"]}
+    assert set(lc["run"].astype(int)) <= flowing_runs  # only flowing runs give local bins
+    import xarray as xr
+    ds = xr.open_dataset(os.path.join(out, "flowcurve.nc"), engine="h5netcdf")
+    assert ds.sizes["run"] == 4 and ds.sizes["bin"] == len(local)
+    np.testing.assert_allclose(ds["u_top_m_s"].values, cols["u_top_m_s"], rtol=1e-6)
+    ds.close()
+    assert json.load(open(os.path.join(out, "settings.json")))["lx"] == 6.0
+
+
+def test_flags(campaign):
+    _, runs, _, _ = campaign
+    by_angle = {a: [r for r in runs if r["angle_deg"] == a] for a in (12.0, 30.0)}
+    for r in by_angle[30.0]:  # accelerating at 30 deg
+        assert r["flowing"] and r["u_top_m_s"] > 0.02 and r["steady"]  # steady_tol = 1 here
+    for r in by_angle[12.0]:  # below the stop angle of any layer: arrested, flagged, kept
+        assert not r["flowing"] and not r["steady"] and abs(r["u_late_m_s"]) < 5e-3
+    for r in runs:
+        assert 0.3 < r["phi"] < 0.65 and np.isfinite(r["drift"]) and r["u_top_std_m_s"] >= 0
+
+
+def test_local_bulk_bins(campaign):
+    _, runs, local, _ = campaign
+    z = np.array([b["z_over_d"] for b in local])
+    mu = np.array([b["mu"] for b in local])
+    hs = {r["run"]: r["h_surface_over_d"] for r in runs}
+    assert np.all(z >= 2.0 - 1e-9)  # 2 d above the base
+    assert all(b["z_over_d"] <= hs[b["run"]] - 2.0 + 1e-9 for b in local)  # 2 d below the surface
+    assert np.all(np.array([b["phi"] for b in local]) >= 0.3)
+    assert np.all(mu > 0)
+
+
+def test_bulk_selection_synthetic():
+    z = np.arange(0.5, 20.0, 1.0)
+    phi = np.where(z < 12.0, 0.55, 0.0)
+    phi[z < 1.0] = 0.1
+    pr = dict(z=z, phi=phi, I=np.full_like(z, 0.2), mu=np.full_like(z, 0.4), sigma_zz=np.where(phi > 0, 1.0, 0.0))
+    b = bulk(pr)
+    assert b["z_surface"] == 11.5
+    np.testing.assert_array_equal(z[b["mask"]], [3.5, 4.5, 5.5, 6.5, 7.5, 8.5, 9.5])
+    assert b["phi"] == pytest.approx(0.55) and b["n_bins"] == 7
+
+
+def test_shipped_table_mu_rises_with_I():
+    loc = read_local(str(DATA / "local.csv"))
+    assert np.all(loc["mu"] > 0) and np.all(loc["I"] > 0)
+    slope, icpt = np.polyfit(loc["I"], loc["mu"], 1)
+    assert slope > 0.05 and 0.2 < icpt < 0.6
+    lo, hi = loc["I"] < np.median(loc["I"]), loc["I"] >= np.median(loc["I"])
+    assert loc["mu"][hi].mean() > loc["mu"][lo].mean() + 0.01
+    runs = read_runs(str(DATA / "runs.csv"), min_points=2)
+    assert runs["flowing"].sum() >= 2 and len(runs["angle_deg"]) == 12
+
+
+def test_roundtrip_and_calibrate(campaign, tmp_path):
+    out, runs, _, _ = campaign
+    tab = read_runs(os.path.join(out, "runs.csv"))
+    np.testing.assert_array_equal(tab["steady"], [r["steady"] for r in runs])
+    np.testing.assert_allclose(tab["u_top_m_s"], [r["u_top_m_s"] for r in runs], rtol=1e-8)
+    np.testing.assert_array_equal(tab["flowing"], [r["steady"] and r["u_top_m_s"] > 0 for r in runs])
+    from granular_jax.cli import main
+    cal = str(tmp_path / "cal")
+    rc = main(["calibrate", "--runs", os.path.join(out, "runs.csv"), "--local", os.path.join(out, "local.csv"),
+               "--loss", "local", "--out", cal])
+    assert rc == 0
+    c = json.load(open(os.path.join(cal, "calibration.json")))
+    assert c["mu_s"] > 0 and c["beta"] > 0 and c["data"]["local_bins_used"] >= 2
+
+
+def test_start_stop_angles(campaign, tmp_path):
+    _, _, _, kept = campaign
+    rows = start_stop_angles(kept, [60.0], SETTINGS, start_theta0=20.0, max_duration_s=0.5, out=str(tmp_path),
+                             progress=False)
+    assert [r["protocol"] for r in rows] == ["start", "start", "stop", "stop"]
+    assert all(r["rate_deg_s"] == 60.0 and r["h_over_d"] == 6.0 for r in rows)
+    det = [r for r in rows if r["detected"]]
+    assert det  # a 6 d layer starts below 50 deg and stops above 0 deg
+    for r in det:
+        assert (20.0 < r["theta_deg"] < 50.0) if r["protocol"] == "start" else (0.0 < r["theta_deg"] < 30.0)
+    from granular_jax.debias import read_angles
+    m = read_angles(str(tmp_path / "angles.csv"))
+    assert len(m["theta_deg"]) == len(det)
+
+
+@pytest.mark.parametrize("argv, msg", [
+    (["--h", "-5"], "h must be > 0"),
+    (["--angle", "26:20:1"], "has no values"),
+    (["--h", "2"], "h must be >= 4"),
+    (["--packings", "0"], "packings must be >= 1"),
+    (["--duration", "-1"], "duration-s must be > 0"),
+])
+def test_cli_bad_input(argv, msg, tmp_path, capsys):
+    from granular_jax.cli import main
+    rc = main(["dem", "flow-curve", "--out", str(tmp_path / "x")] + argv)
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert msg in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "x").exists()
