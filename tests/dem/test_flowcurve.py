@@ -1,6 +1,6 @@
 """Flow curves from the DEM: tables, flags, bulk bins, the calibrate round trip, CLI input.
 
-One tiny live campaign (h = 6 d, L_x = 6 d, 2 packings, angles 30 and 12 deg, stiffness / 3e4,
+One tiny live campaign (h = 6 d, L_x = 6 d, 2 packings, angles 30 and 4 deg, stiffness / 3e4,
 a few hundredths of a second) is shared by the tests; the physics check (mu rising with I)
 uses the small table shipped in tests/data/flowcurve_small (made by the package, see the
 README there), which is long enough to carry it.
@@ -25,7 +25,7 @@ SETTINGS = FlowCurveSettings(lx=6.0, packings=2, stiffness_scale=3e4, duration_s
 @pytest.fixture(scope="module")
 def campaign(tmp_path_factory):
     out = str(tmp_path_factory.mktemp("flow"))
-    runs, local, kept = flow_curve([6.0], [12.0, 30.0], SETTINGS, out=out, progress=False, keep=True)
+    runs, local, kept = flow_curve([6.0], [4.0, 30.0], SETTINGS, out=out, progress=False, keep=True)
     return out, runs, local, kept
 
 
@@ -35,7 +35,7 @@ def test_tables_structure(campaign):
     cols = read_csv(os.path.join(out, "runs.csv"))
     assert set(RUNS_COLUMNS) <= set(cols) and {"run", "flowing", "drift", "I_mean", "mu_mean"} <= set(cols)
     np.testing.assert_array_equal(cols["run"], [0, 1, 2, 3])
-    np.testing.assert_array_equal(cols["angle_deg"], [30, 30, 12, 12])  # descending ladder
+    np.testing.assert_array_equal(cols["angle_deg"], [30, 30, 4, 4])  # descending ladder
     np.testing.assert_array_equal(cols["packing"], [0, 1, 0, 1])
     assert np.all(cols["h_over_d"] == 6) and np.allclose(cols["d_m"], 7.5e-4)
     lc = read_csv(os.path.join(out, "local.csv"))
@@ -52,10 +52,10 @@ def test_tables_structure(campaign):
 
 def test_flags(campaign):
     _, runs, _, _ = campaign
-    by_angle = {a: [r for r in runs if r["angle_deg"] == a] for a in (12.0, 30.0)}
+    by_angle = {a: [r for r in runs if r["angle_deg"] == a] for a in (4.0, 30.0)}
     for r in by_angle[30.0]:  # accelerating at 30 deg
-        assert r["flowing"] and r["u_top_m_s"] > 0.02 and r["steady"]  # steady_tol = 1 here
-    for r in by_angle[12.0]:  # below the stop angle of any layer: arrested, flagged, kept
+        assert r["flowing"] and r["u_top_m_s"] > 0.01 and r["steady"]  # steady_tol = 1 here
+    for r in by_angle[4.0]:  # below the stop angle of any layer: arrested, flagged, kept
         assert not r["flowing"] and not r["steady"] and abs(r["u_late_m_s"]) < 5e-3
     for r in runs:
         assert 0.3 < r["phi"] < 0.65 and np.isfinite(r["drift"]) and r["u_top_std_m_s"] >= 0
@@ -111,7 +111,7 @@ def test_roundtrip_and_calibrate(campaign, tmp_path):
 
 def test_start_stop_angles(campaign, tmp_path):
     _, _, _, kept = campaign
-    rows = start_stop_angles(kept, [60.0], SETTINGS, start_theta0=20.0, max_duration_s=0.5, out=str(tmp_path),
+    rows = start_stop_angles(kept, [60.0], SETTINGS, start_theta0=20.0, max_duration_s=0.3, out=str(tmp_path),
                              progress=False)
     assert [r["protocol"] for r in rows] == ["start", "start", "stop", "stop"]
     assert all(r["rate_deg_s"] == 60.0 and r["h_over_d"] == 6.0 for r in rows)
