@@ -14,6 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
+from .._checks import check_finite, check_positive, check_range
 from ..params import Material, Rheology
 from ..protocol import Protocol
 from .model import ChuteArgs, node_heights, steady_state
@@ -58,7 +59,14 @@ class RampResult(eqx.Module):
 
 
 def chute_args(h, protocol: Protocol, rheology: Rheology, material: Material) -> ChuteArgs:
-    """Dimensionless :class:`ChuteArgs` from SI inputs."""
+    """Dimensionless :class:`ChuteArgs` from SI inputs (checked here when they are concrete
+    values; inside jit/vmap the callers' API checks them)."""
+    check_positive("h", h, "m")
+    check_positive("mu_s", rheology.mu_s)
+    check_positive("beta", rheology.beta)
+    check_range("phi", material.phi, 0.0, 1.0)
+    check_positive("d", material.d, "m")
+    check_finite("theta_dot", protocol.theta_dot)
     return ChuteArgs(
         H=jnp.asarray(h / material.d, dtype=float),
         mu_s=jnp.asarray(rheology.mu_s, dtype=float),
