@@ -33,7 +33,7 @@ def main(argv=None):
     import numpy as np
 
     from granular_jax.params import Contact, Material
-    from granular_jax.dem.prepare import build_chute, make_base, truncated_gaussian
+    from granular_jax.dem.prepare import build_chute
     from granular_jax.dem.runs import advance, constant_angle, new_sim, stack_members
     from granular_jax.dem.system import Chute, Law, Units
 
@@ -45,7 +45,6 @@ def main(argv=None):
         rng = np.random.default_rng(seed)
         n = chute.n_mobile
         per_row = int(lx // 1.22)
-        rows = -(-n // per_row)
         i = np.arange(n)
         x = ((i % per_row) + 0.5 * ((i // per_row) % 2) + 0.5) * lx / per_row + rng.uniform(-0.05, 0.05, n)
         z = 3.6 + (i // per_row) * 1.06

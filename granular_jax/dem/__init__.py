@@ -14,17 +14,20 @@ from .integrate import State as State, energy as energy, run_blocks as run_block
 from .io import load_sim as load_sim, save_state as save_state, write_xyz as write_xyz
 from .measure import profiles as profiles, u_top as u_top
 from .neighbors import Contacts as Contacts, History as History, allocate as allocate
-from .prepare import build_chute as build_chute, grain_count as grain_count, prepare as prepare
+from .prepare import build_chute as build_chute, grain_count as grain_count, pour as pour, prepare as prepare
 from .runs import (
     BlowUpError as BlowUpError,
     Sim as Sim,
     advance as advance,
     bagnold_fit as bagnold_fit,
     constant_angle as constant_angle,
+    ensemble_ramp as ensemble_ramp,
+    ensemble_steady as ensemble_steady,
     new_sim as new_sim,
     ramp as ramp,
     series_si as series_si,
     stack_members as stack_members,
+    stack_sims as stack_sims,
     steady_measure as steady_measure,
 )
 from .system import Chute as Chute, Law as Law, Units as Units

@@ -8,7 +8,6 @@ anything is written; :func:`main` prints it and returns 2.
 from __future__ import annotations
 
 import argparse
-import math
 import os
 import sys
 import time
@@ -102,14 +101,13 @@ def _validate_run(args):
 def cmd_run(args) -> int:
     _validate_run(args)
     _x64(args)
-    import jax
     import jax.numpy as jnp
     from tqdm import tqdm
 
     from .. import __version__
     from ..protocol import STOP_U_DEM, START_U_T, Protocol
-    from .io import load_sim, save_state, write_csv, write_json, write_xyz
-    from .runs import BlowUpError, advance, chunks_for, constant_angle, detect, series_si, steady_measure
+    from .io import load_sim, profile_sums_from, save_state, write_csv, write_json, write_xyz
+    from .runs import BlowUpError, advance, constant_angle, detect, series_si, steady_measure
 
     dtype = jnp.float32 if args.float32 else jnp.float64
     os.makedirs(args.out, exist_ok=True)
@@ -129,11 +127,13 @@ def cmd_run(args) -> int:
         sim, meta, arr = load_sim(ck, dtype=dtype, exact=True)
         stage = int(meta["run_stage"])
         prev_series = {k[2:]: list(np.asarray(v)[None]) for k, v in arr.items() if k.startswith("x_")}
+        resume_sums = profile_sums_from(arr)
         wall_used = float(meta.get("wall_s", 0.0))
     else:
         sim, meta, _ = load_sim(args.packing, dtype=dtype, stiffness_scale=args.stiffness_scale,
                                 dt_over_tcol=args.dt)
         wall_used = 0.0
+        resume_sums = None
     if args.stiffness_scale is not None:
         meta["stiffness_scale"] = args.stiffness_scale
     if args.dt is not None:
@@ -182,21 +182,23 @@ def cmd_run(args) -> int:
                 sim.series = prev_series
             cb = (lambda s, ser, i=st_idx: on_chunk(s, ser, i))
             dur = args.preflow if name == "preflow" else args.duration
-            n_total = chunks_for(sim, dur)
-            remaining = max(0, n_total - sim.chunk)
+            # stages run by simulated time (step counter reset per stage), not by chunk count
+            remaining = max(0.0, dur - sim.time_s)
             if name == "ramp" and args.protocol in ("start", "stop"):
                 def done(s):
                     first, _, _ = detect(s, args.window)
                     return bool(np.all(first >= 0)) or abs(s.theta_deg()) > 80
-                advance(sim, remaining, on_chunk=cb, stop_when=done)
+                if remaining > 0:
+                    advance(sim, duration_s=remaining, on_chunk=cb, stop_when=done)
             elif name == "ramp":
-                tr = 0.5
-                res = steady_measure_resumable(sim, n_total, remaining, tr, cb)
-                result.update({k: v for k, v in res.items() if k != "profiles"})
+                # window: the second half of the stage; a resume continues its profile sums
+                res = steady_measure(sim, remaining, window_start_s=0.5 * dur, on_chunk=cb,
+                                     sums=resume_sums if args.resume and st_idx == stage else None)
+                result.update({k: v for k, v in res.items() if k not in ("profiles", "sums")})
                 if "profiles" in res:
                     write_csv(os.path.join(args.out, "profiles.csv"), _profiles_si(res["profiles"], sim))
-            else:
-                advance(sim, remaining, on_chunk=cb)
+            elif remaining > 0:
+                advance(sim, duration_s=remaining, on_chunk=cb)
             if name == "preflow":
                 ss = series_si(sim)
                 result["preflow_u_top_m_s"] = float(np.mean(ss["u_top"][len(ss["u_top"]) // 2:]))
@@ -222,20 +224,6 @@ def cmd_run(args) -> int:
     print(f"wrote {args.out}: " + ", ".join(f"{k} = {result[k]}" for k in
                                              ("theta_start_deg", "theta_stop_deg", "u_top_m_s") if k in result))
     return 0
-
-
-def steady_measure_resumable(sim, n_total, remaining, transient_fraction, cb):
-    """Steady measurement continuing from sim.chunk (profiles from the chunks run now)."""
-    from .runs import steady_measure
-    dt_s = float(np.asarray(sim.law.dt)) * sim.units.time
-    dur = remaining * dt_s * sim.steps_per_chunk
-    # the transient is counted on the whole run: skip what is already done
-    n_tr_total = int(round(transient_fraction * n_total))
-    tr_left = max(0, n_tr_total - sim.chunk)
-    frac = tr_left / max(remaining, 1)
-    res = steady_measure(sim, dur, transient_fraction=frac, on_chunk=cb,
-                         window_start_block=n_tr_total * sim.blocks_per_chunk)
-    return res
 
 
 def _profiles_si(p, sim):

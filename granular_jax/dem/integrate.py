@@ -141,6 +141,8 @@ def run_blocks(state: State, chute: Chute, law: Law, protocol, time_unit, observ
     schedule "fixed": rebuild at the start of each block; "cond": rebuild inside the step
     whenever a grain moved more than skin/2 (jax-md's own criterion), for comparison.
     Returns (state, series, flags) with flags = dict(overflow, stale, nonfinite, escaped).
+    ``block_steps`` may be traced (a ``fori_loop`` bound): the jitted versions below take it
+    as a dynamic argument, so halving it after a stale block does not recompile.
     """
     lim = 0.5 * skin
 
@@ -156,9 +158,9 @@ def run_blocks(state: State, chute: Chute, law: Law, protocol, time_unit, observ
         st, stale = carry
         if schedule == "fixed":
             st = _rebuild_state(st, chute, skin)
-            st, _ = lax.scan(step_fixed, st, None, length=block_steps)
+            st = lax.fori_loop(0, block_steps, lambda i, s: step_fixed(s, i)[0], st)
         else:
-            st, _ = lax.scan(step_cond, st, None, length=block_steps)
+            st = lax.fori_loop(0, block_steps, lambda i, s: step_cond(s, i)[0], st)
         stale = stale | (max_displacement(st.pos, st.contacts.ref_pos, chute.lx) > lim)
         return (st, stale), observe(st, chute)
 
@@ -195,10 +197,11 @@ def energy(state: State, chute: Chute, law: Law, theta):
     return ke + pe + ee + eb
 
 
-run_blocks_jit = jax.jit(run_blocks, static_argnames=("observe", "n_blocks", "block_steps", "skin", "schedule"))
+run_blocks_jit = jax.jit(run_blocks, static_argnames=("observe", "n_blocks", "skin", "schedule"))
+initial_state_jit = jax.jit(initial_state, static_argnames=("time_unit",))
 
 
-@partial(jax.jit, static_argnames=("observe", "n_blocks", "block_steps", "skin", "schedule"))
+@partial(jax.jit, static_argnames=("observe", "n_blocks", "skin", "schedule"))
 def run_blocks_batch(state, chute, law, protocol, time_unit, observe, *, n_blocks, block_steps, skin,
                      schedule="fixed"):
     """:func:`run_blocks` vmapped over a leading batch axis of state, chute, law and protocol."""

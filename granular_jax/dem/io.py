@@ -10,6 +10,7 @@ table capacities, plus ``meta`` (JSON: kind, all parameters, package version).
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import os
 import tempfile
@@ -47,7 +48,9 @@ def atomic_write(path: str, write) -> None:
 
 
 def save_state(path: str, sim: Sim, meta: dict, kind: str = "packing", extra: dict | None = None) -> None:
-    """Write a single-system Sim (state, grains, history, capacities) atomically."""
+    """Write a single-system Sim (state, grains, history, capacities) atomically; ``extra``
+    arrays are stored as ``x_<name>``, a running steady measurement (``sim.profile_sums``)
+    as ``ps_<field>`` (see :func:`profile_sums_from`)."""
     if sim.batched:
         raise ValueError("save_state takes a single system; save batch members one by one")
     st, c = sim.state, sim.state.contacts
@@ -61,6 +64,9 @@ def save_state(path: str, sim: Sim, meta: dict, kind: str = "packing", extra: di
     arrays = {kk: np.asarray(v) for kk, v in arrays.items()}
     for kk, v in (extra or {}).items():
         arrays["x_" + kk] = np.asarray(v)
+    if getattr(sim, "profile_sums", None) is not None:
+        for f in dataclasses.fields(sim.profile_sums):
+            arrays["ps_" + f.name] = np.asarray(getattr(sim.profile_sums, f.name))
     arrays["meta"] = np.array(json.dumps(meta))
 
     def w(tmp):
@@ -85,6 +91,14 @@ def read_npz(path: str):
         if key not in arrays:
             raise ValueError(f"packing: {path!r} lacks {key!r}")
     return arrays, meta
+
+
+def profile_sums_from(arrays: dict):
+    """The running steady-measurement sums stored by :func:`save_state`, or None."""
+    from .measure import ProfileSums
+    if "ps_mass" not in arrays:
+        return None
+    return ProfileSums(**{f.name: jnp.asarray(arrays["ps_" + f.name]) for f in dataclasses.fields(ProfileSums)})
 
 
 def law_from_meta(meta: dict, stiffness_scale=None, dt_over_tcol=None) -> Law:

@@ -148,6 +148,14 @@ def profile_sums(state, chute: Chute, law: Law, edges) -> ProfileSums:
 profile_sums_jit = jax.jit(profile_sums)
 
 
+@jax.jit
+def profile_sums_batch_jit(state, chute: Chute, law: Law, edges) -> ProfileSums:
+    """:func:`profile_sums` of every member of a batch, summed over members (an ensemble
+    average once :func:`profiles` divides by the snapshot count ``n``)."""
+    per = jax.vmap(profile_sums, in_axes=(0, 0, 0, None))(state, chute, law, edges)
+    return jax.tree_util.tree_map(lambda a: jnp.sum(a, axis=0), per)
+
+
 def add_sums(a: ProfileSums | None, b: ProfileSums) -> ProfileSums:
     return b if a is None else jax.tree_util.tree_map(jnp.add, a, b)
 
@@ -174,7 +182,6 @@ def profiles(s: ProfileSums, edges, lx: float, theta: float, d_mean: float = 1.0
         om = np.asarray(s.omega) / mass
         kin = np.asarray(s.kin)
         # fluctuations about the time-and-x averaged velocity of the bin
-        kxx = (kin[:, 0] - mass * u * u) / vol
         kxz = (kin[:, 1] - mass * u * wv) / vol
         kzz = (kin[:, 2] - mass * wv * wv) / vol
         c = np.asarray(s.contact) / vol[:, None]

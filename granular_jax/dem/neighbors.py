@@ -88,7 +88,10 @@ class Contacts(eqx.Module):
     nbrs: jax-md NeighborList, idx (N, K), pad value N; shear: (N, K) s of slot (i, idx[i,k]);
     r_sum, m_eff, r_j: (N, K) slot constants (R_i + R_j, 1/(1/m_i+1/m_j), R_j);
     bi, bk: (P,) base pairs (mobile i, base k), pad N; bshear: (P,); ref_pos: (N, 2) positions
-    at the last rebuild; overflow: sticky flag.
+    at the last rebuild; overflow: sticky flag; base_need: the most base pairs any rebuild
+    found (int32, running max), so that a base-table overflow is grown to what is needed
+    without inflating the grain table (jax-md's error code says which of its buffers
+    overflowed: see :func:`grown_capacities`).
     """
 
     nbrs: partition.NeighborList
@@ -101,6 +104,7 @@ class Contacts(eqx.Module):
     bshear: jnp.ndarray
     ref_pos: jnp.ndarray
     overflow: jnp.ndarray
+    base_need: jnp.ndarray
 
     @property
     def capacity(self) -> tuple[int, int]:
@@ -183,10 +187,12 @@ def rebuild(contacts: Contacts, pos, chute: Chute, skin: float) -> Contacts:
     bshear = match_sparse(contacts.bi, contacts.bk, contacts.bshear, bi, bk, chute.n)
     r_sum, m_eff, r_j = slot_constants(chute, nbrs.idx)
     overflow = contacts.overflow | (nbrs.did_buffer_overflow != 0) | (count > contacts.bi.shape[0])
-    return Contacts(nbrs, shear, r_sum, m_eff, r_j, bi, bk, bshear, pos, overflow)
+    need = jnp.maximum(contacts.base_need, count.astype(jnp.int32))
+    return Contacts(nbrs, shear, r_sum, m_eff, r_j, bi, bk, bshear, pos, overflow, need)
 
 
 _CELL_FNS: dict = {}
+_BUILD_FNS: dict = {}
 
 
 def allocate(pos, chute: Chute, skin: float, capacity_multiplier: float = 1.25, old: Contacts | None = None,
@@ -208,7 +214,7 @@ def allocate(pos, chute: Chute, skin: float, capacity_multiplier: float = 1.25, 
         nb_ = fns.allocate(posb[b])
         occ.append(nb_.max_occupancy)
         cells.append(nb_.cell_list_capacity)
-        ch = jax.tree_util.tree_map(lambda a: a[b], cb)
+        ch = jax.tree_util.tree_map(lambda a, b=b: a[b], cb)
         bcount.append(int(base_candidates(posb[b], ch, skin, 1)[2]))
     k = max(occ)
     p = int(max(bcount) * capacity_multiplier) + 4
@@ -227,7 +233,7 @@ def allocate(pos, chute: Chute, skin: float, capacity_multiplier: float = 1.25, 
 
     def build(p_, ch, old_c):
         nbrs = template.update(p_)
-        bi, bk, _ = base_candidates(p_, ch, skin, p)
+        bi, bk, cnt = base_candidates(p_, ch, skin, p)
         if old_c is None:
             shear = jnp.zeros(nbrs.idx.shape, dtype)
             bshear = jnp.zeros(bi.shape, dtype)
@@ -236,20 +242,56 @@ def allocate(pos, chute: Chute, skin: float, capacity_multiplier: float = 1.25, 
             shear = match_dense(old_idx, old_c.shear, nbrs.idx)
             bshear = match_sparse(old_c.bi, old_c.bk, old_c.bshear, bi, bk, ch.n)
         r_sum, m_eff, r_j = slot_constants(ch, nbrs.idx)
-        ovf = (nbrs.did_buffer_overflow != 0)
-        return Contacts(nbrs, shear, r_sum, m_eff, r_j, bi, bk, bshear, p_, ovf)
+        ovf = (nbrs.did_buffer_overflow != 0) | (cnt > p)
+        return Contacts(nbrs, shear, r_sum, m_eff, r_j, bi, bk, bshear, p_, ovf, cnt.astype(jnp.int32))
 
-    if batched:
-        if old is None:
-            out = jax.vmap(lambda p_, ch: build(p_, ch, None))(pos, chute)
+    # jitted (one compile per shape, not hundreds of eager op compiles); the template's
+    # static fields (capacities, cell-list function) are closed over, cached by key
+    key = (id(fns), int(k), int(c), int(p), float(skin), batched, old is None,
+           None if old is None else type(old).__name__)
+    run = _BUILD_FNS.get(key)
+    if run is None:
+        if batched:
+            run = jax.jit(jax.vmap(lambda p_, ch: build(p_, ch, None)) if old is None else jax.vmap(build))
         else:
-            out = jax.vmap(build)(pos, chute, old)
-    else:
-        out = build(pos, chute, old)
+            run = jax.jit((lambda p_, ch: build(p_, ch, None)) if old is None else build)
+        _BUILD_FNS[key] = run
+    out = run(pos, chute) if old is None else run(pos, chute, old)
     if check and bool(jnp.any(out.overflow)):
         raise RuntimeError("neighbour list allocation overflowed: this is a bug (capacities "
                            f"K={k}, cell={c})")
     return out, fns
+
+
+def grown_capacities(contacts: Contacts) -> tuple[int, int, int]:
+    """Capacities after an overflowed chunk (``contacts`` at its end): only the tables
+    that overflowed grow, the grain table and cell list by 1.25x (jax-md's error code bits
+    say which), the base table to 1.25x the most pairs any rebuild needed."""
+    k, p, c = capacities(contacts)
+    code = np.asarray(jax.device_get(contacts.nbrs.error.code))
+    need = int(np.max(np.asarray(jax.device_get(contacts.base_need))))
+    if np.any(code & partition.PEC.NEIGHBOR_LIST_OVERFLOW):
+        k = int(math.ceil(1.25 * k)) + 1
+    if np.any(code & partition.PEC.CELL_LIST_OVERFLOW):
+        c = int(math.ceil(1.25 * c)) + 1
+    if need > p:
+        p = int(math.ceil(1.25 * need)) + 4
+    return k, p, c
+
+
+DENSE_NUMBER_DENSITY = 1.0  # grains per d^2 in a dense +-20 % layer (measured: 7 neighbours in r < 1.5 d)
+
+
+def dense_capacities(chute: Chute, skin: float) -> tuple[int, int, int]:
+    """(K, P, cell capacity) that a dense layer needs, with jax-md's 1.25 margin: a floor
+    for runs that start loose (a pour), so that the compaction does not overflow and
+    reallocate (each new shape is a recompile)."""
+    r_cut = grain_cutoff(chute, skin)
+    k = int(math.ceil(1.25 * math.pi * r_cut**2 * DENSE_NUMBER_DENSITY))
+    p = int(math.ceil(2.5 * chute.n_base)) + 4
+    cell = max(chute.lx / max(1, int(chute.lx // r_cut)), r_cut)
+    c = int(math.ceil(1.25 * cell * cell * DENSE_NUMBER_DENSITY)) + 1
+    return min(k, chute.n - 1), p, c
 
 
 def capacities(contacts: Contacts) -> tuple[int, int, int]:
@@ -259,4 +301,4 @@ def capacities(contacts: Contacts) -> tuple[int, int, int]:
 
 
 __all__ = ["Contacts", "allocate", "rebuild", "match_dense", "match_sparse", "base_candidates",
-           "displacement_periodic_x", "grain_neighbor_fns", "capacities", "np"]
+           "displacement_periodic_x", "grain_neighbor_fns", "capacities", "grown_capacities", "dense_capacities"]

@@ -21,7 +21,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._checks import check_positive
-from .runs import Sim, advance, chunks_for, constant_angle, new_sim, series_si
+from .neighbors import dense_capacities
+from .runs import Sim, advance, constant_angle, new_sim, series_si
 from .system import Chute, Law, Units
 
 H_MIN = 4.0  # d: thinner layers are not a chute flow
@@ -101,7 +102,7 @@ def _run_stage(sim: Sim, theta_deg: float, duration_s: float, until=None, on_chu
                                     sim.state.torque, sim.state.contacts, jnp.zeros((), jnp.int32),
                                     sim.state.n_sliding)
     sim.series, sim.chunk = {}, 0
-    advance(sim, chunks_for(sim, duration_s), stop_when=until, on_chunk=on_chunk)
+    advance(sim, duration_s=duration_s, stop_when=until, on_chunk=on_chunk)
     return series_si(sim)
 
 
@@ -117,22 +118,36 @@ def at_rest(u_max_m_s):
     return f
 
 
+def pour(h: float, lx: float, seed: int, law: Law, units: Units, *, pour_s=0.4, polydispersity=0.2,
+         dtype=jnp.float64, on_chunk=None, log=print):
+    """The first stage of :func:`prepare` only: the random pour at theta = 0, until the
+    layer is nearly at rest (rms and surface velocity below 5 mm/s) or pour_s. Also a start
+    for steady runs, which need no 8 deg settling. Returns (sim, info)."""
+    chute, pos = build_chute(h, lx, seed, polydispersity, dtype=dtype)
+    rng = np.random.default_rng(seed + 1)
+    vel = jnp.asarray(np.where(np.arange(chute.n)[:, None] >= chute.n_base,
+                               rng.normal(0, 0.1, size=(chute.n, 2)), 0.0), dtype)
+    law = law.__class__(*[jnp.asarray(x, dtype)
+                          for x in (law.k_n, law.k_t, law.gamma_n, law.gamma_t, law.mu_p, law.dt)])
+    sim = new_sim(pos, vel, jnp.zeros(chute.n, dtype), chute, law, constant_angle(0.0), units,
+                  min_capacity=dense_capacities(chute, 0.3))
+    info = {}
+    s = _run_stage(sim, 0.0, pour_s, until=at_rest(5e-3), on_chunk=on_chunk)
+    info["pour_s"] = float(s["t"][-1])
+    log(f"poured: t = {info['pour_s']:.3f} s, z_max = {s['z_max'][-1] / units.length:.1f} d")
+    info.update(h=float(h), lx=float(lx), seed=int(seed), n_mobile=chute.n_mobile, n_base=chute.n_base)
+    return sim, info
+
+
 def prepare(h: float, lx: float, seed: int, law: Law, units: Units, *, pour_s=0.4, flow_s=1.0,
             settle_s=1.0, flow_deg=24.0, rest_deg=8.0, rest_u=1e-4, polydispersity=0.2, dtype=jnp.float64,
             on_chunk=None, log=print):
     """Pour (theta = 0, until at rest or pour_s), flow at ``flow_deg`` for flow_s, settle at
     ``rest_deg`` until the rms and surface velocities are below rest_u [m/s] (or settle_s).
-    Returns (sim, info) with the settled state in ``sim`` (its history kept)."""
-    chute, pos = build_chute(h, lx, seed, polydispersity, dtype=dtype)
-    rng = np.random.default_rng(seed + 1)
-    vel = jnp.asarray(np.where(np.arange(chute.n)[:, None] >= chute.n_base,
-                               rng.normal(0, 0.1, size=(chute.n, 2)), 0.0), dtype)
-    law = law.__class__(*[jnp.asarray(x, dtype) for x in (law.k_n, law.k_t, law.gamma_n, law.gamma_t, law.mu_p, law.dt)])
-    sim = new_sim(pos, vel, jnp.zeros(chute.n, dtype), chute, law, constant_angle(0.0), units)
-    info = {}
-    s = _run_stage(sim, 0.0, pour_s, until=at_rest(5e-3), on_chunk=on_chunk)
-    info["pour_s"] = float(s["t"][-1])
-    log(f"poured: t = {info['pour_s']:.3f} s, z_max = {s['z_max'][-1] / units.length:.1f} d")
+    Every stage runs for its simulated time (not a chunk count). Returns (sim, info) with
+    the settled state in ``sim`` (its history kept)."""
+    sim, info = pour(h, lx, seed, law, units, pour_s=pour_s, polydispersity=polydispersity, dtype=dtype,
+                     on_chunk=on_chunk, log=log)
     s = _run_stage(sim, flow_deg, flow_s, on_chunk=on_chunk)
     info["flow_s"] = float(s["t"][-1])
     info["flow_u_top_m_s"] = float(np.mean(s["u_top"][len(s["u_top"]) // 2:]))
@@ -141,6 +156,5 @@ def prepare(h: float, lx: float, seed: int, law: Law, units: Units, *, pour_s=0.
     info["settle_s"] = float(s["t"][-1])
     info["settled_u_top_m_s"] = float(s["u_top"][-1])
     log(f"settled at {rest_deg:g} deg: {info['settle_s']:.3f} s, u_top = {info['settled_u_top_m_s']:.2e} m/s")
-    info.update(h=float(h), lx=float(lx), seed=int(seed), n_mobile=chute.n_mobile, n_base=chute.n_base,
-                flow_deg=float(flow_deg), rest_deg=float(rest_deg))
+    info.update(flow_deg=float(flow_deg), rest_deg=float(rest_deg))
     return sim, info

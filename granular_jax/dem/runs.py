@@ -12,8 +12,8 @@ The driver advances a :class:`Sim` chunk by chunk (a chunk = ``blocks_per_chunk`
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
-import time as _time
 from typing import Callable
 
 import equinox as eqx
@@ -22,9 +22,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..protocol import STOP_U_DEM, START_U_T, Protocol
-from .integrate import State, initial_state, run_blocks_batch, run_blocks_jit
-from .measure import observe, profile_sums_jit, add_sums, profiles
-from .neighbors import allocate, capacities
+from .integrate import State, initial_state, initial_state_jit, run_blocks_batch, run_blocks_jit
+from .measure import add_sums, observe, profile_sums_batch_jit, profile_sums_jit, profiles
+from .neighbors import History, allocate, capacities, grown_capacities
 from .system import Chute, Law, Units
 
 
@@ -56,6 +56,7 @@ class Sim:
     chunk: int = 0
     series: dict = dataclasses.field(default_factory=dict)
     n_realloc: int = 0
+    profile_sums: object = None  # running ProfileSums of a steady measurement (checkpointed)
 
     @property
     def steps_per_chunk(self) -> int:
@@ -81,16 +82,22 @@ def new_sim(pos, vel, omega, chute: Chute, law: Law, protocol: Protocol, units: 
     batched = pos.ndim == 3
     contacts, _ = allocate(pos, chute, skin, old=history, min_capacity=min_capacity, exact=exact_capacity)
     tu = units.time
+    stp = jnp.asarray(step, jnp.int32)
     if batched:
-        st = jax.vmap(lambda p, v, w, c, ch, l, pr: initial_state(p, v, w, c, ch, l, pr, tu, step))(
-            pos, vel, omega, contacts, chute, law, protocol)
+        st = _initial_batch(pos, vel, omega, contacts, chute, law, protocol, stp, tu)
     else:
-        st = initial_state(pos, vel, omega, contacts, chute, law, protocol, tu, step)
+        st = initial_state_jit(pos, vel, omega, contacts, chute, law, protocol, tu, stp)
     if force is not None:
         st = eqx.tree_at(lambda s: (s.force, s.torque, s.n_sliding), st,
                          (jnp.asarray(force, pos.dtype), jnp.asarray(torque, pos.dtype),
                           jnp.asarray(n_sliding, jnp.int32)))
     return Sim(st, chute, law, protocol, units, skin, block_steps, blocks_per_chunk, schedule, batched)
+
+
+@functools.partial(jax.jit, static_argnames=("tu",))
+def _initial_batch(pos, vel, omega, contacts, chute, law, protocol, step, tu):
+    return jax.vmap(lambda p, v, w, c, ch, l, pr: initial_state(p, v, w, c, ch, l, pr, tu, step))(
+        pos, vel, omega, contacts, chute, law, protocol)
 
 
 def _blowup_message(sim: Sim, flags) -> str:
@@ -105,12 +112,30 @@ def _blowup_message(sim: Sim, flags) -> str:
             f"large for the stiffness?); the last good state is kept")
 
 
-def advance(sim: Sim, n_chunks: int, *, on_chunk: Callable | None = None,
-            stop_when: Callable | None = None) -> Sim:
-    """Run up to ``n_chunks`` chunks, in place. ``on_chunk(sim, series_chunk)`` after each good
-    chunk (checkpoints, progress); ``stop_when(sim) -> bool`` ends the loop early."""
+def _step0(sim: Sim) -> int:
+    return int(np.asarray(sim.state.step).reshape(-1)[0])
+
+
+def steps_for(sim: Sim, duration_s: float) -> int:
+    """Time steps in ``duration_s`` of simulated time (first member's dt)."""
+    dt_s = float(np.asarray(sim.law.dt).reshape(-1)[0]) * sim.units.time
+    return int(math.ceil(float(duration_s) / dt_s - 1e-9))
+
+
+def advance(sim: Sim, n_chunks: int | None = None, *, duration_s: float | None = None,
+            on_chunk: Callable | None = None, stop_when: Callable | None = None) -> Sim:
+    """Run ``n_chunks`` chunks, or (``duration_s``) chunks until the simulated time has grown
+    by at least duration_s: a chunk redone with shorter blocks is shorter, so a stage given
+    as a time is run by time, never by a chunk count. In place. ``on_chunk(sim,
+    series_chunk)`` after each good chunk (checkpoints, progress); ``stop_when(sim) -> bool``
+    ends the loop early."""
+    if (n_chunks is None) == (duration_s is None):
+        raise TypeError("advance: give exactly one of n_chunks and duration_s")
     tu = sim.units.time
-    for _ in range(int(n_chunks)):
+    target = None if duration_s is None else _step0(sim) + steps_for(sim, duration_s)
+    done_chunks = 0
+    while (target is None and done_chunks < int(n_chunks)) or (target is not None and _step0(sim) < target):
+        done_chunks += 1
         while True:
             kw = dict(observe=observe, n_blocks=sim.blocks_per_chunk, block_steps=sim.block_steps,
                       skin=sim.skin, schedule=sim.schedule)
@@ -118,8 +143,10 @@ def advance(sim: Sim, n_chunks: int, *, on_chunk: Callable | None = None,
             new, ser, flags = fn(sim.state, sim.chute, sim.law, sim.protocol, tu, **kw)
             flags = jax.device_get(flags)
             if np.any(flags["overflow"]):  # checked first: an overflowed chunk is not physics
-                k, p, c = capacities(sim.state.contacts)
-                grow = (int(math.ceil(1.25 * k)) + 1, int(math.ceil(1.25 * p)) + 2, int(math.ceil(1.25 * c)) + 1)
+                grow = grown_capacities(new.contacts)
+                if grow == capacities(sim.state.contacts):  # flagged but no bit set: grow all
+                    k, p, c = grow
+                    grow = (int(math.ceil(1.25 * k)) + 1, int(math.ceil(1.25 * p)) + 2, int(math.ceil(1.25 * c)) + 1)
                 contacts, _ = allocate(sim.state.pos, sim.chute, sim.skin, old=sim.state.contacts,
                                        min_capacity=grow)
                 sim.state = eqx.tree_at(lambda s: s.contacts, sim.state, contacts)
@@ -206,8 +233,7 @@ def ramp(sim: Sim, *, window_s=0.01, max_duration_s=60.0, on_chunk=None) -> dict
     def done(s):
         first, _, _ = detect(s, window_s)
         return bool(np.all(first >= 0)) or abs(s.theta_deg()) > 80
-    n = chunks_for(sim, max_duration_s)
-    advance(sim, n, on_chunk=on_chunk, stop_when=done)
+    advance(sim, duration_s=max_duration_s, on_chunk=on_chunk, stop_when=done)
     first, u_win, t = detect(sim, window_s)
     s = series_si(sim)
     th = s["theta"] if s["theta"].ndim == 2 else s["theta"][:, None]
@@ -216,30 +242,45 @@ def ramp(sim: Sim, *, window_s=0.01, max_duration_s=60.0, on_chunk=None) -> dict
 
 
 def steady_measure(sim: Sim, duration_s: float, *, transient_fraction=0.5, dz=1.0, on_chunk=None,
-                   window_start_block: int | None = None):
-    """Steady run: advance ``duration_s``; the last (1 - transient_fraction) of it is the
-    measurement window. Steady is judged by comparing the mean u_top of the two halves of the
-    window (``drift`` = relative difference; reported, < 0.05 called steady). Profiles are
-    coarse-grained over x and over snapshots taken after every chunk in the window.
-    Single system only (profiles); batches use :func:`ensemble_steady`."""
-    n = chunks_for(sim, duration_s)
-    n_tr = int(round(transient_fraction * n))
-    zmax = float(np.max(np.asarray(sim.state.pos[..., 1]))) + 6.0
-    edges = jnp.arange(0.0, zmax + dz, dz, dtype=sim.state.pos.dtype)
-    acc = {"sums": None}
-
-    start_chunk = sim.chunk
-    n_before = sum(len(v) for v in sim.series.get("u_top", []))
+                   window_start_block: int | None = None, sums=None, window_start_s: float | None = None):
+    """Steady run: advance ``duration_s`` of simulated time; the last (1 - transient_fraction)
+    of it is the measurement window. Steady is judged by comparing the mean u_top of the two
+    halves of the window (``drift`` = relative difference; reported, < 0.05 called steady).
+    Profiles are coarse-grained over x and over snapshots taken after every chunk that ends
+    in the window. ``window_start_s`` (simulated time of the window start, overriding
+    transient_fraction) and ``sums`` (profile sums accumulated so far, kept in
+    ``sim.profile_sums`` after every chunk for checkpoints) continue an interrupted
+    measurement exactly (resume: the window and the profiles then cover the whole run, not
+    only what follows the resume). ``window_start_block``: an explicit series index.
+    For a batch the u_top statistics are per member and the profiles are the ensemble
+    average over members (same L_x)."""
+    t_start = sim.time_s
+    t_window = t_start + transient_fraction * float(duration_s) if window_start_s is None else float(window_start_s)
+    # bins up to the escape bound lz - 3 (fixed by the chute, so that a resumed measurement
+    # has the same bins); empty bins above the layer are trimmed from the profiles
+    nbin = int(math.ceil((sim.chute.lz - 3.0) / dz))
+    edges = jnp.asarray(np.arange(nbin + 1) * dz, sim.state.pos.dtype)
+    acc = {"sums": sums}
+    n_before = 0 if window_start_s is not None else sum(len(v) for v in sim.series.get("u_top", []))
+    sim.profile_sums = sums
 
     def cb(s, ser):
-        if s.chunk > start_chunk + n_tr and not s.batched:
-            acc["sums"] = add_sums(acc["sums"], profile_sums_jit(s.state, s.chute, s.law, edges))
+        if s.time_s > t_window * (1 + 1e-12):
+            f = profile_sums_batch_jit if s.batched else profile_sums_jit
+            acc["sums"] = add_sums(acc["sums"], f(s.state, s.chute, s.law, edges))
+            s.profile_sums = acc["sums"]
         if on_chunk is not None:
             on_chunk(s, ser)
 
-    advance(sim, n, on_chunk=cb)
+    if duration_s > 0:
+        advance(sim, duration_s=duration_s, on_chunk=cb)
+    sim.profile_sums = None
     s = series_si(sim)
-    i0 = n_before + n_tr * sim.blocks_per_chunk if window_start_block is None else window_start_block
+    if window_start_block is None:
+        t_rec = s["t"][n_before:] if s["t"].ndim == 1 else s["t"][n_before:, 0]
+        i0 = n_before + int(np.searchsorted(t_rec, t_window * (1 + 1e-12), side="left"))
+    else:
+        i0 = window_start_block
     u = s["u_top"][i0:]
     half = len(u) // 2
     m1, m2 = u[:half].mean(axis=0), u[half:].mean(axis=0)
@@ -249,8 +290,84 @@ def steady_measure(sim: Sim, duration_s: float, *, transient_fraction=0.5, dz=1.
     res["steady"] = res["drift"] < 0.05
     if acc["sums"] is not None:
         theta = np.deg2rad(sim.theta_deg())
-        res["profiles"] = profiles(jax.device_get(acc["sums"]), np.asarray(edges), sim.chute.lx, theta)
+        res["sums"] = jax.device_get(acc["sums"])
+        pr = profiles(res["sums"], np.asarray(edges), sim.chute.lx, theta)
+        mass = np.asarray(res["sums"].mass)
+        occupied = np.nonzero(mass > 1e-9 * mass.max())[0]
+        keep = min(len(pr["z"]), (occupied[-1] + 2) if occupied.size else 1)
+        res["profiles"] = {k: v[:keep] for k, v in pr.items()}
     return res
+
+
+def stack_sims(sims, protocol: Protocol | None = None) -> Sim:
+    """Several single-system Sims with the same grain count (packings of different seeds:
+    the count depends on h and L_x only) as one vmapped batch, starting at step 0.
+
+    The box height becomes the largest member's (a static field), tables are reallocated
+    for the batch at the widest member's capacities, and each member's contact history is
+    carried over by pair. ``protocol``: one for all members (default: each member's own).
+    """
+    n = {s.chute.n for s in sims}
+    nb = {s.chute.n_base for s in sims}
+    lx = {s.chute.lx for s in sims}
+    if len(n) != 1 or len(nb) != 1 or len(lx) != 1 or any(s.batched for s in sims):
+        raise ValueError("stack_sims: members must be single systems with the same grain count, base and L_x")
+    n, nb, lx = n.pop(), nb.pop(), lx.pop()
+    lz = max(s.chute.lz for s in sims)
+    chutes = [Chute(s.chute.radius, s.chute.inv_mass, s.chute.inv_inertia, nb, lx, lz) for s in sims]
+    caps = [capacities(s.state.contacts) for s in sims]
+    k, p = max(c[0] for c in caps), max(c[1] for c in caps)
+
+    def pad(a, width, fill):
+        a = jnp.asarray(a)
+        extra = width - a.shape[-1]
+        return a if extra == 0 else jnp.concatenate(
+            [a, jnp.full(a.shape[:-1] + (extra,), fill, a.dtype)], axis=-1)
+
+    hist = stack_members([History(pad(s.state.contacts.nbrs.idx, k, n), pad(s.state.contacts.shear, k, 0),
+                                  pad(s.state.contacts.bi, p, n), pad(s.state.contacts.bk, p, n),
+                                  pad(s.state.contacts.bshear, p, 0)) for s in sims])
+    prot = stack_members([protocol if protocol is not None else s.protocol for s in sims])
+    st = [s.state for s in sims]
+    s0 = sims[0]
+    return new_sim(stack_members([x.pos for x in st]), stack_members([x.vel for x in st]),
+                   stack_members([x.omega for x in st]), stack_members(chutes), stack_members([s.law for s in sims]),
+                   prot, s0.units, skin=s0.skin, block_steps=min(s.block_steps for s in sims),
+                   blocks_per_chunk=s0.blocks_per_chunk, schedule=s0.schedule, history=hist,
+                   min_capacity=(k, p, max(c[2] for c in caps)))
+
+
+def _mean_std(x):
+    x = np.asarray(x, float)
+    ok = np.isfinite(x)
+    m = float(np.mean(x[ok])) if ok.any() else float("nan")
+    sd = float(np.std(x[ok], ddof=1)) if ok.sum() > 1 else float("nan")
+    return m, sd
+
+
+def ensemble_ramp(sims, protocol: Protocol, *, window_s=0.01, max_duration_s=60.0, on_chunk=None) -> dict:
+    """Start or stop runs of several packings (same grain count) as one vmapped batch (the
+    paper repeats every start run from 4 packings). Returns per-member ``theta_deg`` (NaN if
+    not detected), ``mean_deg`` and ``std_deg`` (sample standard deviation, ddof = 1, over
+    the detected members), ``detected`` and the batched ``sim``."""
+    batch = stack_sims(sims, protocol)
+    r = ramp(batch, window_s=window_s, max_duration_s=max_duration_s, on_chunk=on_chunk)
+    th = np.asarray(r["theta_detect_deg"], float)
+    m, sd = _mean_std(th)
+    return dict(theta_deg=th, mean_deg=m, std_deg=sd, detected=np.asarray(r["detected"]), sim=batch)
+
+
+def ensemble_steady(sims, theta_deg: float, duration_s: float, *, transient_fraction=0.5, on_chunk=None) -> dict:
+    """Steady runs of several packings at one angle as one vmapped batch: per-member u_top
+    over the window (the last 1 - transient_fraction of the run), its mean and sample
+    standard deviation over members [m/s], and each member's drift (see steady_measure)."""
+    batch = sims if isinstance(sims, Sim) else stack_sims(sims)
+    if not batch.batched:
+        raise ValueError("ensemble_steady: needs a batch (a list of Sims or a batched Sim)")
+    batch.protocol = stack_members([constant_angle(theta_deg)] * np.asarray(batch.state.step).shape[0])
+    r = steady_measure(batch, duration_s, transient_fraction=transient_fraction, on_chunk=on_chunk)
+    m, sd = _mean_std(r["u_top_m_s"])
+    return dict(r, mean_m_s=m, std_m_s=sd, sim=batch)
 
 
 def stack_members(items):
@@ -276,4 +393,5 @@ def bagnold_fit(z, u, h, z_base, lo=0.2, hi=0.8):
 
 
 __all__ = ["Sim", "new_sim", "advance", "ramp", "steady_measure", "series_si", "BlowUpError",
-           "constant_angle", "stack_members", "bagnold_fit", "START_U_T", "STOP_U_DEM"]
+           "constant_angle", "stack_members", "bagnold_fit", "stack_sims", "ensemble_ramp", "ensemble_steady",
+           "START_U_T", "STOP_U_DEM"]

@@ -1,6 +1,5 @@
 """A small prepared packing shared by the DEM tests (h = 8 d, L_x = 8 d, stiffness / 1000)."""
 
-import jax.numpy as jnp
 import pytest
 
 from granular_jax.params import Contact, Material

@@ -1,6 +1,7 @@
 """DEM command line: bad input exits 2 with one line and writes nothing; SIGKILL + resume
 reproduces the uninterrupted final state bit for bit."""
 
+import json
 import os
 import signal
 import subprocess
@@ -43,34 +44,53 @@ def test_run_bad_numbers_on_real_packing(small_packing, tmp_path, capsys):
         assert not (tmp_path / "r").exists()
 
 
-def _run(args, **kw):
+def _run(args, cache):
+    # a compilation cache shared by the three processes (the same programs): only the
+    # first compiles; cached executables are the very same code, so results are unchanged
+    env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=str(cache), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+               JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
     return subprocess.Popen([sys.executable, "-m", "granular_jax.dem.cli", *args], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, **kw)
+                            stderr=subprocess.PIPE, env=env)
+
+
+def _checkpoint_chunk(ck):
+    try:
+        with np.load(ck) as z:
+            return json.loads(str(z["meta"]))["chunk"]
+    except Exception:  # not written yet (the write is atomic: never half a file)
+        return -1
 
 
 def test_sigkill_and_resume_gives_the_same_final_state(small_packing, tmp_path):
+    """The interrupted run (a subprocess, a checkpoint after every chunk of 1000 steps) is
+    killed once a checkpoint lies in the steady window (the second half of 0.06 s = 14
+    chunks), and resumed in a new process; the uninterrupted run runs in this process
+    meanwhile (the same program on the same machine). Final state, time series and the
+    steady profiles (summed before and after the kill) must agree bit for bit."""
     path, _ = small_packing
     common = ["run", path, "--protocol", "steady", "--angle", "22", "--duration", "0.06", "--quiet"]
-    full = _run(common + ["--out", str(tmp_path / "full"), "--checkpoint-every", "1000"])
+    cache = tmp_path / "jax_cache"
     part_dir = tmp_path / "part"
-    part = _run(common + ["--out", str(part_dir), "--checkpoint-every", "1e-9"])
+    part = _run(common + ["--out", str(part_dir), "--checkpoint-every", "1e-9"], cache)
     ck = part_dir / "checkpoint.npz"
     t0 = time.time()
-    while not ck.exists() and time.time() - t0 < 120:
-        time.sleep(0.05)
-    assert ck.exists(), part.communicate()
-    time.sleep(0.5)  # let it get further than the first checkpoint
+    while _checkpoint_chunk(ck) < 9 and time.time() - t0 < 120 and part.poll() is None:
+        time.sleep(0.01)
     part.send_signal(signal.SIGKILL)
     part.wait()
+    assert 9 <= _checkpoint_chunk(ck) < 14, part.communicate()
     assert not (part_dir / "result.json").exists()  # really killed mid-run
-    res = _run(common + ["--out", str(part_dir), "--resume"])
+    res = _run(common + ["--out", str(part_dir), "--resume"], cache)
+    assert main(common + ["--out", str(tmp_path / "full"), "--checkpoint-every", "1000"]) == 0
     out, err = res.communicate(timeout=300)
     assert res.returncode == 0, err.decode()[-2000:]
-    out, err = full.communicate(timeout=300)
-    assert full.returncode == 0, err.decode()[-2000:]
     with np.load(tmp_path / "full" / "final.npz") as a, np.load(part_dir / "final.npz") as b:
         for k in ("pos", "vel", "omega", "force", "torque", "shear", "idx", "step"):
             np.testing.assert_array_equal(a[k], b[k], err_msg=k)
     ta = np.loadtxt(tmp_path / "full" / "timeseries.csv", delimiter=",", skiprows=1)
     tb = np.loadtxt(part_dir / "timeseries.csv", delimiter=",", skiprows=1)
     np.testing.assert_array_equal(ta, tb)
+    pa = np.loadtxt(tmp_path / "full" / "profiles.csv", delimiter=",", skiprows=1)
+    pb = np.loadtxt(part_dir / "profiles.csv", delimiter=",", skiprows=1)
+    assert pa.shape[0] > 5
+    np.testing.assert_array_equal(pa, pb)

@@ -8,8 +8,8 @@ import pytest
 from granular_jax.params import Contact, Material
 from granular_jax.dem.integrate import energy, initial_state, run_blocks_jit
 from granular_jax.dem.measure import observe, profile_sums_jit, add_sums, profiles
-from granular_jax.dem.neighbors import allocate, match_dense, rebuild
-from granular_jax.dem.runs import advance, constant_angle, new_sim, series_si, steady_measure
+from granular_jax.dem.neighbors import allocate, match_dense
+from granular_jax.dem.runs import advance, constant_angle, new_sim, series_si
 from granular_jax.dem.system import Chute, Law, Units
 from granular_jax.dem.io import load_sim
 
