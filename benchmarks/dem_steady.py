@@ -1,7 +1,7 @@
 """Steady chute flow on the small chute (L_x = 20 d, h = 20 d): u_top at 22 and 24 deg, its
 stiffness sensitivity and the Bagnold exponent of the 24 deg profile. Prints `key: value`.
 
-    python benchmarks/dem_steady.py [--duration 1.5] [--members 2] [--stiffness 1000]
+    python benchmarks/dem_steady.py [--duration 4] [--members 2] [--stiffness 1000]
         [--compare-stiffness 100] [--h 20] [--lx 20]
 
 Each member is poured (seed s, theta = 0) and then run at the angle, the members of one
@@ -12,7 +12,7 @@ the window of the within-run standard deviation of u_top (``_std_time``). The st
 sensitivity is member 0 at 24 deg re-run from the same pour at the second stiffness for the
 same simulated time. Bagnold: u(h) - u(z) = A (h - z)^p fitted in log-log over 20-80 % of
 the depth above the base (z_base = 1.5 d) on the ensemble profile at 24 deg, h the height
-where phi falls to half its bulk value (see :func:`surface_height`).
+where phi falls to half its bulk value (granular_jax.dem.measure.surface_height).
 """
 
 from __future__ import annotations
@@ -24,19 +24,9 @@ import time
 import jax
 
 
-def surface_height(z, phi):
-    """Height where phi falls to half its bulk (median over phi > 0.3, z > 3 d) value, linearly
-    interpolated between bin centres."""
-    import numpy as np
-    phi = np.nan_to_num(np.asarray(phi))
-    bulk = np.median(phi[(z > 3) & (phi > 0.3)])
-    i = np.nonzero(phi > 0.5 * bulk)[0][-1]
-    return float(z[i] + (phi[i] - 0.5 * bulk) / (phi[i] - phi[i + 1]) * (z[i + 1] - z[i]))
-
-
 def main(argv=None):
     ap = argparse.ArgumentParser()
-    ap.add_argument("--duration", type=float, default=1.5, help="simulated seconds per steady run")
+    ap.add_argument("--duration", type=float, default=4.0, help="simulated seconds per steady run")
     ap.add_argument("--members", type=int, default=2)
     ap.add_argument("--stiffness", type=float, default=1000.0)
     ap.add_argument("--compare-stiffness", type=float, default=100.0)
@@ -49,6 +39,7 @@ def main(argv=None):
     import numpy as np
 
     from granular_jax.params import Contact, Material
+    from granular_jax.dem.measure import surface_height
     from granular_jax.dem.prepare import pour
     from granular_jax.dem.runs import bagnold_fit, constant_angle, ensemble_steady, steady_measure
     from granular_jax.dem.system import Law, Units

@@ -200,3 +200,12 @@ def profiles(s: ProfileSums, edges, lx: float, theta: float, d_mean: float = 1.0
     return dict(z=zc, phi=phi, u=u, w=wv, omega=om, sigma_xz=sigma_xz, sigma_zz=sigma_zz,
                 sigma_xz_kinetic=-kxz, sigma_zz_kinetic=kzz, sigma_xz_contact=c[:, 1],
                 sigma_zz_contact=-c[:, 3], shear_rate=shear, I=inertial, mu=mu, weight_above=weight)
+
+
+def surface_height(z, phi) -> float:
+    """Free-surface height of a profile [d]: where phi falls to half its bulk value (median
+    of phi over bins with phi > 0.3 above z = 3 d), linearly interpolated between bins."""
+    z, phi = np.asarray(z, float), np.nan_to_num(np.asarray(phi, float))
+    bulk = np.median(phi[(z > 3) & (phi > 0.3)])
+    i = int(np.nonzero(phi > 0.5 * bulk)[0][-1])
+    return float(z[i] + (phi[i] - 0.5 * bulk) / (phi[i] - phi[i + 1]) * (z[i + 1] - z[i]))

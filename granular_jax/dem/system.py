@@ -7,6 +7,13 @@ paper Appendix A). Conversions to SI live in :class:`Units`.
 
 Geometry: x downslope (periodic, period ``lx``), z normal to the base (free top). Grains
 with index < ``n_base`` are the glued rough base (infinite mass: inverse mass 0).
+
+Float32 needs a stiffness_scale. At the Table I stiffness the static overlap under the
+weight of a 20 d layer is delta = 20 m g / k_n = 2.7e-7 d, while float32 resolves positions
+near z = 20 d only to 20 eps = 2.4e-6 d: the overlaps (hence the contact forces) would be
+rounding noise. With stiffness_scale = 100 the overlap is 2.7e-5 d (about 11 units of the
+last place), with 1000 it is 2.7e-4 d. Use float64 at full stiffness, float32 with
+stiffness_scale >= 100 (the CLI default).
 """
 
 from __future__ import annotations

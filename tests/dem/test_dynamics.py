@@ -169,13 +169,44 @@ def test_static_layer_sigma_zz_balances_weight(small_packing):
 
 
 def test_rest_at_8_deg_and_flow_at_24(small_packing):
-    path, _ = small_packing
+    """The settled layer stays at rest at 8 deg; at 24 deg the layer flows: checked on the
+    24 deg stage of the preparation (the poured layer, 0.2 s, mean u_top of its second
+    half). A settled h = 8 d layer is denser and its theta_start is above 24 deg (thin
+    layers start late: this packing stays at rest at 24 deg and flows at 26 deg), so
+    tilting the settled layer to 24 deg is not a flow test at this size."""
+    path, info = small_packing
+    assert info["flow_s"] >= 0.2 * (1 - 1e-9)  # a stage runs to its simulated time
+    assert info["flow_u_top_m_s"] > 0.05
     sim, _, _ = load_sim(path, protocol=constant_angle(8.0))
-    advance(sim, 45)
+    advance(sim, duration_s=0.2)
     s = series_si(sim)
-    assert s["t"][-1] > 0.2
+    assert s["t"][-1] >= 0.2 * (1 - 1e-9)
     assert np.abs(s["u_top"]).max() < 1e-3
-    sim, _, _ = load_sim(path, protocol=constant_angle(24.0))
-    advance(sim, 45)
-    s = series_si(sim)
-    assert s["u_top"][-20:].mean() > 0.05
+
+
+BAGNOLD_CASE = dict(h=20.0, lx=20.0, stiffness=1000.0, members=2, duration_s=4.0)
+BAGNOLD_TOL = 0.15  # on the exponent p (3/2 +- 0.15)
+
+
+@pytest.mark.slow
+def test_steady_profile_at_24_deg_is_bagnold():
+    """Steady flow at 24 deg on the small chute (h = 20 d, L_x = 20 d, stiffness / 1000, two
+    poured packings as one vmapped batch, 4 s; the window is the second half;
+    at 1.5 s the flow is still accelerating: drift 7-12 %, p = 1.28). Fit:
+    u(h) - u(z) = A (h - z)^p by least squares in log-log over the bulk, 20-80 % of the depth
+    above the base (z_base = 1.5 d), h where phi falls to half its bulk value, on the
+    ensemble profile. Bagnold: p = 3/2. The same case runs in benchmarks/dem_steady.py
+    (``bagnold_exponent_24deg_k1000``)."""
+    import copy
+    from granular_jax.dem.measure import surface_height
+    from granular_jax.dem.prepare import pour
+    from granular_jax.dem.runs import bagnold_fit, ensemble_steady
+    c = BAGNOLD_CASE
+    law = Law.from_si(Contact(), MAT, 0.1, c["stiffness"])
+    sims = [pour(c["h"], c["lx"], s, law, U, pour_s=0.4, log=lambda m: None)[0] for s in range(c["members"])]
+    r = ensemble_steady([copy.deepcopy(m) for m in sims], 24.0, c["duration_s"])
+    assert np.all(r["steady"]), r["drift"]
+    pr = r["profiles"]
+    p, _, r2 = bagnold_fit(pr["z"], pr["u"], surface_height(pr["z"], pr["phi"]), 1.5)
+    assert abs(p - 1.5) < BAGNOLD_TOL, p
+    assert r2 > 0.99
