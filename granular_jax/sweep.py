@@ -55,6 +55,11 @@ def _solve_sharded(cols, material, options, method, mesh):
     return f(cols, material)
 
 
+@jax.jit
+def _theta_start_qs_batch(h, u_t, mu_s, beta, material):
+    return jax.vmap(lambda h_, u_, m_, b_: theta_start_qs(h_, u_, Rheology(m_, b_), material))(h, u_t, mu_s, beta)
+
+
 def default_method() -> str:
     """``lax.map`` on CPUs (measured faster for mixed start/stop batches), ``vmap`` elsewhere."""
     return "map" if jax.default_backend() == "cpu" else "vmap"
@@ -186,8 +191,8 @@ def sweep(
         shape = (len(hs), len(rates), len(uts), len(mus), len(betas))
         ths = res["theta_deg"][mask].reshape(shape)
         det = res["detected"][mask].reshape(shape)
-        qs = np.rad2deg(np.asarray(jax.vmap(lambda h, u, m, b: theta_start_qs(h, u, Rheology(m, b), material))(
-            *[a.ravel() for a in np.meshgrid(hs * material.d, uts, mus, betas, indexing="ij")]))).reshape(
+        grid = [a.ravel() for a in np.meshgrid(hs * material.d, uts, mus, betas, indexing="ij")]
+        qs = np.rad2deg(np.asarray(_theta_start_qs_batch(*grid, material))).reshape(
             len(hs), len(uts), len(mus), len(betas))
         dims = ("h_over_d", "rate_deg_s", "u_t_m_s", "mu_s", "beta")
         data["theta_start"] = (dims, ths, dict(units="deg", long_name="starting angle (continuum, transient)"))
