@@ -35,7 +35,8 @@ def main():
     n = len(data["theta_deg"])
     print(f"measurements: {n} (n_cells {opt.n_cells})")
     for name, d in (("noiseless", data),
-                    ("noise0.2deg", dict(data, theta_deg=data["theta_deg"] + 0.2 * np.random.default_rng(1).normal(size=n),
+                    ("noise0.2deg", dict(data, theta_deg=data["theta_deg"]
+                                         + 0.2 * np.random.default_rng(1).normal(size=n),
                                          theta_std_deg=np.full(n, 0.2)))):
         t = time.perf_counter()
         r = debias(d, options=opt)

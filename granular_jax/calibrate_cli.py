@@ -115,7 +115,8 @@ def cmd_calibrate(args) -> int:
     d_row = np.where(np.isfinite(runs["d_m"]), runs["d_m"], d0)[rows]
     phi_row = np.where(np.isfinite(runs["phi"]), runs["phi"], phi0)[rows]
     std = runs["u_top_std_m_s"][rows]
-    steady = dict(angle_deg=runs["angle_deg"][rows], h_m=runs["h_over_d"][rows] * d_row, u_top_m_s=runs["u_top_m_s"][rows],
+    steady = dict(angle_deg=runs["angle_deg"][rows], h_m=runs["h_over_d"][rows] * d_row,
+                  u_top_m_s=runs["u_top_m_s"][rows],
                   d_m=d_row, phi=phi_row, sigma=std)
     loc = None
     if local is not None:

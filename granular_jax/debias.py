@@ -29,7 +29,6 @@ import math
 import os
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -289,7 +288,7 @@ def model_curves(result: DebiasResult, n_h: int = 12) -> dict:
     out = solve_batch({k: np.asarray(v) for k, v in cols.items()}, mat, result.options, progress=False)
     curves = {}
     rheo = Rheology(mu_s=result.mu_s, beta=result.beta)
-    for j, (prot, rate, ut, t0) in enumerate(keys):
+    for j, (prot, rate, ut, _theta0) in enumerate(keys):
         th = out["theta_deg"][j * n_h:(j + 1) * n_h]
         if prot == "start":
             qs = np.rad2deg(np.asarray(theta_start_qs(hs * d, ut, rheo, mat)))

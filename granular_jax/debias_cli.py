@@ -13,7 +13,8 @@ import time
 
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser("debias", help="infer mu_s, beta and the inertia-free angle from measured start/stop angles")
+    p = subparsers.add_parser("debias",
+                              help="infer mu_s, beta and the inertia-free angle from measured start/stop angles")
     p.add_argument("--data", required=True, help="angles.csv: h_m (or h_over_d,d_m), rate_deg_s, protocol, theta_deg, "
                    "u_t_m_s (start rows); optional theta_std_deg, phi, theta0_deg")
     p.add_argument("--out", required=True, help="output directory")

@@ -1,10 +1,8 @@
 """Executes notebooks/02_dem_chute.ipynb at its smallest size (GRANULAR_JAX_SMALL=1)."""
 
-import os
 import pathlib
 
 import nbformat
-import pytest
 from nbclient import NotebookClient
 
 NB = pathlib.Path(__file__).resolve().parents[1] / "notebooks" / "02_dem_chute.ipynb"
