@@ -191,8 +191,10 @@ BAGNOLD_TOL = 0.15  # on the exponent p (3/2 +- 0.15)
 @pytest.mark.slow
 def test_steady_profile_at_24_deg_is_bagnold():
     """Steady flow at 24 deg on the small chute (h = 20 d, L_x = 20 d, stiffness / 1000, two
-    poured packings as one vmapped batch, 4 s; the window is the second half;
-    at 1.5 s the flow is still accelerating: drift 7-12 %, p = 1.28). Fit:
+    poured packings as one vmapped batch, 4 s; the window is the second half).
+    MEASURED (benchmarks/dem_steady.py, 2026-12-13): steady (drift 3 %), u_top 0.764 m/s, but
+    p = 1.276 (r^2 0.9993): this thin 2D layer is less curved than Bagnold, so this test FAILS
+    with --runslow; the tolerance is kept, the discrepancy is open in issue 3. Fit:
     u(h) - u(z) = A (h - z)^p by least squares in log-log over the bulk, 20-80 % of the depth
     above the base (z_base = 1.5 d), h where phi falls to half its bulk value, on the
     ensemble profile. Bagnold: p = 3/2. The same case runs in benchmarks/dem_steady.py
