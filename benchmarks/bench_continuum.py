@@ -45,6 +45,7 @@ def main():
         tag = "" if method == "map" else "_vmap"
         if method == "map":
             print(f"solves: {n}")
+            per_solve_map_ms = 1e3 * second / n
         print(f"compile_s{tag}: {first - second:.2f}")
         print(f"sweep_compiled_s{tag}: {second:.3f}")
         print(f"per_solve_ms{tag}: {1e3 * second / n:.2f}")
@@ -65,7 +66,7 @@ def main():
         threshold_angle_numpy(h, p, r, 0.1 if p == "start" else 0.0)
     numpy_ms = 1e3 * (time.perf_counter() - t0) / len(ref_cases)
     print(f"numpy_implicit_per_solve_ms: {numpy_ms:.1f}")
-    print(f"speedup_vs_numpy: {numpy_ms / (1e3 * second / n):.0f}")
+    print(f"speedup_vs_numpy: {numpy_ms / per_solve_map_ms:.0f}")
 
     if not args.quick:
         exe = shutil.which("granular-jax")
