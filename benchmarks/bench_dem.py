@@ -67,10 +67,14 @@ def main(argv=None):
         n = max(1, a.steps // spc)
         advance(sim, 1)  # compile of the final shapes
         jax.block_until_ready(sim.state.pos)
-        t0 = time.perf_counter()
-        advance(sim, n)
-        jax.block_until_ready(sim.state.pos)
-        wall = time.perf_counter() - t0
+        for _attempt in range(4):  # a window with a reallocation times a recompile: redo it
+            before = sim.n_realloc
+            t0 = time.perf_counter()
+            advance(sim, n)
+            jax.block_until_ready(sim.state.pos)
+            wall = time.perf_counter() - t0
+            if sim.n_realloc == before:
+                break
         rate = n_mobile * n * spc / wall
         print(f"particle_steps_per_s_{label}: {rate:.4g}", flush=True)
         print(f"#   {label}: K={sim.state.contacts.capacity} block_steps={sim.block_steps} "
