@@ -13,12 +13,12 @@ import csv
 import dataclasses
 import json
 import os
-import tempfile
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..io import atomic_write
 from ..params import Contact, Material
 from .neighbors import History, capacities
 from .runs import Sim, constant_angle, new_sim
@@ -30,21 +30,6 @@ FORMAT = "granular_jax.dem/1"
 def _version() -> str:
     from .. import __version__
     return __version__
-
-
-def atomic_write(path: str, write) -> None:
-    """write(tmp_path) then rename onto ``path`` (a crash leaves the old file intact)."""
-    d = os.path.dirname(os.path.abspath(path)) or "."
-    fd, tmp = tempfile.mkstemp(dir=d, prefix=".tmp_", suffix=os.path.splitext(path)[1])
-    os.close(fd)
-    try:
-        write(tmp)
-        with open(tmp, "rb") as f:
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
 
 
 def save_state(path: str, sim: Sim, meta: dict, kind: str = "packing", extra: dict | None = None) -> None:
