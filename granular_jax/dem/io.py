@@ -14,11 +14,10 @@ import dataclasses
 import json
 import os
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..io import atomic_write
+from ..io import atomic_write, write_json  # noqa: F401  (write_json: result.json, NaN -> null)
 from ..params import Contact, Material
 from .neighbors import History, capacities
 from .runs import Sim, constant_angle, new_sim
@@ -163,22 +162,3 @@ def read_csv(path: str) -> dict:
     data = np.array(rows[1:], dtype=float) if len(rows) > 1 else np.zeros((0, len(keys)))
     return {k: data[:, i] for i, k in enumerate(keys)}
 
-
-def _jsonable(x):
-    if isinstance(x, dict):
-        return {k: _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, (np.ndarray, jax.Array)):
-        x = np.asarray(x)
-        return x.item() if x.ndim == 0 else x.tolist()
-    if isinstance(x, (np.floating, np.integer, np.bool_)):
-        return x.item()
-    return x
-
-
-def write_json(path: str, obj: dict) -> None:
-    def w(tmp):
-        with open(tmp, "w") as f:
-            json.dump(_jsonable(obj), f, indent=2, allow_nan=True)
-    atomic_write(path, w)
