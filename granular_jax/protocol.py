@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import equinox as eqx
 import jax.numpy as jnp
-import numpy as np
 
 from ._checks import check_nonnegative, check_positive, check_range
 
@@ -23,7 +22,6 @@ STOP_THETA0_DEG = 24.0
 START_U_T = 0.1  # m/s, paper Fig. 3
 STOP_U_CONTINUUM = 0.0  # m/s, the continuum arrests exactly
 STOP_U_DEM = 7e-4  # m/s, grains rattle (paper section II.D.2)
-PROTOCOLS = ("start", "stop")
 
 
 class Protocol(eqx.Module):
@@ -92,13 +90,3 @@ class Protocol(eqx.Module):
         a reversing layer gives > 0).
         """
         return jnp.where(self.is_stop > 0.5, self.u_threshold - u_top, u_top - self.u_threshold)
-
-    def detected(self, u_top):
-        """Boolean detection, as the DEM uses it between steps."""
-        c = self.crossing(u_top)
-        return jnp.where(self.is_stop > 0.5, c >= 0, c > 0)
-
-
-def theta_limit_deg(is_stop) -> np.ndarray:
-    """How far a ramp may go before giving up: 80 deg for start, -80 deg for stop."""
-    return np.where(np.asarray(is_stop) > 0.5, -80.0, 80.0)

@@ -12,7 +12,21 @@ def plot_run(run: str) -> list[str]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    import json
+
+    from ..io import atomic_write
+    from ..params import Material
     from .io import read_csv
+
+    def save(fig, path):
+        atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=120, format="png"))
+        plt.close(fig)
+
+    d = Material().d
+    res = os.path.join(run, "result.json")
+    if os.path.isfile(res):  # the grain size of the run, not the default
+        with open(res) as f:
+            d = float(json.load(f).get("packing_meta", {}).get("material", {}).get("d", d))
     ts = read_csv(os.path.join(run, "timeseries.csv"))
     out = []
     fig, ax = plt.subplots(1, 2, figsize=(9, 3.5))
@@ -24,13 +38,12 @@ def plot_run(run: str) -> list[str]:
     ax[1].set_ylabel("u_top [m/s]")
     fig.tight_layout()
     p = os.path.join(run, "u_top.png")
-    fig.savefig(p, dpi=120)
-    plt.close(fig)
+    save(fig, p)
     out.append(p)
     prof = os.path.join(run, "profiles.csv")
     if os.path.isfile(prof):
         pr = read_csv(prof)
-        z = pr["z_m"] / 0.75e-3
+        z = pr["z_m"] / d
         fig, ax = plt.subplots(1, 4, figsize=(13, 3.5), sharey=True)
         ax[0].plot(pr["u_m_s"], z)
         ax[0].set_xlabel("u [m/s]")
@@ -48,7 +61,6 @@ def plot_run(run: str) -> list[str]:
         ax[3].set_ylabel("mu")
         fig.tight_layout()
         p = os.path.join(run, "profiles.png")
-        fig.savefig(p, dpi=120)
-        plt.close(fig)
+        save(fig, p)
         out.append(p)
     return out
