@@ -158,15 +158,16 @@ def batch_sims(sims: list[Sim], protocols: list[Protocol] | None = None, history
         pos, vel, om, chute, law, prot, hist = jax.device_put((pos, vel, om, chute, law, prot, hist), sh)
     s0 = sims[0]
     return new_sim(pos, vel, om, chute, law, prot, s0.units, skin=s0.skin, block_steps=s0.block_steps,
-                   blocks_per_chunk=s0.blocks_per_chunk, schedule=s0.schedule, history=hist)
+                   blocks_per_chunk=s0.blocks_per_chunk, schedule=s0.schedule, history=hist,
+                   max_block_steps=s0.max_block_steps)
 
 
 def member(sim: Sim, i: int) -> Sim:
     """Member ``i`` of a batched sim as a single sim (same tables, history kept)."""
     take = lambda t: jax.tree_util.tree_map(lambda a: a[i], t)  # noqa: E731
     ch = take(sim.chute)
-    return Sim(take(sim.state), ch, take(sim.law), take(sim.protocol), sim.units, sim.skin, sim.block_steps,
-               sim.blocks_per_chunk, sim.schedule, False)
+    return dataclasses.replace(sim, state=take(sim.state), chute=ch, law=take(sim.law), protocol=take(sim.protocol),
+                               batched=False, series={}, profile_sums=None, chunk=0, n_realloc=0)
 
 
 def _reset(sim: Sim, protocol: Protocol) -> None:

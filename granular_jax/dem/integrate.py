@@ -9,8 +9,9 @@ One step (LAMMPS nve/sphere ordering; velocity-dependent forces use half-step ve
 Blocks: every block of ``block_steps`` steps starts with a rebuild of the neighbour tables
 (unconditional: under ``vmap`` a ``lax.cond`` rebuild would become a select and rebuild
 every step anyway; see benchmarks/bench_dem.py for the measurement). The skin must cover
-the motion within a block: a block whose grains moved more than skin/2 from the rebuild
-positions is reported ``stale`` and the driver redoes the chunk with shorter blocks.
+the motion within a block (:func:`motion_ratio`); a block that outgrew it is reported
+``stale`` and the driver redoes the chunk with shorter blocks, and lengthens them again
+when the motion leaves room.
 """
 
 from __future__ import annotations
@@ -123,10 +124,34 @@ def verlet_step(state: State, chute: Chute, law: Law, protocol, time_unit) -> St
     return State(pos, vel, omega, f, t, contacts, step, ns)
 
 
-def max_displacement(pos, ref_pos, lx):
+def motion_ratio(pos, ref_pos, chute: Chute, skin: float):
+    """How much of the skin the motion since the last rebuild used (> 1: tables stale).
+
+    Grain-grain (cutoff 2 R_max + skin): a pair missing from the table was >= 2 R_max + skin
+    apart, so it cannot touch while every grain stays within skin/2 of its rebuild position
+    shifted by one common displacement s (|dr_i - dr_j| <= |dr_i - s| + |dr_j - s| < skin).
+    s is the mid-range of the mobile displacements, which in a shear flow halves the bound of
+    the usual s = 0. Grain-base (reach R_i + R_k + skin, base fixed): a grain that can reach
+    the base must move less than skin; a grain whose rebuild height is 4 skin + R_max above
+    the base top would have to move 4 skin. Returns
+    max(max_i |dr_i - s| / (skin/2), max_i |dr_i| / (skin or 4 skin)) over mobile grains.
+    """
+    mob = chute.inv_mass > 0
     d = pos - ref_pos
-    dx = wrap_x(d[:, 0], lx)
-    return jnp.sqrt(jnp.max(dx * dx + d[:, 1] ** 2))
+    dx = wrap_x(d[:, 0], chute.lx)
+    dz = d[:, 1]
+
+    def mid(v):
+        return 0.5 * (jnp.max(jnp.where(mob, v, -jnp.inf)) + jnp.min(jnp.where(mob, v, jnp.inf)))
+
+    sx, sz = mid(dx), mid(dz)
+    rel = jnp.max(jnp.where(mob, (dx - sx) ** 2 + (dz - sz) ** 2, 0.0))
+    base_top = jnp.max(jnp.where(mob, -jnp.inf, ref_pos[:, 1] + chute.radius))
+    r_max = jnp.max(jnp.where(mob, chute.radius, 0.0))
+    near = ref_pos[:, 1] < base_top + r_max + 4.0 * skin
+    lim = jnp.where(near, skin, 4.0 * skin)
+    absr = jnp.max(jnp.where(mob, (dx * dx + dz * dz) / (lim * lim), 0.0))
+    return jnp.maximum(jnp.sqrt(rel) / (0.5 * skin), jnp.sqrt(absr))
 
 
 def _rebuild_state(state: State, chute: Chute, skin: float) -> State:
@@ -139,37 +164,37 @@ def run_blocks(state: State, chute: Chute, law: Law, protocol, time_unit, observ
 
     observe(state, chute) -> pytree of per-block observables (recorded after every block).
     schedule "fixed": rebuild at the start of each block; "cond": rebuild inside the step
-    whenever a grain moved more than skin/2 (jax-md's own criterion), for comparison.
-    Returns (state, series, flags) with flags = dict(overflow, stale, nonfinite, escaped).
+    whenever :func:`motion_ratio` exceeds 1 (jax-md's criterion, sharpened), for comparison.
+    Returns (state, series, flags) with flags = dict(overflow, stale, motion, nonfinite,
+    escaped); ``motion`` is the largest motion ratio of any block (stale: > 1).
     ``block_steps`` may be traced (a ``fori_loop`` bound): the jitted versions below take it
     as a dynamic argument, so halving it after a stale block does not recompile.
     """
-    lim = 0.5 * skin
-
     def step_fixed(st, _):
         return verlet_step(st, chute, law, protocol, time_unit), None
 
     def step_cond(st, _):
-        need = max_displacement(st.pos, st.contacts.ref_pos, chute.lx) > lim
+        need = motion_ratio(st.pos, st.contacts.ref_pos, chute, skin) > 1.0
         st = lax.cond(need, lambda s: _rebuild_state(s, chute, skin), lambda s: s, st)
         return verlet_step(st, chute, law, protocol, time_unit), None
 
     def block(carry, _):
-        st, stale = carry
+        st, motion = carry
         if schedule == "fixed":
             st = _rebuild_state(st, chute, skin)
             st = lax.fori_loop(0, block_steps, lambda i, s: step_fixed(s, i)[0], st)
         else:
             st = lax.fori_loop(0, block_steps, lambda i, s: step_cond(s, i)[0], st)
-        stale = stale | (max_displacement(st.pos, st.contacts.ref_pos, chute.lx) > lim)
-        return (st, stale), observe(st, chute)
+        motion = jnp.maximum(motion, motion_ratio(st.pos, st.contacts.ref_pos, chute, skin))
+        return (st, motion), observe(st, chute)
 
-    (state, stale), series = lax.scan(block, (state, jnp.zeros((), bool)), None, length=n_blocks)
+    (state, motion), series = lax.scan(block, (state, jnp.zeros((), state.pos.dtype)), None, length=n_blocks)
     mob = chute.inv_mass > 0
     z = state.pos[:, 1]
     flags = dict(
         overflow=state.contacts.overflow,
-        stale=stale,
+        stale=motion > 1.0,
+        motion=motion,
         nonfinite=~jnp.all(jnp.isfinite(state.pos)) | ~jnp.all(jnp.isfinite(state.vel)),
         escaped=jnp.any(mob & ((z < 0.0) | (z > chute.lz - 3.0))),
     )

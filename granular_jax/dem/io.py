@@ -41,6 +41,7 @@ def save_state(path: str, sim: Sim, meta: dict, kind: str = "packing", extra: di
     k, p, cc = capacities(c)
     meta = dict(meta, format=FORMAT, kind=kind, version=_version(), n_base=sim.chute.n_base, lx=sim.chute.lx,
                 lz=sim.chute.lz, capacities=[k, p, cc], block_steps=sim.block_steps, skin=sim.skin,
+                max_block_steps=sim.max_block_steps,
                 blocks_per_chunk=sim.blocks_per_chunk, chunk=sim.chunk)
     arrays = dict(pos=st.pos, vel=st.vel, omega=st.omega, force=st.force, torque=st.torque, step=st.step,
                   n_sliding=st.n_sliding, diameter=2 * sim.chute.radius, idx=c.nbrs.idx, shear=c.shear,
@@ -107,7 +108,7 @@ def load_sim(path: str, *, dtype=jnp.float64, protocol=None, stiffness_scale=Non
                    jnp.asarray(a["bk"]), jnp.asarray(a["bshear"], dtype))
     protocol = constant_angle(meta.get("rest_deg", 8.0)) if protocol is None else protocol
     kw = dict(skin=meta["skin"], block_steps=meta["block_steps"], blocks_per_chunk=meta["blocks_per_chunk"],
-              history=hist)
+              max_block_steps=meta.get("max_block_steps", 200), history=hist)
     if exact:
         kw.update(min_capacity=tuple(meta["capacities"]), exact_capacity=True, force=a["force"],
                   torque=a["torque"], n_sliding=a["n_sliding"], step=int(a["step"]))

@@ -4,7 +4,10 @@ The driver advances a :class:`Sim` chunk by chunk (a chunk = ``blocks_per_chunk`
 ``block_steps`` steps, one jitted call). After each chunk it checks, outside jit:
 - overflow of any neighbour table -> reallocate with 1.25x capacity from the state at the
   chunk start, carrying history by pair, and redo the chunk;
-- stale tables (a grain moved more than skin/2 within a block) -> halve block_steps, redo;
+- stale tables (motion since the rebuild beyond what the skin covers, see
+  :func:`granular_jax.dem.integrate.motion_ratio`) -> halve block_steps, redo; a chunk whose
+  blocks used less than ``GROW_BELOW`` of the skin doubles block_steps for the next chunk
+  (up to ``max_block_steps``), so a flow that slows down rebuilds less often again;
 - NaN/inf or grains leaving the domain -> :class:`BlowUpError` naming the likely cause; the
   state of the last good chunk is kept (``sim`` is not advanced) for the checkpoint.
 """
@@ -26,6 +29,9 @@ from .integrate import State, initial_state, initial_state_jit, run_blocks_batch
 from .measure import add_sums, observe, profile_sums_batch_jit, profile_sums_jit, profiles
 from .neighbors import History, allocate, capacities, grown_capacities
 from .system import Chute, Law, Units
+
+
+GROW_BELOW = 0.4  # motion ratio under which the next chunk runs blocks twice as long
 
 
 class BlowUpError(RuntimeError):
@@ -51,11 +57,13 @@ class Sim:
     skin: float = 0.3
     block_steps: int = 50
     blocks_per_chunk: int = 20
+    max_block_steps: int = 200  # bounds the spacing of the recorded series
     schedule: str = "fixed"
     batched: bool = False
     chunk: int = 0
     series: dict = dataclasses.field(default_factory=dict)
     n_realloc: int = 0
+    n_stale: int = 0  # chunks redone with shorter blocks
     profile_sums: object = None  # running ProfileSums of a steady measurement (checkpointed)
 
     @property
@@ -75,7 +83,7 @@ class Sim:
 
 
 def new_sim(pos, vel, omega, chute: Chute, law: Law, protocol: Protocol, units: Units, *, skin=0.3,
-            block_steps=50, blocks_per_chunk=20, schedule="fixed", history=None, step=0,
+            block_steps=50, blocks_per_chunk=20, schedule="fixed", history=None, step=0, max_block_steps=200,
             min_capacity=None, exact_capacity=False, force=None, torque=None, n_sliding=None) -> Sim:
     """Allocate the tables and evaluate forces. history: an old Contacts to carry springs
     from (pair-matched). force/torque/n_sliding: restore exactly (checkpoints)."""
@@ -91,7 +99,8 @@ def new_sim(pos, vel, omega, chute: Chute, law: Law, protocol: Protocol, units: 
         st = eqx.tree_at(lambda s: (s.force, s.torque, s.n_sliding), st,
                          (jnp.asarray(force, pos.dtype), jnp.asarray(torque, pos.dtype),
                           jnp.asarray(n_sliding, jnp.int32)))
-    return Sim(st, chute, law, protocol, units, skin, block_steps, blocks_per_chunk, schedule, batched)
+    return Sim(st, chute, law, protocol, units, skin=skin, block_steps=block_steps, blocks_per_chunk=blocks_per_chunk,
+               max_block_steps=max(block_steps, max_block_steps), schedule=schedule, batched=batched)
 
 
 @functools.partial(jax.jit, static_argnames=("tu",))
@@ -156,12 +165,15 @@ def advance(sim: Sim, n_chunks: int | None = None, *, duration_s: float | None =
                 if sim.block_steps <= 1:
                     raise BlowUpError("grains move more than skin/2 in one step: blow-up or skin too small")
                 sim.block_steps = max(1, sim.block_steps // 2)
+                sim.n_stale += 1
                 continue
             if np.any(flags["nonfinite"]) or np.any(flags["escaped"]):
                 raise BlowUpError(_blowup_message(sim, flags))
             break
         sim.state = new
         sim.chunk += 1
+        if float(np.max(flags["motion"])) < GROW_BELOW and sim.block_steps < sim.max_block_steps:
+            sim.block_steps = min(2 * sim.block_steps, sim.max_block_steps)
         ser = jax.device_get(ser)
         for key, val in ser.items():
             val = np.asarray(val)
@@ -194,15 +206,16 @@ def chunks_for(sim: Sim, duration_s: float) -> int:
     return max(1, int(math.ceil(duration_s / (dt_s * sim.steps_per_chunk))))
 
 
-def running_mean(x, n):
-    """Trailing mean over n samples (axis 0); first samples average what exists."""
+def running_mean(x, t, window):
+    """Trailing mean over the samples within ``window`` of each sample's time, t - window < t_k
+    <= t (axis 0; t: (n,) increasing sample times, possibly unevenly spaced)."""
     x = np.asarray(x, float)
-    c = np.cumsum(x, axis=0)
-    out = np.empty_like(c)
-    out[:n] = c[:n] / np.arange(1, min(n, len(x)) + 1).reshape((-1,) + (1,) * (x.ndim - 1))[: len(out[:n])]
-    if len(x) > n:
-        out[n:] = (c[n:] - c[:-n]) / n
-    return out
+    t = np.asarray(t, float)
+    c = np.concatenate([np.zeros((1,) + x.shape[1:]), np.cumsum(x, axis=0)])
+    lo = np.searchsorted(t, t - window, side="right")
+    lo = np.minimum(lo, np.arange(len(t)))
+    cnt = (np.arange(len(t)) + 1 - lo).reshape((-1,) + (1,) * (x.ndim - 1))
+    return (c[1:] - c[lo]) / cnt
 
 
 def detect(sim: Sim, window_s: float):
@@ -211,9 +224,7 @@ def detect(sim: Sim, window_s: float):
     if not s:
         return None
     t = s["t"]
-    dt_block = float(np.asarray(sim.law.dt).reshape(-1)[0]) * sim.units.time * sim.block_steps
-    nwin = max(1, int(round(window_s / dt_block)))
-    u = running_mean(s["u_top"], nwin)
+    u = running_mean(s["u_top"], t if t.ndim == 1 else t[:, 0], window_s)
     p = jax.tree_util.tree_map(np.asarray, sim.protocol)
     if sim.batched:
         thr, stop = p.u_threshold[None, :], p.is_stop[None, :] > 0.5
@@ -334,6 +345,7 @@ def stack_sims(sims, protocol: Protocol | None = None) -> Sim:
                    stack_members([x.omega for x in st]), stack_members(chutes), stack_members([s.law for s in sims]),
                    prot, s0.units, skin=s0.skin, block_steps=min(s.block_steps for s in sims),
                    blocks_per_chunk=s0.blocks_per_chunk, schedule=s0.schedule, history=hist,
+                   max_block_steps=s0.max_block_steps,
                    min_capacity=(k, p, max(c[2] for c in caps)))
 
 

@@ -1,7 +1,6 @@
 """DEM command line: bad input exits 2 with one line and writes nothing; SIGKILL + resume
 reproduces the uninterrupted final state bit for bit."""
 
-import json
 import os
 import signal
 import subprocess
@@ -53,32 +52,35 @@ def _run(args, cache):
                             stderr=subprocess.PIPE, env=env)
 
 
-def _checkpoint_chunk(ck):
+def _checkpoint_step(ck):
     try:
         with np.load(ck) as z:
-            return json.loads(str(z["meta"]))["chunk"]
+            return int(z["step"])
     except Exception:  # not written yet (the write is atomic: never half a file)
         return -1
 
 
 def test_sigkill_and_resume_gives_the_same_final_state(small_packing, tmp_path):
-    """The interrupted run (a subprocess, a checkpoint after every chunk of 1000 steps) is
-    killed once a checkpoint lies in the steady window (the second half of 0.06 s = 14
-    chunks), and resumed in a new process; the uninterrupted run runs in this process
+    """The interrupted run (a subprocess, a checkpoint after every chunk) is killed once a
+    checkpoint lies in the steady window (the second half of 0.06 s), and resumed in a new
+    process; the uninterrupted run runs in this process
     meanwhile (the same program on the same machine). Final state, time series and the
     steady profiles (summed before and after the kill) must agree bit for bit."""
     path, _ = small_packing
+    from granular_jax.dem.io import load_sim
+    from granular_jax.dem.runs import steps_for
+    total = steps_for(load_sim(path)[0], 0.06)
     common = ["run", path, "--protocol", "steady", "--angle", "22", "--duration", "0.06", "--quiet"]
     cache = tmp_path / "jax_cache"
     part_dir = tmp_path / "part"
     part = _run(common + ["--out", str(part_dir), "--checkpoint-every", "1e-9"], cache)
     ck = part_dir / "checkpoint.npz"
     t0 = time.time()
-    while _checkpoint_chunk(ck) < 9 and time.time() - t0 < 120 and part.poll() is None:
+    while _checkpoint_step(ck) < 0.6 * total and time.time() - t0 < 120 and part.poll() is None:
         time.sleep(0.01)
     part.send_signal(signal.SIGKILL)
     part.wait()
-    assert 9 <= _checkpoint_chunk(ck) < 14, part.communicate()
+    assert 0.6 * total <= _checkpoint_step(ck) < total, part.communicate()
     assert not (part_dir / "result.json").exists()  # really killed mid-run
     res = _run(common + ["--out", str(part_dir), "--resume"], cache)
     assert main(common + ["--out", str(tmp_path / "full"), "--checkpoint-every", "1000"]) == 0

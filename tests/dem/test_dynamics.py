@@ -31,7 +31,7 @@ def _collide(dt_ratio, n_phase=8):
     st = initial_state(pos, vel, jnp.zeros(2 * n_phase), c, ch, law, prot, U.time)
     nsteps = int(0.004 / law.dt)
     st, ser, fl = run_blocks_jit(st, ch, law, prot, U.time, observe, n_blocks=1, block_steps=nsteps, skin=0.3)
-    assert not any(bool(v) for v in fl.values())
+    assert not any(bool(fl[k]) for k in ("overflow", "stale", "nonfinite", "escaped"))
     v = np.asarray(st.vel[:, 0])
     return v[n_phase:] - v[:n_phase]  # e = -(u_j - u_i)_after / (u_j - u_i)_before, before = -1
 
@@ -70,7 +70,7 @@ def test_frictionless_elastic_gas_conserves_energy(dt_ratio):
     from granular_jax.dem.prepare import truncated_gaussian
     ch = Chute.build(np.concatenate([db, truncated_gaussian(rng, n)]), len(db), 12.0, 60.0)
     sim = new_sim(pos, vel, jnp.zeros(ch.n), ch, law, constant_angle(0.0), U, skin=0.5, block_steps=20,
-                  blocks_per_chunk=50)
+                  blocks_per_chunk=50, max_block_steps=20)  # 1000-step chunks
     e0 = float(energy(sim.state, ch, law, 0.0))
     es = []
     for _ in range(10):
@@ -135,7 +135,8 @@ def test_overflow_reallocates_and_redoes_the_chunk():
     vel = jnp.asarray(np.where(np.arange(ch.n)[:, None] >= ch.n_base, rng.normal(0, 0.3, (ch.n, 2)), 0.0))
     out = []
     for cap in (None, (20, 60, 12)):
-        sim = new_sim(pos, vel, jnp.zeros(ch.n), ch, law, constant_angle(0.0), U, min_capacity=cap)
+        sim = new_sim(pos, vel, jnp.zeros(ch.n), ch, law, constant_angle(0.0), U, min_capacity=cap,
+                      max_block_steps=50)  # 1000-step chunks
         if cap is None:
             c, _ = allocate(pos, ch, sim.skin, capacity_multiplier=1.0)
             sim.state = sim.state.__class__(sim.state.pos, sim.state.vel, sim.state.omega, sim.state.force,
