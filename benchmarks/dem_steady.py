@@ -10,9 +10,9 @@ mean u_top of its two halves must agree within 5 % (``drift``, printed per membe
 spread is the sample standard deviation over members (``_std_members``) and the mean over
 the window of the within-run standard deviation of u_top (``_std_time``). The stiffness
 sensitivity is member 0 at 24 deg re-run from the same pour at the second stiffness for the
-same simulated time. Bagnold: u(h) - u(z) = A (h - z)^p fitted in log-log over 20-80 % of
-the depth above the base (z_base = 1.5 d) on the ensemble profile at 24 deg, h the height
-where phi falls to half its bulk value (granular_jax.dem.measure.surface_height).
+same simulated time. Bagnold: u = u_s - A x^p over 20-80 % of the overburden depth x on the
+ensemble profile at 24 deg (granular_jax.dem.runs.bagnold_fit); --profile-out writes that
+profile as CSV (SI) so the fit can be redone.
 """
 
 from __future__ import annotations
@@ -34,12 +34,14 @@ def main(argv=None):
     ap.add_argument("--h", type=float, default=20.0)
     ap.add_argument("--lx", type=float, default=20.0)
     ap.add_argument("--skip-compare", action="store_true")
+    ap.add_argument("--profile-out", default=None, help="write the 24 deg ensemble profile here (CSV)")
     a = ap.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
     import numpy as np
 
     from granular_jax.params import Contact, Material
     from granular_jax.dem.measure import surface_height
+    from granular_jax.io import write_csv
     from granular_jax.dem.prepare import pour
     from granular_jax.dem.runs import bagnold_fit, constant_angle, ensemble_steady, steady_measure
     from granular_jax.dem.system import Law, Units
@@ -71,10 +73,15 @@ def main(argv=None):
         if ang == 24.0:
             pr = r["profiles"]
             hs = surface_height(pr["z"], pr["phi"])
-            p, amp, r2 = bagnold_fit(pr["z"], pr["u"], hs, 1.5)
-            print(f"bagnold_exponent_24deg_k{tag}: {p:.3f}")
-            print(f"bagnold_r2_24deg_k{tag}: {r2:.4f}")
+            f = bagnold_fit(pr["z"], pr["u"], pr["phi"], 1.5)
+            print(f"bagnold_exponent_24deg_k{tag}: {f['p']:.3f}")
+            print(f"bagnold_r2_24deg_k{tag}: {f['r2']:.4f}")
+            print(f"bagnold_depth_d: {f['H']:.2f}")
             print(f"bagnold_h_surface_d: {hs:.2f}")
+            if a.profile_out:
+                write_csv(a.profile_out, [dict(z_over_d=float(pr["z"][i]), u_m_s=float(pr["u"][i] * units.velocity),
+                                               phi=float(pr["phi"][i]), I=float(pr["I"][i]), mu=float(pr["mu"][i]))
+                                          for i in range(len(pr["z"]))])
             u_ref = float(np.atleast_1d(r["u_top_m_s"])[0])
     if not a.skip_compare and 24.0 in a.angles:
         t1 = time.time()

@@ -387,21 +387,52 @@ def stack_members(items):
     return jax.tree_util.tree_map(lambda *a: jnp.stack(a), *items)
 
 
-def bagnold_fit(z, u, h, z_base, lo=0.2, hi=0.8):
-    """Fit u(h) - u(z) = A (h - z)^p over the bulk (z_base + lo H < z < z_base + hi H,
-    H = h - z_base) by least squares in log-log; returns (p, A, r2). Bagnold: p = 3/2."""
-    z, u = np.asarray(z), np.asarray(u)
-    H = h - z_base
-    sel = (z > z_base + lo * H) & (z < z_base + hi * H) & np.isfinite(u)
-    u_h = np.interp(h, z[np.isfinite(u)], u[np.isfinite(u)])
-    y = u_h - u[sel]
-    x = h - z[sel]
-    ok = y > 0
-    lx, ly = np.log(x[ok]), np.log(y[ok])
-    p, la = np.polyfit(lx, ly, 1)
-    pred = p * lx + la
-    r2 = 1 - np.sum((ly - pred) ** 2) / np.sum((ly - ly.mean()) ** 2)
-    return float(p), float(np.exp(la)), float(r2)
+def bagnold_fit(z, u, phi, z_base=1.5, lo=0.2, hi=0.8, p_range=(0.3, 4.0)) -> dict:
+    """Fit the steady profile to u(z) = u_s - A x(z)^p over the bulk; Bagnold: p = 3/2.
+
+    z, u, phi: (n_bins,) bin centres [d], velocity, solid fraction of a coarse-grained profile
+    (uniform bins). x is the overburden depth, the mass above z in units of the bulk phi,
+    x(z_k) = dz (phi_k / 2 + sum_{j>k} phi_j) / phi_bulk (phi_bulk: median phi over bins with
+    phi > 0.3 above z_base + 1.5 d), so that p is the exponent of u against the pressure
+    P = rho phi_bulk g cos(theta) x that mu(I) relates it to (gamma_dot ~ sqrt(P) at constant I).
+    Unlike h - z it needs no surface height, and u_s is fitted rather than read at a surface,
+    so the dilute, fast top layer does not bend the fit. Bulk: lo H < x < hi H with H =
+    x(z_base), the depth of the layer above the base. Least squares in u: linear in (u_s, A)
+    for each p, p by a grid search refined by golden section over ``p_range``.
+    Returns dict(p, A, u_s, r2, H, n, x, fitted): r2 of u over the n fitted bins, x (n_bins,)
+    the depth of every bin, fitted (n_bins,) the bins used.
+    """
+    z, u, phi = (np.asarray(v, float) for v in (z, u, phi))
+    phi0 = np.nan_to_num(phi)
+    dz = float(np.median(np.diff(z)))
+    bulk = np.median(phi0[(z > z_base + 1.5) & (phi0 > 0.3)])
+    above = np.concatenate([np.cumsum(phi0[::-1])[::-1][1:], [0.0]])
+    x = dz * (0.5 * phi0 + above) / bulk
+    H = float(np.interp(z_base, z, x))
+    sel = (x > lo * H) & (x < hi * H) & np.isfinite(u)
+    xs, us = x[sel], u[sel]
+    if xs.size < 4:
+        raise ValueError(f"bagnold_fit: only {xs.size} bulk bins (need 4)")
+
+    def solve(p):
+        m = np.stack([np.ones_like(xs), -xs**p], 1)
+        coef, *_ = np.linalg.lstsq(m, us, rcond=None)
+        return coef, float(np.sum((m @ coef - us) ** 2))
+
+    grid = np.linspace(*p_range, 75)
+    k = int(np.argmin([solve(p)[1] for p in grid]))
+    a, b = grid[max(k - 1, 0)], grid[min(k + 1, len(grid) - 1)]
+    g = (np.sqrt(5) - 1) / 2
+    for _ in range(60):
+        c, d = b - g * (b - a), a + g * (b - a)
+        if solve(c)[1] < solve(d)[1]:
+            b = d
+        else:
+            a = c
+    p = 0.5 * (a + b)
+    (u_s, amp), sse = solve(p)
+    r2 = 1.0 - sse / float(np.sum((us - us.mean()) ** 2))
+    return dict(p=float(p), A=float(amp), u_s=float(u_s), r2=float(r2), H=H, n=int(xs.size), x=x, fitted=sel)
 
 
 __all__ = ["Sim", "new_sim", "advance", "ramp", "steady_measure", "series_si", "BlowUpError",

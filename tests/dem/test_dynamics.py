@@ -185,6 +185,24 @@ def test_rest_at_8_deg_and_flow_at_24(small_packing):
     assert np.abs(s["u_top"]).max() < 1e-3
 
 
+@pytest.mark.parametrize("p_true", [1.0, 1.5, 2.0])
+def test_bagnold_fit_recovers_the_exponent_through_a_dilute_surface(p_true):
+    """Synthetic profile: phi = 0.6 falling to 0 over ~1 d at z = 22 d (tanh), a slip
+    velocity, u = u_s - A X^p with X the exact overburden depth
+    X = (w/2) ln(1 + exp(-2 (z - c)/w)); the fit (midpoint-rule depth from the binned phi)
+    recovers p and u_s."""
+    from granular_jax.dem.runs import bagnold_fit
+    z = np.arange(0.5, 30.0, 1.0)
+    c, w = 22.0, 0.8
+    phi = np.where(z > 1.5, 0.3 * (1 - np.tanh((z - c) / w)), 0.0)
+    X = 0.5 * w * np.log1p(np.exp(-2 * (z - c) / w))
+    u = 1.2 - 0.9 * (X / 20.0) ** p_true
+    f = bagnold_fit(z, u, phi, z_base=1.5)
+    assert abs(f["p"] - p_true) < 0.02, f
+    assert abs(f["u_s"] - 1.2) < 0.01 and f["r2"] > 0.999
+    assert abs(f["H"] - np.sum(phi) / 0.6) < 1e-9  # all the mass lies above the base bin
+
+
 BAGNOLD_CASE = dict(h=20.0, lx=20.0, stiffness=1000.0, members=2, duration_s=4.0)
 BAGNOLD_TOL = 0.15  # on the exponent p (3/2 +- 0.15)
 
@@ -193,15 +211,10 @@ BAGNOLD_TOL = 0.15  # on the exponent p (3/2 +- 0.15)
 def test_steady_profile_at_24_deg_is_bagnold():
     """Steady flow at 24 deg on the small chute (h = 20 d, L_x = 20 d, stiffness / 1000, two
     poured packings as one vmapped batch, 4 s; the window is the second half).
-    MEASURED (benchmarks/dem_steady.py, 2026-12-13): steady (drift 3 %), u_top 0.764 m/s, but
-    p = 1.276 (r^2 0.9993): this thin 2D layer is less curved than Bagnold, so this test FAILS
-    with --runslow; the tolerance is kept, the discrepancy is open in issue 3. Fit:
-    u(h) - u(z) = A (h - z)^p by least squares in log-log over the bulk, 20-80 % of the depth
-    above the base (z_base = 1.5 d), h where phi falls to half its bulk value, on the
-    ensemble profile. Bagnold: p = 3/2. The same case runs in benchmarks/dem_steady.py
-    (``bagnold_exponent_24deg_k1000``)."""
+    Fit (:func:`granular_jax.dem.runs.bagnold_fit`): u = u_s - A x^p over 20-80 % of the
+    overburden depth x on the ensemble profile; Bagnold: p = 3/2. The same case runs in
+    benchmarks/dem_steady.py (``bagnold_exponent_24deg_k1000``)."""
     import copy
-    from granular_jax.dem.measure import surface_height
     from granular_jax.dem.prepare import pour
     from granular_jax.dem.runs import bagnold_fit, ensemble_steady
     c = BAGNOLD_CASE
@@ -210,6 +223,6 @@ def test_steady_profile_at_24_deg_is_bagnold():
     r = ensemble_steady([copy.deepcopy(m) for m in sims], 24.0, c["duration_s"])
     assert np.all(r["steady"]), r["drift"]
     pr = r["profiles"]
-    p, _, r2 = bagnold_fit(pr["z"], pr["u"], surface_height(pr["z"], pr["phi"]), 1.5)
-    assert abs(p - 1.5) < BAGNOLD_TOL, p
-    assert r2 > 0.99
+    f = bagnold_fit(pr["z"], pr["u"], pr["phi"], 1.5)
+    assert abs(f["p"] - 1.5) < BAGNOLD_TOL, f
+    assert f["r2"] > 0.99
