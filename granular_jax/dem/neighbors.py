@@ -217,7 +217,9 @@ def allocate(pos, chute: Chute, skin: float, capacity_multiplier: float = 1.25, 
         ch = jax.tree_util.tree_map(lambda a, b=b: a[b], cb)
         bcount.append(int(base_candidates(posb[b], ch, skin, 1)[2]))
     k = max(occ)
-    p = int(max(bcount) * capacity_multiplier) + 4
+    # the base table is small (a few pairs per base grain): size it for a dense first layer
+    # from the start, so that a layer compacting onto the base never reallocates (recompiles)
+    p = max(int(max(bcount) * capacity_multiplier) + 4, base_capacity(chute))
     c = max(cells)
     if min_capacity is not None:
         k, p, c = max(k, min_capacity[0]), max(p, min_capacity[1]), max(c, min_capacity[2])
@@ -282,13 +284,19 @@ def grown_capacities(contacts: Contacts) -> tuple[int, int, int]:
 DENSE_NUMBER_DENSITY = 1.0  # grains per d^2 in a dense +-20 % layer (measured: 7 neighbours in r < 1.5 d)
 
 
+def base_capacity(chute: Chute) -> int:
+    """Base-table slots for a dense layer on the base: 2.5 per base grain (a dense flowing
+    layer has 1.3-1.6 pairs within reach per base grain: benchmarks/bench_dem.py, L_x = 200 d)."""
+    return int(math.ceil(2.5 * chute.n_base)) + 4
+
+
 def dense_capacities(chute: Chute, skin: float) -> tuple[int, int, int]:
     """(K, P, cell capacity) that a dense layer needs, with jax-md's 1.25 margin: a floor
     for runs that start loose (a pour), so that the compaction does not overflow and
     reallocate (each new shape is a recompile)."""
     r_cut = grain_cutoff(chute, skin)
     k = int(math.ceil(1.25 * math.pi * r_cut**2 * DENSE_NUMBER_DENSITY))
-    p = int(math.ceil(2.5 * chute.n_base)) + 4
+    p = base_capacity(chute)
     cell = max(chute.lx / max(1, int(chute.lx // r_cut)), r_cut)
     c = int(math.ceil(1.25 * cell * cell * DENSE_NUMBER_DENSITY)) + 1
     return min(k, chute.n - 1), p, c
