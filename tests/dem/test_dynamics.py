@@ -212,7 +212,10 @@ def test_steady_profile_at_24_deg_is_bagnold():
     """Steady flow at 24 deg on the small chute (h = 20 d, L_x = 20 d, stiffness / 1000, two
     poured packings as one vmapped batch, 4 s; the window is the second half).
     Fit (:func:`granular_jax.dem.runs.bagnold_fit`): u = u_s - A x^p over 20-80 % of the
-    overburden depth x on the ensemble profile; Bagnold: p = 3/2. The same case runs in
+    overburden depth x on the ensemble profile; Bagnold: p = 3/2. MEASURED on this very case
+    (benchmarks/dem_steady.py, 2026-12-14): steady (drift 2 %), u_top 0.768 m/s, p = 1.424,
+    r^2 0.9999. (The earlier fit, log-log against h - z with u read at the half-phi surface,
+    gave 1.28 on the same flow: the dilute top layer, 2.5 d thick, bent it.) The same case runs in
     benchmarks/dem_steady.py (``bagnold_exponent_24deg_k1000``)."""
     import copy
     from granular_jax.dem.prepare import pour
