@@ -5,7 +5,9 @@ The DEM angles come as an ``angles.csv`` table, the same format the debias fit r
 rate_deg_s, theta_deg, u_t_m_s``); repeated packings are rows with the same protocol, h and rate.
 The continuum is swept on a fine h grid at the same rates and thresholds, with the rheology
 given (e.g. calibrated against DEM flow curves). Stop thresholds: the DEM's (7e-4 m/s in the
-paper) is used for the continuum too, so both detect the same event.
+paper) is used for the continuum too, so both detect the same event. The ramps' initial
+angles (``theta0_deg``, default 8 deg for start and 24 deg for stop rows) are the DEM's too:
+a start ramp tilted at once to above its quasi-static start angle flows from t = 0.
 """
 
 from __future__ import annotations
@@ -14,7 +16,17 @@ import numpy as np
 
 from .debias import read_angles
 from .params import Material, Rheology
+from .protocol import START_THETA0_DEG, STOP_THETA0_DEG
 from .sweep import sweep
+
+
+def ramp_origin(m: dict, protocol: str) -> float:
+    """The one initial angle [deg] of the table's ``protocol`` rows (an error if they differ)."""
+    sel = m["is_stop"] == (protocol == "stop")
+    th0 = np.unique(np.round(m["theta0_deg"][sel], 9))
+    if th0.size > 1:
+        raise ValueError(f"angles: the {protocol} rows must share one theta0_deg, got {th0.tolist()}")
+    return float(th0[0]) if th0.size else float("nan")
 
 
 def group_angles(m: dict) -> list[dict]:
@@ -52,8 +64,10 @@ def compare(angles_path: str, rheology: Rheology = Rheology(), material: Materia
     hs = np.unique(np.r_[np.linspace(4.0, 1.2 * hmax, 16), [g["h_over_d"] for g in groups]]) if h_grid is None \
         else np.asarray(h_grid, dtype=float)
     protocols = tuple(p for p, rows in (("start", starts), ("stop", stops)) if rows)
+    th0 = {p: ramp_origin(m, p) for p in protocols}
     ds = sweep(hs, rates, uts, protocols, mu_s=rheology.mu_s, beta=rheology.beta, u_stop=u_stop,
-               material=material, progress=progress)
+               material=material, progress=progress, start_theta0_deg=th0.get("start", START_THETA0_DEG),
+               stop_theta0_deg=th0.get("stop", STOP_THETA0_DEG))
     for g in groups:
         sel = dict(h_over_d=g["h_over_d"], rate_deg_s=g["rate_deg_s"])
         if g["protocol"] == "start":

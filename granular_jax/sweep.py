@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from ._checks import check_choice, check_nonnegative, check_positive
+from ._checks import check_choice, check_nonnegative, check_positive, check_range
 from .continuum.ramps import SolverOptions, threshold_angle
 from .params import Material, Rheology
 from .protocol import START_THETA0_DEG, STOP_THETA0_DEG, Protocol
@@ -136,15 +136,19 @@ def sweep(
     options: SolverOptions = SolverOptions(),
     method: str | None = None,
     progress: bool | None = None,
+    start_theta0_deg: float = START_THETA0_DEG,
+    stop_theta0_deg: float = STOP_THETA0_DEG,
 ):
     """theta_start and theta_stop on a grid; returns an ``xarray.Dataset``.
 
     h_over_d: thicknesses h/d; rate_deg_s: ramp rates |theta_dot| [deg/s] (> 0); u_t:
     start thresholds [m/s] (> 0); mu_s, beta: rheologies to sweep (default the paper's);
-    u_stop: stop threshold [m/s]. Variables: ``theta_start`` (h, rate, u_t, mu_s, beta),
-    ``theta_stop`` (h, rate, mu_s, beta), their quasi-static counterparts (eq 7 and
-    arctan mu_s), and ``h_c`` (rate) from eq 9 in both readings of the rate unit. Every
-    solve in the grid goes through one compiled, sharded call (:func:`solve_batch`).
+    u_stop: stop threshold [m/s]; start ramps begin at rest at start_theta0_deg, stop ramps
+    from steady flow at stop_theta0_deg (defaults: the paper's 8 and 24 deg). Variables:
+    ``theta_start`` (h, rate, u_t, mu_s, beta), ``theta_stop`` (h, rate, mu_s, beta), their
+    quasi-static counterparts (eq 7 and arctan mu_s), and ``h_c`` (rate) from eq 9 in both
+    readings of the rate unit. Every solve in the grid goes through one compiled, sharded call
+    (:func:`solve_batch`).
     """
     import xarray as xr
 
@@ -159,6 +163,8 @@ def sweep(
     check_positive("mu_s", mus)
     check_positive("beta", betas)
     check_nonnegative("u_stop", u_stop, "m/s")
+    check_range("start_theta0", start_theta0_deg, -90.0, 90.0, "deg")
+    check_range("stop_theta0", stop_theta0_deg, -90.0, 90.0, "deg")
     protocols = tuple(protocols)
     for p in protocols:
         check_choice("protocol", p, ("start", "stop"))
@@ -173,7 +179,7 @@ def sweep(
     is_stop = np.array([r[0] == "stop" for r in rows], dtype=float)
     cols = dict(
         h=np.array([hs[r[1]] for r in rows]) * float(material.d),
-        theta0=np.deg2rad(np.where(is_stop > 0, STOP_THETA0_DEG, START_THETA0_DEG)),
+        theta0=np.deg2rad(np.where(is_stop > 0, float(stop_theta0_deg), float(start_theta0_deg))),
         theta_dot=np.deg2rad(np.array([rates[r[2]] for r in rows])) * np.where(is_stop > 0, -1.0, 1.0),
         u_threshold=np.array([u_stop if r[3] is None else uts[r[3]] for r in rows]),
         is_stop=is_stop,
@@ -222,7 +228,8 @@ def sweep(
     ds["u_t_m_s"].attrs.update(units="m/s", long_name="start detection threshold u_t")
     ds.attrs.update(
         u_stop_m_s=float(u_stop), rho_kg_m3=float(material.rho), d_m=float(material.d), phi=float(material.phi),
-        g_m_s2=float(material.g), n_cells=options.n_cells, rtol=options.rtol, atol=options.atol,
+        g_m_s2=float(material.g), start_theta0_deg=float(start_theta0_deg), stop_theta0_deg=float(stop_theta0_deg),
+        n_cells=options.n_cells, rtol=options.rtol, atol=options.atol,
         solves=len(rows), wall_s=elapsed, devices=len(jax.devices()),
     )
     return ds

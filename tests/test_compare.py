@@ -31,6 +31,25 @@ def test_groups_and_continuum_angles(tmp_path):
     assert stop["theta_continuum_deg"] == pytest.approx(direct, abs=1e-6)
 
 
+def test_continuum_ramps_start_where_the_dem_ramps_did(tmp_path):
+    """theta0_deg of the table (start tilted at once to 18 deg, stop from steady flow at
+    25 deg) is used for the continuum ramps; rows of one protocol must share it."""
+    path = tmp_path / "angles.csv"
+    path.write_text("protocol,h_over_d,d_m,rate_deg_s,u_t_m_s,theta_deg,theta0_deg\n"
+                    "start,20,0.00075,10,0.1,19.5,18\nstop,20,0.00075,10,0.0007,12.0,25\n")
+    groups, _ = compare(str(path), h_grid=[20.0], progress=False)
+    h = 20 * 0.75e-3
+    for g, prot in ((groups[0], Protocol.make("start", 10.0, 0.1, 18.0)),
+                    (groups[1], Protocol.make("stop", 10.0, 7e-4, 25.0))):
+        assert g["theta_continuum_deg"] == pytest.approx(float(threshold_angle(h, prot).theta_deg), abs=1e-6)
+    default = float(threshold_angle(h, Protocol.make("start", 10.0, 0.1)).theta_deg)
+    assert abs(groups[0]["theta_continuum_deg"] - default) > 0.1  # the origin matters here
+    path.write_text("protocol,h_over_d,d_m,rate_deg_s,u_t_m_s,theta_deg,theta0_deg\n"
+                    "start,20,0.00075,10,0.1,19.5,18\nstart,20,0.00075,10,0.1,19.5,14\n")
+    with pytest.raises(ValueError, match="share one theta0_deg"):
+        compare(str(path), h_grid=[20.0], progress=False)
+
+
 def test_cli_bad_table_exits_2_and_writes_nothing(tmp_path, capsys):
     path = tmp_path / "angles.csv"
     path.write_text("protocol,h_over_d,d_m,rate_deg_s,theta_deg\nstart,20,0.00075,1,18\n")  # no u_t_m_s
