@@ -22,6 +22,9 @@ Optional: ``run`` (an identifier, integer or string) and anything else.
     mu       local friction sigma_xz / sigma_zz [-]
     phi      local 3D-equivalent solid fraction [-]
 
+Optional: ``steady`` (true/false): bins of runs that did not reach steady state are then
+left out of a local calibration, as their runs are left out of a steady one.
+
 phi is the continuum's volume fraction: the bulk density rho*phi is the grains' mass per
 unit area of the x-z plane divided by rho*d (the slab thickness of a monolayer is d). For
 monodisperse discs this is 2/3 of the area fraction (discs -> spheres of the same
@@ -115,14 +118,19 @@ def read_runs(path: str, min_points: int = 1) -> dict:
 
 def read_local(path: str, min_points: int = 1) -> dict:
     """Read and validate ``local.csv``; returns its columns plus ``valid``: finite I >= 0
-    and finite mu (the bins a local calibration uses)."""
+    and finite mu, and steady where the table has a ``steady`` column (the bins a local
+    calibration uses)."""
     cols = _read(path, LOCAL_COLUMNS)
     _numeric(path, cols, ("z_over_d", "I", "mu", "phi"))
     valid = np.isfinite(cols["I"]) & np.isfinite(cols["mu"]) & (cols["I"] >= 0)
+    if "steady" in cols:
+        cols["steady"] = _bool_column(path, "steady", cols["steady"])
+        valid &= cols["steady"]
     cols["valid"] = valid
     n = int(valid.sum())
     if n == 0:
-        raise ValueError(f"{path}: no depth bins with finite I >= 0 and mu")
+        raise ValueError(f"{path}: no depth bins with finite I >= 0 and mu"
+                         + (" from steady runs" if "steady" in cols else ""))
     if n < min_points:
         raise ValueError(f"{path}: {n} valid depth bin(s), fewer than the {min_points} parameters to fit")
     return cols

@@ -34,6 +34,16 @@ def test_flags_and_zero_velocity_not_used(tmp_path):
     np.testing.assert_array_equal(read_runs(str(p))["flowing"], [False, False, True, True])
 
 
+def test_local_bins_of_unsteady_runs_not_used(tmp_path):
+    q = tmp_path / "local.csv"
+    write_local(str(q), dict(run=[0, 0, 1], z_over_d=[1.0, 2.0, 1.0], I=[0.1, 0.2, 0.3], mu=[0.3, 0.4, 0.5],
+                             phi=[0.5, 0.5, 0.5], steady=[True, True, False]))
+    np.testing.assert_array_equal(read_local(str(q))["valid"], [True, True, False])
+    write_local(str(q), dict(run=[1], z_over_d=[1.0], I=[0.3], mu=[0.5], phi=[0.5], steady=[False]))
+    with pytest.raises(ValueError, match="from steady runs"):
+        read_local(str(q))
+
+
 @pytest.mark.parametrize("case, message", [
     ("missing", "missing column(s) u_top_std_m_s"),
     ("noflow", "no flowing steady runs"),
