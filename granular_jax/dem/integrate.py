@@ -52,23 +52,28 @@ def gravity_vector(theta, dtype):
 
 
 def forces(pos, vel, omega, contacts: Contacts, chute: Chute, law: Law, gvec):
-    """Total force (N, 2), torque (N,), new history (N,K), (P,) and number of sliding contacts."""
+    """Total force (N, 2), torque (N,), new history (N,K), (P,) and number of sliding contacts.
+
+    The grain-grain slots are evaluated slot-major, (K, N): the sums over a grain's K
+    neighbours then run over the leading axis, which XLA vectorises along N (row sums over a
+    short minor axis of length K do not vectorise: twice the time on a CPU)."""
     n = chute.n
     rad = chute.radius
     idx = contacts.nbrs.idx
     packed = jnp.concatenate([pos, vel, omega[:, None]], axis=1)
-    pj = packed[idx]
-    valid = idx < n
-    dx = wrap_x(pj[..., 0] - pos[:, 0:1], chute.lx)
-    dz = pj[..., 1] - pos[:, 1:2]
-    dux = pj[..., 2] - vel[:, 0:1]
-    duz = pj[..., 3] - vel[:, 1:2]
-    w_sum = (rad * omega)[:, None] + contacts.r_j * pj[..., 4]
-    fx, fz, ft, shear, _, slide = contact_forces(dx, dz, dux, duz, w_sum, contacts.r_sum, contacts.m_eff,
-                                                 contacts.shear, valid, law)
-    fxs = jnp.sum(fx, axis=1)
-    fzs = jnp.sum(fz, axis=1)
-    fts = jnp.sum(ft, axis=1)
+    pj = jnp.swapaxes(jnp.moveaxis(packed[idx], 2, 0), 1, 2)  # (5, K, N)
+    valid = idx.T < n
+    dx = wrap_x(pj[0] - pos[None, :, 0], chute.lx)
+    dz = pj[1] - pos[None, :, 1]
+    dux = pj[2] - vel[None, :, 0]
+    duz = pj[3] - vel[None, :, 1]
+    w_sum = (rad * omega)[None, :] + contacts.r_j.T * pj[4]
+    fx, fz, ft, shear, _, slide = contact_forces(dx, dz, dux, duz, w_sum, contacts.r_sum.T, contacts.m_eff.T,
+                                                 contacts.shear.T, valid, law)
+    shear = shear.T
+    fxs = jnp.sum(fx, axis=0)
+    fzs = jnp.sum(fz, axis=0)
+    fts = jnp.sum(ft, axis=0)
     # grain-base pairs (sparse, scatter-add onto the mobile grain)
     bi, bk = contacts.bi, contacts.bk
     bvalid = bi < n
