@@ -60,14 +60,13 @@ def forces(pos, vel, omega, contacts: Contacts, chute: Chute, law: Law, gvec):
     n = chute.n
     rad = chute.radius
     idx = contacts.nbrs.idx
-    packed = jnp.concatenate([pos, vel, omega[:, None]], axis=1)
-    pj = jnp.swapaxes(jnp.moveaxis(packed[idx], 2, 0), 1, 2)  # (5, K, N)
-    valid = idx.T < n
-    dx = wrap_x(pj[0] - pos[None, :, 0], chute.lx)
-    dz = pj[1] - pos[None, :, 1]
-    dux = pj[2] - vel[None, :, 0]
-    duz = pj[3] - vel[None, :, 1]
-    w_sum = (rad * omega)[None, :] + contacts.r_j.T * pj[4]
+    idx_t = idx.T  # (K, N): each field gathered straight into the slot-major layout
+    valid = idx_t < n
+    dx = wrap_x(pos[:, 0][idx_t] - pos[None, :, 0], chute.lx)
+    dz = pos[:, 1][idx_t] - pos[None, :, 1]
+    dux = vel[:, 0][idx_t] - vel[None, :, 0]
+    duz = vel[:, 1][idx_t] - vel[None, :, 1]
+    w_sum = (rad * omega)[None, :] + contacts.r_j.T * omega[idx_t]
     fx, fz, ft, shear, _, slide = contact_forces(dx, dz, dux, duz, w_sum, contacts.r_sum.T, contacts.m_eff.T,
                                                  contacts.shear.T, valid, law)
     shear = shear.T
@@ -77,7 +76,7 @@ def forces(pos, vel, omega, contacts: Contacts, chute: Chute, law: Law, gvec):
     # grain-base pairs (sparse, scatter-add onto the mobile grain)
     bi, bk = contacts.bi, contacts.bk
     bvalid = bi < n
-    pb = packed[bi]
+    pb = jnp.concatenate([pos, vel, omega[:, None]], axis=1)[bi]
     rk = pos[bk]
     dxb = wrap_x(rk[:, 0] - pb[:, 0], chute.lx)
     dzb = rk[:, 1] - pb[:, 1]
