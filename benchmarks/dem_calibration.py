@@ -8,7 +8,9 @@ Defaults are sized for a shared 2-core CPU (about 30 minutes at ~1.5e5 particle-
 L_x = 20 d (40 d is --lx 40, about twice the time), h = 20 and 30 d, three angles 21-26 deg,
 two packings, stiffness / 3e4 (E/p about 80 at the base of the thickest layer), 0.3 s per
 ladder step (0.6 s for the top angle), ramps at 30 and 60 deg/s (start from rest at 18 deg).
-Nothing is tuned towards the paper's mu_s = 0.274, beta = 0.93.
+Nothing is tuned towards the paper's mu_s = 0.274, beta = 0.93. These defaults are short of
+steady; the steady calibration in the README (L_x = 40 d, stiffness / 1e4, 1.5 s per angle) and
+its commands are in docs/dem_calibration/README.md.
 """
 
 from __future__ import annotations
