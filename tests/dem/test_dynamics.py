@@ -214,9 +214,9 @@ def test_steady_profile_at_24_deg_is_bagnold():
     Fit (:func:`granular_jax.dem.runs.bagnold_fit`): u = u_s - A x^p over 20-80 % of the
     overburden depth x on the ensemble profile; Bagnold: p = 3/2. MEASURED on this very case
     (benchmarks/dem_steady.py, 2026-12-14): steady (drift 2 %), u_top 0.768 m/s, p = 1.424,
-    r^2 0.9999; the test passes with --runslow (6 min). (The earlier fit, log-log against h - z with u read at the half-phi surface,
-    gives 1.27 on this same profile: the dilute top layer moves 0.03 m/s faster than the
-    fitted u_s and bent it.) The same case runs in
+    r^2 0.9999; the test passes with --runslow (6 min). (The earlier fit, log-log against
+    h - z with u read at the half-phi surface, gives 1.27 on this same profile: the dilute
+    top layer moves 0.03 m/s faster than the fitted u_s and bent it.) The same case runs in
     benchmarks/dem_steady.py (``bagnold_exponent_24deg_k1000``)."""
     import copy
     from granular_jax.dem.prepare import pour
