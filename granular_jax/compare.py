@@ -21,12 +21,13 @@ from .sweep import sweep
 
 
 def ramp_origin(m: dict, protocol: str) -> float:
-    """The one initial angle [deg] of the table's ``protocol`` rows (an error if they differ)."""
+    """The one initial angle [deg] of the table's ``protocol`` rows (some exist; an error if
+    they differ)."""
     sel = m["is_stop"] == (protocol == "stop")
     th0 = np.unique(np.round(m["theta0_deg"][sel], 9))
     if th0.size > 1:
         raise ValueError(f"angles: the {protocol} rows must share one theta0_deg, got {th0.tolist()}")
-    return float(th0[0]) if th0.size else float("nan")
+    return float(th0[0])
 
 
 def group_angles(m: dict) -> list[dict]:

@@ -20,7 +20,7 @@ import numpy as np
 from ..io import atomic_write, write_json  # noqa: F401  (write_json: result.json, NaN -> null)
 from ..params import Contact, Material
 from .neighbors import History, capacities
-from .runs import Sim, constant_angle, new_sim
+from .runs import MAX_BLOCK_STEPS, Sim, constant_angle, new_sim
 from .system import Chute, Law, Units
 
 FORMAT = "granular_jax.dem/1"
@@ -108,7 +108,7 @@ def load_sim(path: str, *, dtype=jnp.float64, protocol=None, stiffness_scale=Non
                    jnp.asarray(a["bk"]), jnp.asarray(a["bshear"], dtype))
     protocol = constant_angle(meta.get("rest_deg", 8.0)) if protocol is None else protocol
     kw = dict(skin=meta["skin"], block_steps=meta["block_steps"], blocks_per_chunk=meta["blocks_per_chunk"],
-              max_block_steps=meta.get("max_block_steps", 200), history=hist)
+              max_block_steps=meta.get("max_block_steps", MAX_BLOCK_STEPS), history=hist)
     if exact:
         kw.update(min_capacity=tuple(meta["capacities"]), exact_capacity=True, force=a["force"],
                   torque=a["torque"], n_sliding=a["n_sliding"], step=int(a["step"]))

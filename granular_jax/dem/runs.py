@@ -32,6 +32,7 @@ from .system import Chute, Law, Units
 
 
 GROW_BELOW = 0.4  # motion ratio under which the next chunk runs blocks twice as long
+MAX_BLOCK_STEPS = 200  # default cap on block_steps: bounds the spacing of the recorded series
 
 
 class BlowUpError(RuntimeError):
@@ -57,7 +58,7 @@ class Sim:
     skin: float = 0.3
     block_steps: int = 50
     blocks_per_chunk: int = 20
-    max_block_steps: int = 200  # bounds the spacing of the recorded series
+    max_block_steps: int = MAX_BLOCK_STEPS
     schedule: str = "fixed"
     batched: bool = False
     chunk: int = 0
@@ -83,8 +84,9 @@ class Sim:
 
 
 def new_sim(pos, vel, omega, chute: Chute, law: Law, protocol: Protocol, units: Units, *, skin=0.3,
-            block_steps=50, blocks_per_chunk=20, schedule="fixed", history=None, step=0, max_block_steps=200,
-            min_capacity=None, exact_capacity=False, force=None, torque=None, n_sliding=None) -> Sim:
+            block_steps=50, blocks_per_chunk=20, schedule="fixed", history=None, step=0,
+            max_block_steps=MAX_BLOCK_STEPS, min_capacity=None, exact_capacity=False, force=None, torque=None,
+            n_sliding=None) -> Sim:
     """Allocate the tables and evaluate forces. history: an old Contacts to carry springs
     from (pair-matched). force/torque/n_sliding: restore exactly (checkpoints)."""
     batched = pos.ndim == 3
