@@ -384,7 +384,7 @@ def steady_guess(angle_deg, h_m, u_top_m_s, d_m, phi, g=9.81) -> dict:
 
 
 def _transient_fn(params, row, options):
-    prot = Protocol(theta0=row["theta0"], theta_dot=row["theta_dot"], u_threshold=jnp.zeros(()), is_stop=row["is_stop"])
+    prot = Protocol.of(row)  # no threshold: the whole u_top(t) is compared
     mat = Material(rho=row["rho"], d=row["d"], phi=params.get("phi", row["phi"]), g=row["g"])
     u = surface_velocity(row["t"], row["h"], prot, Rheology(mu_s=params["mu_s"], beta=params["beta"]), mat, options)
     return (u - row["u"]) / row["sigma"]
@@ -424,7 +424,7 @@ def transient_term(series, material: Material = Material(), options: SolverOptio
         if not sig > 0:
             raise ValueError("a transient series has u_top identically zero: nothing to fit")
         rows.append(dict(t=tk, u=uk, h=float(s["h_m"]), theta0=float(prot.theta0), theta_dot=float(prot.theta_dot),
-                         is_stop=float(prot.is_stop), d=float(s.get("d_m", material.d)),
+                         u_threshold=0.0, is_stop=float(prot.is_stop), d=float(s.get("d_m", material.d)),
                          phi=float(s.get("phi", material.phi)), rho=float(material.rho), g=float(material.g),
                          sigma=sig))
     data = {k: jnp.asarray(np.stack([r[k] for r in rows])) for k in rows[0]}

@@ -16,7 +16,8 @@ threshold, arctan(mu_s) when it is 0), and the protocol bias is measured minus q
 
 Python::
 
-    from granular_jax.debias import debias, read_angles
+    from granular_jax.debias import debias
+    from granular_jax.tables import read_angles
     res = debias(read_angles("angles.csv"))
     print(res.mu_s, res.mu_s_stderr, res.theta_repose_deg, res.theta_repose_stderr_deg)
     res.rows  # per measurement: theta_model_deg, theta_qs_deg, bias_deg, residual_deg
@@ -34,86 +35,11 @@ import numpy as np
 
 from .calibrate import FitResult, Term, least_squares
 from .continuum.ramps import SolverOptions, threshold_angle
-from .io import read_csv
 from .params import Material, Rheology
-from .protocol import START_THETA0_DEG, STOP_THETA0_DEG, Protocol
+from .protocol import Protocol
 from .rheology import theta_start_qs
-
-REQUIRED = ("rate_deg_s", "protocol", "theta_deg")
-"""Required columns of angles.csv, plus h_m (or h_over_d with d_m) and u_t_m_s for start rows.
-Optional: theta_std_deg (> 0, weights), phi, theta0_deg, d_m (with h_m), u_t_m_s on stop rows
-(the stop threshold, default 0: arrest)."""
-
-
-def _col(cols, name, n, default=np.nan):
-    return np.asarray(cols[name], dtype=float) if name in cols else np.full(n, default, dtype=float)
-
-
-def validate_angles(cols: dict, source: str = "angles") -> dict:
-    """Check a dict of columns (as :func:`granular_jax.io.read_csv` returns) and return the
-    normalised measurement table: h_m, d_m, rate_deg_s, is_stop, theta_deg, u_t_m_s,
-    theta_std_deg, phi, theta0_deg (numpy arrays). Raises one-line ValueError."""
-    missing = [c for c in REQUIRED if c not in cols]
-    if "h_m" not in cols and not ("h_over_d" in cols and "d_m" in cols):
-        missing.append("h_m (or h_over_d and d_m)")
-    if missing:
-        raise ValueError(f"{source}: missing column(s) {', '.join(missing)}")
-    n = len(cols["protocol"])
-    if n == 0:
-        raise ValueError(f"{source}: no rows")
-    prot = np.array([str(p).strip().lower() for p in cols["protocol"]])
-    bad = [p for p in prot if p not in ("start", "stop")]
-    if bad:
-        raise ValueError(f"{source}: protocol must be start or stop, got {bad[0]!r}")
-    for k in ("rate_deg_s", "theta_deg") + tuple(k for k in ("h_m", "h_over_d", "d_m", "u_t_m_s", "theta_std_deg",
-                                                                    "phi", "theta0_deg") if k in cols):
-        if np.asarray(cols[k]).dtype == object:
-            raise ValueError(f"{source}: column {k!r} must be numeric")
-    d = _col(cols, "d_m", n, Material().d)
-    d = np.where(np.isfinite(d), d, Material().d)
-    h = _col(cols, "h_m", n) if "h_m" in cols else _col(cols, "h_over_d", n) * d
-    if np.any(~np.isfinite(h)) or np.any(h <= 0):
-        raise ValueError(f"{source}: thickness must be finite and > 0, got {h[~(np.isfinite(h) & (h > 0))][0]:g}")
-    if np.any(d <= 0):
-        raise ValueError(f"{source}: d_m must be > 0")
-    rate = _col(cols, "rate_deg_s", n)
-    if np.any(~np.isfinite(rate)) or np.any(rate <= 0):
-        raise ValueError(f"{source}: rate_deg_s must be finite and > 0 (a magnitude), got "
-                         f"{rate[~(np.isfinite(rate) & (rate > 0))][0]:g}")
-    theta = _col(cols, "theta_deg", n)
-    if np.any(~np.isfinite(theta)) or np.any(np.abs(theta) >= 90):
-        raise ValueError(f"{source}: theta_deg must be in (-90, 90) deg, got {theta[~(np.abs(theta) < 90)][0]:g}")
-    is_stop = prot == "stop"
-    ut = _col(cols, "u_t_m_s", n)
-    if np.any(is_stop == False) and ("u_t_m_s" not in cols or np.any(~np.isfinite(ut[~is_stop]))):  # noqa: E712
-        raise ValueError(f"{source}: start rows need u_t_m_s (the detection velocity [m/s])")
-    if np.any(~is_stop & ~(ut > 0)):
-        raise ValueError(f"{source}: u_t_m_s must be > 0 on start rows")
-    ut = np.where(is_stop & ~np.isfinite(ut), 0.0, ut)
-    if np.any(ut < 0):
-        raise ValueError(f"{source}: u_t_m_s must be >= 0")
-    sd = _col(cols, "theta_std_deg", n)
-    if np.any(np.isfinite(sd) & (sd <= 0)):
-        raise ValueError(f"{source}: theta_std_deg must be > 0 (empty cells mean 1 deg)")
-    sd = np.where(np.isfinite(sd), sd, 1.0)
-    phi = _col(cols, "phi", n, Material().phi)
-    if np.any(np.isfinite(phi) & ((phi <= 0) | (phi >= 1))):
-        raise ValueError(f"{source}: phi must be in (0, 1)")
-    phi = np.where(np.isfinite(phi), phi, Material().phi)
-    th0 = _col(cols, "theta0_deg", n)
-    th0 = np.where(np.isfinite(th0), th0, np.where(is_stop, STOP_THETA0_DEG, START_THETA0_DEG))
-    if np.any(np.abs(th0) >= 90):
-        raise ValueError(f"{source}: theta0_deg must be in (-90, 90) deg")
-    return dict(h_m=h, d_m=d, rate_deg_s=rate, is_stop=is_stop, theta_deg=theta, u_t_m_s=ut, theta_std_deg=sd,
-                phi=phi, theta0_deg=th0)
-
-
-def read_angles(path: str) -> dict:
-    """Read and validate angles.csv (see :data:`REQUIRED`)."""
-    if not os.path.isfile(path):
-        raise ValueError(f"{path}: no such file")
-    return validate_angles(read_csv(path), path)
-
+from .sweep import protocol_columns
+from .tables import read_angles, validate_angles
 
 class _AngleFn(eqx.Module):
     """Residual of one measurement: (theta_model - theta) / sigma, shape (1,)."""
@@ -121,27 +47,25 @@ class _AngleFn(eqx.Module):
     options: SolverOptions = eqx.field(static=True)
 
     def __call__(self, params, row):
-        prot = Protocol(theta0=row["theta0"], theta_dot=row["theta_dot"], u_threshold=row["u_t"],
-                        is_stop=row["is_stop"])
         mat = Material(rho=row["rho"], d=row["d"], phi=params.get("phi", row["phi"]), g=row["g"])
-        res = threshold_angle(row["h"], prot, Rheology(mu_s=params["mu_s"], beta=params["beta"]), mat, self.options)
+        res = threshold_angle(row["h"], Protocol.of(row), Rheology(mu_s=params["mu_s"], beta=params["beta"]), mat,
+                              self.options)
         theta = jnp.where(res.detected, res.theta_deg, row["limit"])  # finite, flat where never detected
         return ((theta - row["theta"]) / row["sigma"])[None]
 
 
-def _rows(m: dict, material: Material) -> dict:
-    sign = np.where(m["is_stop"], -1.0, 1.0)
+def _rows(m: dict, material: Material, options: SolverOptions) -> dict:
     n = len(m["h_m"])
-    data = dict(h=m["h_m"], theta0=np.deg2rad(m["theta0_deg"]), theta_dot=sign * np.deg2rad(m["rate_deg_s"]),
-                u_t=m["u_t_m_s"], is_stop=m["is_stop"].astype(float), d=m["d_m"], phi=m["phi"],
+    prot = Protocol.from_columns(m["is_stop"], m["rate_deg_s"], m["u_t_m_s"], m["theta0_deg"])
+    data = dict(h=m["h_m"], **protocol_columns(prot), d=m["d_m"], phi=m["phi"],
                 rho=np.full(n, float(material.rho)), g=np.full(n, float(material.g)), theta=m["theta_deg"],
-                sigma=m["theta_std_deg"], limit=sign * 80.0)
+                sigma=m["theta_std_deg"], limit=np.where(m["is_stop"], -1.0, 1.0) * options.theta_limit_deg)
     return {k: jnp.asarray(np.asarray(v, dtype=float)) for k, v in data.items()}
 
 
 def angle_term(measurements: dict, material: Material = Material(), options: SolverOptions = SolverOptions()) -> Term:
     """The debias loss as a :class:`granular_jax.calibrate.Term` (rows solved by ``lax.map``)."""
-    return Term(_AngleFn(options), _rows(measurements, material), True, "angles")
+    return Term(_AngleFn(options), _rows(measurements, material, options), True, "angles")
 
 
 def initial_guess(m: dict) -> dict:
@@ -274,18 +198,12 @@ def model_curves(result: DebiasResult, n_h: int = 12) -> dict:
     hs = np.geomspace(max(2.0, 0.7 * hd.min()), 1.3 * hd.max(), n_h)
     keys = sorted({("stop" if s else "start", float(a), float(u), float(t0)) for s, a, u, t0 in
                    zip(r["is_stop"], r["rate_deg_s"], r["u_t_m_s"], r["theta0_deg"])})
-    cols = {k: [] for k in ("h", "theta0", "theta_dot", "u_threshold", "is_stop", "mu_s", "beta")}
-    for prot, rate, ut, t0 in keys:
-        p = Protocol.make(prot, rate, ut, t0)
-        for h in hs:
-            cols["h"].append(h * d)
-            cols["theta0"].append(float(p.theta0))
-            cols["theta_dot"].append(float(p.theta_dot))
-            cols["u_threshold"].append(float(p.u_threshold))
-            cols["is_stop"].append(float(p.is_stop))
-            cols["mu_s"].append(result.mu_s)
-            cols["beta"].append(result.beta)
-    out = solve_batch({k: np.asarray(v) for k, v in cols.items()}, mat, result.options, progress=False)
+    grid = [(k, h) for k in keys for h in hs]
+    prot = Protocol.from_columns([k[0] for k, _ in grid], [k[1] for k, _ in grid], [k[2] for k, _ in grid],
+                                 [k[3] for k, _ in grid])
+    cols = dict(h=np.array([h * d for _, h in grid]), **protocol_columns(prot),
+                mu_s=np.full(len(grid), result.mu_s), beta=np.full(len(grid), result.beta))
+    out = solve_batch(cols, mat, result.options, progress=False)
     curves = {}
     rheo = Rheology(mu_s=result.mu_s, beta=result.beta)
     for j, (prot, rate, ut, _theta0) in enumerate(keys):

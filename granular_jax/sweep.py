@@ -30,11 +30,16 @@ from .rheology import critical_thickness, critical_thickness_deg_reading, theta_
 BATCH_FIELDS = ("h", "theta0", "theta_dot", "u_threshold", "is_stop", "mu_s", "beta")
 
 
+def protocol_columns(protocol: Protocol) -> dict:
+    """A batched protocol's leaves as solve_batch columns (numpy, SI)."""
+    return {k: np.asarray(getattr(protocol, k), dtype=float) for k in ("theta0", "theta_dot", "u_threshold", "is_stop")}
+
+
 def _solve_local(cols, material: Material, options: SolverOptions, method: str):
     def one(c):
-        h, theta0, theta_dot, u_thr, is_stop, mu_s, beta = c
-        prot = Protocol(theta0=theta0, theta_dot=theta_dot, u_threshold=u_thr, is_stop=is_stop)
-        r = threshold_angle(h, prot, Rheology(mu_s=mu_s, beta=beta), material, options)
+        row = dict(zip(BATCH_FIELDS, c))
+        r = threshold_angle(row["h"], Protocol.of(row), Rheology(mu_s=row["mu_s"], beta=row["beta"]), material,
+                            options)
         return r.theta_deg, r.detected, r.t_s, r.num_steps, r.exhausted
 
     if method == "vmap":
@@ -176,13 +181,13 @@ def sweep(
         u_index = range(len(uts)) if p == "start" else [None]
         rows += [(p, *idx) for idx in itertools.product(range(len(hs)), range(len(rates)), u_index,
                                                          range(len(mus)), range(len(betas)))]
-    is_stop = np.array([r[0] == "stop" for r in rows], dtype=float)
+    kinds = np.array([r[0] for r in rows])
+    prot = Protocol.from_columns(kinds, [rates[r[2]] for r in rows],
+                                 [u_stop if r[3] is None else uts[r[3]] for r in rows],
+                                 np.where(kinds == "stop", float(stop_theta0_deg), float(start_theta0_deg)))
     cols = dict(
         h=np.array([hs[r[1]] for r in rows]) * float(material.d),
-        theta0=np.deg2rad(np.where(is_stop > 0, float(stop_theta0_deg), float(start_theta0_deg))),
-        theta_dot=np.deg2rad(np.array([rates[r[2]] for r in rows])) * np.where(is_stop > 0, -1.0, 1.0),
-        u_threshold=np.array([u_stop if r[3] is None else uts[r[3]] for r in rows]),
-        is_stop=is_stop,
+        **protocol_columns(prot),
         mu_s=np.array([mus[r[4]] for r in rows]),
         beta=np.array([betas[r[5]] for r in rows]),
     )

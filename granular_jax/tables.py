@@ -1,57 +1,142 @@
-"""Flow-curve tables: the interface between DEM (or lab) flow curves and calibration.
+"""Every file the package reads or writes: its columns (units in the names), one reader and
+one writer each, and one-line errors that name the file, the row and the column.
 
-Two CSV tables, units in the column names, extra columns allowed:
+CSV tables (extra columns are allowed and kept; empty cells are missing values):
 
-``runs.csv`` (one row per steady run), required columns :data:`RUNS_COLUMNS`:
+``runs.csv``   one row per steady run (DEM or lab flow curves; the steady calibration)
+``local.csv``  one row per depth bin of a steady run (the local calibration)
+``angles.csv`` one row per start/stop measurement (debias, compare; the DEM's ``dem angles``)
+``timeseries.csv`` a DEM run's recorded series (``dem run``; the transient calibration)
 
-    angle_deg      slope inclination theta [deg]
-    h_over_d       layer thickness h / d [-]
-    d_m            mean grain diameter d [m]
-    u_top_m_s      time-averaged surface velocity u_top [m/s]
-    u_top_std_m_s  its spread (standard deviation over the averaging window) [m/s]
-    phi            3D-equivalent solid volume fraction [-] (see below)
-    steady         true/false (or 1/0): whether the run reached steady state
+JSON documents (non-finite numbers are written as null, never NaN):
 
-Optional: ``run`` (an identifier, integer or string) and anything else.
-
-``local.csv`` (one row per depth bin of a run), required columns :data:`LOCAL_COLUMNS`:
-
-    run      the run identifier (matches ``runs.csv``'s ``run`` when both are given)
-    z_over_d height of the bin above the base / d [-]
-    I        local inertial number I = |du/dz| d sqrt(rho / sigma_zz) (eq 5) [-]
-    mu       local friction sigma_xz / sigma_zz [-]
-    phi      local 3D-equivalent solid fraction [-]
-
-Optional: ``steady`` (true/false): bins of runs that did not reach steady state are then
-left out of a local calibration, as their runs are left out of a steady one.
+``result.json``      one DEM run (``dem run``): parameters, the measured angle or u_top
+``calibration.json`` a calibration (``calibrate``): mu_s, beta (phi) with standard errors
+``debias.json``      a debias fit (``debias``): mu_s, beta, arctan(mu_s) with standard errors
 
 phi is the continuum's volume fraction: the bulk density rho*phi is the grains' mass per
 unit area of the x-z plane divided by rho*d (the slab thickness of a monolayer is d). For
 monodisperse discs this is 2/3 of the area fraction (discs -> spheres of the same
 diameter), so flowing area fractions near 0.77 give phi near 0.52 (paper Table II).
 
-Readers validate and return dicts of numpy columns; the flags ``steady`` are booleans.
-Every problem raises one-line ``ValueError`` naming the file and the column.
+Readers validate and return dicts of numpy columns (flags as booleans); writers check that
+the required columns are present before anything is written (atomically).
 """
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import os
 
 import numpy as np
 
-from .io import read_csv, write_csv
+from .io import read_csv, write_csv, write_json
+from .protocol import START_THETA0_DEG, STOP_THETA0_DEG
 
-RUNS_COLUMNS = ("angle_deg", "h_over_d", "d_m", "u_top_m_s", "u_top_std_m_s", "phi", "steady")
-LOCAL_COLUMNS = ("run", "z_over_d", "I", "mu", "phi")
+D_DEFAULT = 0.75e-3  # m: Material().d, where a table gives no grain size
+PHI_DEFAULT = 0.52  # Material().phi, where a table gives no solid fraction
+
+
+@dataclasses.dataclass(frozen=True)
+class Column:
+    """One column: name (with its unit suffix), meaning, kind (float, bool, str)."""
+
+    name: str
+    doc: str
+    kind: str = "float"
+
+
+@dataclasses.dataclass(frozen=True)
+class Table:
+    """A CSV table's schema: its required and optional columns."""
+
+    file: str
+    required: tuple
+    optional: tuple = ()
+
+    @property
+    def names(self) -> tuple:
+        return tuple(c.name for c in self.required)
+
+    def describe(self) -> str:
+        lines = [self.file + ":"]
+        for c in self.required:
+            lines.append(f"    {c.name:15s} {c.doc}")
+        for c in self.optional:
+            lines.append(f"    {c.name:15s} (optional) {c.doc}")
+        return "\n".join(lines)
+
+
+RUNS = Table("runs.csv", (
+    Column("angle_deg", "slope inclination theta [deg], in (-90, 90)"),
+    Column("h_over_d", "layer thickness h / d [-], > 0"),
+    Column("d_m", "mean grain diameter d [m], > 0"),
+    Column("u_top_m_s", "time-averaged surface velocity u_top [m/s]"),
+    Column("u_top_std_m_s", "its spread over the averaging window [m/s]"),
+    Column("phi", "3D-equivalent solid volume fraction [-], in (0, 1) (empty: 0.52)"),
+    Column("steady", "whether the run reached steady state (true/false, 1/0)", "bool"),
+), (
+    Column("run", "run identifier (matches local.csv's run)", "str"),
+    Column("mu_minus_tan", "bulk mu - tan(theta) of the run (momentum balance: 0 when steady)"),
+))
+LOCAL = Table("local.csv", (
+    Column("run", "run identifier (matches runs.csv's run)", "str"),
+    Column("z_over_d", "height of the bin above the base / d [-]"),
+    Column("I", "local inertial number |du/dz| d sqrt(rho / sigma_zz) (eq 5) [-]"),
+    Column("mu", "local friction sigma_xz / sigma_zz [-]"),
+    Column("phi", "local 3D-equivalent solid fraction [-]"),
+), (
+    Column("steady", "whether its run was steady: bins of unsteady runs are left out", "bool"),
+))
+ANGLES = Table("angles.csv", (
+    Column("protocol", "start or stop", "str"),
+    Column("rate_deg_s", "|theta_dot| [deg/s], > 0 (a magnitude)"),
+    Column("theta_deg", "measured theta_start / theta_stop [deg], in (-90, 90)"),
+), (
+    Column("h_m", "layer thickness [m] (or h_over_d with d_m)"),
+    Column("h_over_d", "layer thickness / d [-] (with d_m)"),
+    Column("d_m", "grain diameter [m] (default 7.5e-4)"),
+    Column("u_t_m_s", "detection velocity [m/s]: required > 0 on start rows; stop rows default 0 (arrest)"),
+    Column("theta_std_deg", "its standard deviation [deg], > 0 (weights; default 1)"),
+    Column("phi", "solid fraction (default 0.52)"),
+    Column("theta0_deg", "initial angle of the ramp [deg] (default 8 start, 24 stop)"),
+))
+TIMESERIES = Table("timeseries.csv", (
+    Column("t_s", "time since the stage began [s]"),
+    Column("theta_deg", "slope inclination [deg]"),
+    Column("u_top_m_s", "surface velocity u_top [m/s]"),
+), (
+    Column("ke_j", "kinetic energy of the mobile grains (per slab of thickness d) [J]"),
+    Column("n_sliding", "contacts at the Coulomb limit [-]"),
+    Column("z_max_m", "highest grain centre [m]"),
+))
+# JSON documents: the keys a reader needs (numbers unless said), everything else is kept
+RESULT_KEYS = ("parameters",)  # dict: protocol, rate_deg_s, threshold_m_s, angle_deg, ... (see dem.runs)
+CALIBRATION_KEYS = ("mu_s", "beta")
+DEBIAS_KEYS = ("mu_s", "beta", "theta_repose_deg")
+
+RUNS_COLUMNS = RUNS.names
+LOCAL_COLUMNS = LOCAL.names
+ANGLES_COLUMNS = ANGLES.names
+TIMESERIES_COLUMNS = TIMESERIES.names
 
 _TRUE = {"true", "1", "1.0", "yes", "y", "t"}
 _FALSE = {"false", "0", "0.0", "no", "n", "f", ""}
 
 
+# -------------------------------------------------------------------------------- helpers
+
+
+def _bad(path, row, name, what) -> ValueError:
+    """``path: row R: column what`` (row 1 is the first data row)."""
+    where = f"row {row + 1}: " if row is not None else ""
+    return ValueError(f"{path}: {where}{name} {what}")
+
+
 def _bool_column(path, name, col) -> np.ndarray:
     out = []
-    for v in np.asarray(col, dtype=object):
+    for i, v in enumerate(np.asarray(col, dtype=object)):
         if isinstance(v, (float, np.floating)) and not np.isfinite(v):
             out.append(False)
             continue
@@ -63,48 +148,88 @@ def _bool_column(path, name, col) -> np.ndarray:
         elif s in _FALSE:
             out.append(False)
         else:
-            raise ValueError(f"{path}: column {name!r} must be true/false, got {v!r}")
+            raise _bad(path, i, name, f"must be true/false, got {v!r}")
     return np.array(out, dtype=bool)
 
 
-def _read(path: str, required) -> dict:
+def _numeric(path, cols, names):
+    for k in names:
+        if k in cols and cols[k].dtype == object:
+            bad = next(i for i, v in enumerate(cols[k]) if not _is_number(v))
+            raise _bad(path, bad, k, f"must be numeric, got {_show(cols[k][bad])}")
+
+
+def _is_number(v) -> bool:
+    try:
+        float(v)
+        return True
+    except (TypeError, ValueError):
+        return False
+
+
+def _show(v) -> str:
+    if isinstance(v, (float, np.floating)):
+        return "an empty cell" if not np.isfinite(v) and np.isnan(v) else f"{float(v):g}"
+    return repr(v.item() if hasattr(v, "item") else v)
+
+
+def _where(path, name, values, ok, what):
+    """Raise naming the first row where ``ok`` is false."""
+    bad = np.flatnonzero(~np.asarray(ok, bool))
+    if bad.size:
+        raise _bad(path, int(bad[0]), name, f"{what}, got {_show(np.asarray(values)[bad[0]])}")
+
+
+def _read(path: str, table: Table) -> dict:
     if not os.path.isfile(path):
         raise ValueError(f"{path}: no such file")
     cols = read_csv(path)
-    missing = [c for c in required if c not in cols]
+    missing = [c for c in table.names if c not in cols]
     if missing:
-        raise ValueError(f"{path}: missing column(s) {', '.join(missing)} (required: {', '.join(required)})")
+        raise ValueError(f"{path}: missing column(s) {', '.join(missing)} (required: {', '.join(table.names)})")
     if len(next(iter(cols.values()))) == 0:
         raise ValueError(f"{path}: no rows")
     return cols
 
 
-def _numeric(path, cols, names):
-    for k in names:
-        if cols[k].dtype == object:
-            raise ValueError(f"{path}: column {k!r} must be numeric")
+def _check_rows(rows, table: Table, what):
+    if isinstance(rows, dict):
+        keys = set(rows)
+    else:
+        if not rows:
+            raise ValueError(f"{what}: no rows")
+        keys = set(rows[0])
+    missing = [c for c in table.names if c not in keys]
+    if missing:
+        raise ValueError(f"{what}: missing column(s) {', '.join(missing)}")
+
+
+def _write(path, rows, table: Table):
+    _check_rows(rows, table, f"{os.path.basename(path)} ({table.file} table)")
+    write_csv(path, rows)
+
+
+# -------------------------------------------------------------------------------- runs.csv
 
 
 def read_runs(path: str, min_points: int = 1) -> dict:
-    """Read and validate ``runs.csv``; returns its columns (``steady`` as bool) plus
-    ``flowing``: steady & finite & u_top > 0 (the rows a steady calibration uses).
+    """Read and validate ``runs.csv`` (:data:`RUNS`); returns its columns (``steady`` as
+    bool) plus ``flowing``: steady & finite & u_top > 0 (the rows a steady calibration uses).
 
-    Raises ValueError if a required column is missing, a value is out of range, or fewer
-    than ``min_points`` rows are flowing steady runs.
+    Raises ValueError naming the file, row and column if a required column is missing or a
+    value is out of range, or if fewer than ``min_points`` rows are flowing steady runs.
     """
-    cols = _read(path, RUNS_COLUMNS)
-    _numeric(path, cols, [c for c in RUNS_COLUMNS if c != "steady"])
+    cols = _read(path, RUNS)
+    _numeric(path, cols, [c for c in RUNS_COLUMNS if c != "steady"] + ["mu_minus_tan"])
     cols["steady"] = _bool_column(path, "steady", cols["steady"])
     for k in ("h_over_d", "d_m"):
         v = cols[k]
-        if np.any(~np.isfinite(v)) or np.any(v <= 0):
-            raise ValueError(f"{path}: column {k!r} must be finite and > 0")
+        _where(path, k, v, np.isfinite(v) & (v > 0), "must be finite and > 0")
     a = cols["angle_deg"]
-    if np.any(~np.isfinite(a)) or np.any(np.abs(a) >= 90):
-        raise ValueError(f"{path}: column 'angle_deg' must be in (-90, 90) deg")
+    _where(path, "angle_deg", a, np.isfinite(a) & (np.abs(a) < 90), "must be in (-90, 90) deg")
     phi = cols["phi"]
-    if np.any(np.isfinite(phi) & ((phi <= 0) | (phi >= 1))):
-        raise ValueError(f"{path}: column 'phi' must be in (0, 1) (empty cells take the default)")
+    _where(path, "phi", phi, ~np.isfinite(phi) | ((phi > 0) & (phi < 1)),
+           "must be in (0, 1) (empty cells take the default)")
     u = cols["u_top_m_s"]
     flowing = cols["steady"] & np.isfinite(u) & (u > 0)
     cols["flowing"] = flowing
@@ -116,11 +241,29 @@ def read_runs(path: str, min_points: int = 1) -> dict:
     return cols
 
 
+def write_runs(path: str, rows) -> None:
+    """Write ``runs.csv`` from a list of row dicts or a dict of columns (atomic)."""
+    _write(path, rows, RUNS)
+
+
+def steady_data(runs: dict, d_default=D_DEFAULT, phi_default=PHI_DEFAULT) -> dict:
+    """The flowing steady rows of :func:`read_runs` as the steady calibration's data:
+    angle_deg, h_m, u_top_m_s, d_m, phi, sigma (= u_top_std_m_s) and ``rows`` (their indices)."""
+    rows = np.flatnonzero(runs["flowing"])
+    d = np.where(np.isfinite(runs["d_m"]), runs["d_m"], d_default)[rows]
+    phi = np.where(np.isfinite(runs["phi"]), runs["phi"], phi_default)[rows]
+    return dict(angle_deg=runs["angle_deg"][rows], h_m=runs["h_over_d"][rows] * d, u_top_m_s=runs["u_top_m_s"][rows],
+                d_m=d, phi=phi, sigma=runs["u_top_std_m_s"][rows], rows=rows)
+
+
+# -------------------------------------------------------------------------------- local.csv
+
+
 def read_local(path: str, min_points: int = 1) -> dict:
-    """Read and validate ``local.csv``; returns its columns plus ``valid``: finite I >= 0
-    and finite mu, and steady where the table has a ``steady`` column (the bins a local
-    calibration uses)."""
-    cols = _read(path, LOCAL_COLUMNS)
+    """Read and validate ``local.csv`` (:data:`LOCAL`); returns its columns plus ``valid``:
+    finite I >= 0 and finite mu, and steady where the table has a ``steady`` column (the bins
+    a local calibration uses)."""
+    cols = _read(path, LOCAL)
     _numeric(path, cols, ("z_over_d", "I", "mu", "phi"))
     valid = np.isfinite(cols["I"]) & np.isfinite(cols["mu"]) & (cols["I"] >= 0)
     if "steady" in cols:
@@ -136,25 +279,179 @@ def read_local(path: str, min_points: int = 1) -> dict:
     return cols
 
 
-def _check_rows(rows, required, what):
-    if isinstance(rows, dict):
-        keys = set(rows)
-    else:
-        if not rows:
-            raise ValueError(f"{what}: no rows")
-        keys = set(rows[0])
-    missing = [c for c in required if c not in keys]
-    if missing:
-        raise ValueError(f"{what}: missing column(s) {', '.join(missing)}")
-
-
-def write_runs(path: str, rows) -> None:
-    """Write ``runs.csv`` from a list of row dicts or a dict of columns (atomic)."""
-    _check_rows(rows, RUNS_COLUMNS, "runs table")
-    write_csv(path, rows)
-
-
 def write_local(path: str, rows) -> None:
-    """Write ``local.csv`` from a list of row dicts or a dict of columns (atomic)."""
-    _check_rows(rows, LOCAL_COLUMNS, "local table")
-    write_csv(path, rows)
+    """Write ``local.csv`` from a list of row dicts or a dict of columns (atomic); an empty
+    list writes the header only (no flowing run)."""
+    if isinstance(rows, list) and not rows:
+        write_csv(path, {k: [] for k in LOCAL_COLUMNS})
+        return
+    _write(path, rows, LOCAL)
+
+
+# -------------------------------------------------------------------------------- angles.csv
+
+
+def _col(cols, name, n, default=np.nan):
+    return np.asarray(cols[name], dtype=float) if name in cols else np.full(n, default, dtype=float)
+
+
+def validate_angles(cols: dict, source: str = "angles") -> dict:
+    """Check a dict of angles.csv columns (:data:`ANGLES`) and return the normalised
+    measurement table: h_m, d_m, rate_deg_s, is_stop, theta_deg, u_t_m_s, theta_std_deg, phi,
+    theta0_deg (numpy arrays, SI and degrees). Raises one-line ValueError naming the row."""
+    missing = [c for c in ANGLES_COLUMNS if c not in cols]
+    if "h_m" not in cols and not ("h_over_d" in cols and "d_m" in cols):
+        missing.append("h_m (or h_over_d and d_m)")
+    if missing:
+        raise ValueError(f"{source}: missing column(s) {', '.join(missing)}")
+    n = len(cols["protocol"])
+    if n == 0:
+        raise ValueError(f"{source}: no rows")
+    prot = np.array([str(p).strip().lower() for p in cols["protocol"]])
+    _where(source, "protocol", np.asarray(cols["protocol"]), np.isin(prot, ("start", "stop")),
+           "must be start or stop")
+    cols = {k: np.asarray(v) for k, v in cols.items()}
+    _numeric(source, cols, ("rate_deg_s", "theta_deg", "h_m", "h_over_d", "d_m", "u_t_m_s", "theta_std_deg", "phi",
+                            "theta0_deg"))
+    d = _col(cols, "d_m", n, D_DEFAULT)
+    d = np.where(np.isfinite(d), d, D_DEFAULT)
+    _where(source, "d_m", d, d > 0, "must be > 0")
+    h = _col(cols, "h_m", n) if "h_m" in cols else _col(cols, "h_over_d", n) * d
+    bad = np.flatnonzero(~(np.isfinite(h) & (h > 0)))
+    if bad.size:
+        raise ValueError(f"{source}: row {bad[0] + 1}: thickness must be finite and > 0 (column "
+                         f"{'h_m' if 'h_m' in cols else 'h_over_d'!r}), got {_show(h[bad[0]])}")
+    rate = _col(cols, "rate_deg_s", n)
+    _where(source, "rate_deg_s", rate, np.isfinite(rate) & (rate > 0), "must be finite and > 0 (a magnitude)")
+    theta = _col(cols, "theta_deg", n)
+    _where(source, "theta_deg", theta, np.isfinite(theta) & (np.abs(theta) < 90), "must be in (-90, 90) deg")
+    is_stop = prot == "stop"
+    ut = _col(cols, "u_t_m_s", n)
+    if np.any(~is_stop) and "u_t_m_s" not in cols:
+        raise ValueError(f"{source}: start rows need column 'u_t_m_s' (the detection velocity [m/s])")
+    bad = np.flatnonzero(~is_stop & ~(ut > 0))
+    if bad.size:
+        raise ValueError(f"{source}: row {bad[0] + 1}: start rows need u_t_m_s > 0 (the detection velocity [m/s]), "
+                         f"got {_show(ut[bad[0]])}")
+    ut = np.where(is_stop & ~np.isfinite(ut), 0.0, ut)
+    _where(source, "u_t_m_s", ut, ut >= 0, "must be >= 0")
+    sd = _col(cols, "theta_std_deg", n)
+    _where(source, "theta_std_deg", sd, ~np.isfinite(sd) | (sd > 0), "must be > 0 (empty cells mean 1 deg)")
+    sd = np.where(np.isfinite(sd), sd, 1.0)
+    phi = _col(cols, "phi", n, PHI_DEFAULT)
+    _where(source, "phi", phi, ~np.isfinite(phi) | ((phi > 0) & (phi < 1)), "must be in (0, 1)")
+    phi = np.where(np.isfinite(phi), phi, PHI_DEFAULT)
+    th0 = _col(cols, "theta0_deg", n)
+    th0 = np.where(np.isfinite(th0), th0, np.where(is_stop, STOP_THETA0_DEG, START_THETA0_DEG))
+    _where(source, "theta0_deg", th0, np.abs(th0) < 90, "must be in (-90, 90) deg")
+    return dict(h_m=h, d_m=d, rate_deg_s=rate, is_stop=is_stop, theta_deg=theta, u_t_m_s=ut, theta_std_deg=sd,
+                phi=phi, theta0_deg=th0)
+
+
+def read_angles(path: str) -> dict:
+    """Read and validate angles.csv (:data:`ANGLES`); see :func:`validate_angles`."""
+    if not os.path.isfile(path):
+        raise ValueError(f"{path}: no such file")
+    return validate_angles(read_csv(path), path)
+
+
+def write_angles(path: str, rows) -> None:
+    """Write angles.csv (atomic); the written table is validated with :func:`validate_angles`
+    before it replaces ``path``, so a file that would not read back is never left behind."""
+    _check_rows(rows, ANGLES, os.path.basename(path))
+    tmp = os.path.join(os.path.dirname(os.path.abspath(path)), "." + os.path.basename(path) + ".check.csv")
+    try:
+        write_csv(tmp, rows)
+        validate_angles(read_csv(tmp), os.path.basename(path))
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+# -------------------------------------------------------------------------------- timeseries.csv
+
+
+def read_timeseries(path: str) -> dict:
+    """Read and validate a DEM run's timeseries.csv (:data:`TIMESERIES`): numeric columns,
+    at least 2 rows, t_s increasing."""
+    cols = _read(path, TIMESERIES)
+    _numeric(path, cols, TIMESERIES_COLUMNS + ("ke_j", "n_sliding", "z_max_m"))
+    if len(cols["t_s"]) < 2:
+        raise ValueError(f"{path}: needs at least 2 rows")
+    for k in TIMESERIES_COLUMNS:
+        _where(path, k, cols[k], np.isfinite(cols[k]), "must be finite")
+    t = cols["t_s"]
+    bad = np.flatnonzero(np.diff(t) <= 0)
+    if bad.size:
+        raise _bad(path, int(bad[0]) + 1, "t_s", f"must increase, got {t[bad[0] + 1]!r} after {t[bad[0]]!r}")
+    return cols
+
+
+def write_timeseries(path: str, series: dict) -> None:
+    """Write timeseries.csv from a dict of columns named as :data:`TIMESERIES` (atomic)."""
+    _write(path, series, TIMESERIES)
+
+
+# -------------------------------------------------------------------------------- JSON
+
+
+def read_json(path: str, required=(), what: str = "") -> dict:
+    """Read a JSON object and check that ``required`` keys hold numbers (one-line errors)."""
+    if not os.path.isfile(path):
+        raise ValueError(f"{what + ': ' if what else ''}{path}: no such file")
+    with open(path) as f:
+        try:
+            obj = json.load(f)
+        except json.JSONDecodeError as e:
+            raise ValueError(f"{path}: not valid JSON (line {e.lineno})") from None
+    if not isinstance(obj, dict):
+        raise ValueError(f"{path}: not a JSON object")
+    for k in required:
+        if not isinstance(obj.get(k), (int, float)) or isinstance(obj.get(k), bool):
+            raise ValueError(f"{path}: key {k!r} must be a number, got {obj.get(k)!r}")
+    return obj
+
+
+def read_result(path: str) -> dict:
+    """A DEM run's result.json: ``parameters`` (protocol, rate_deg_s, threshold_m_s,
+    angle_deg, ...), the measured angle or u_top, ``packing_meta`` (h, material, ...)."""
+    res = read_json(path)
+    if not isinstance(res.get("parameters"), dict):
+        raise ValueError(f"{path}: key 'parameters' must be an object (not a DEM result.json)")
+    return res
+
+
+def write_result(path: str, result: dict) -> None:
+    if not isinstance(result.get("parameters"), dict):
+        raise ValueError("result.json: needs a 'parameters' object")
+    write_json(path, result)
+
+
+def read_calibration(path: str) -> dict:
+    """calibration.json: mu_s, beta (numbers; phi when fitted) and their standard errors."""
+    cal = read_json(path, CALIBRATION_KEYS, "calibration")
+    for k in CALIBRATION_KEYS:
+        if not cal[k] > 0:
+            raise ValueError(f"{path}: key {k!r} must be > 0, got {cal[k]!r}")
+    if "phi" in cal and cal["phi"] is not None and not (isinstance(cal["phi"], (int, float)) and 0 < cal["phi"] < 1):
+        raise ValueError(f"{path}: key 'phi' must be in (0, 1), got {cal['phi']!r}")
+    return cal
+
+
+def write_calibration(path: str, cal: dict) -> None:
+    for k in CALIBRATION_KEYS:
+        if k not in cal:
+            raise ValueError(f"calibration.json: missing key {k!r}")
+    write_json(path, cal)
+
+
+def read_debias(path: str) -> dict:
+    return read_json(path, DEBIAS_KEYS, "debias")
+
+
+def write_debias(path: str, summary: dict) -> None:
+    for k in DEBIAS_KEYS:
+        if k not in summary:
+            raise ValueError(f"debias.json: missing key {k!r}")
+    write_json(path, summary)

@@ -16,6 +16,11 @@ D = Material().d
 TIGHT = SolverOptions(rtol=1e-7, atol=1e-9, max_steps=100000)
 
 
+def _args(H, theta0):
+    """Dimensionless args of a layer H = h/d held at theta0 [rad] (paper rheology)."""
+    return ChuteArgs(*(jnp.asarray(v) for v in (H, 0.274, 0.93, 0.52)), Protocol.constant(np.rad2deg(theta0)))
+
+
 @pytest.mark.parametrize("h_over_d", [10.0, 30.0, 60.0])
 def test_relaxes_to_eq6(h_over_d):
     """Held at 22 deg from rest, u(h) settles onto eq 6 (to 0.5 %; measured 0.017 %, the
@@ -29,7 +34,7 @@ def test_relaxes_to_eq6(h_over_d):
 def test_discrete_steady_state_profile_matches_eq6():
     from granular_jax.rheology import steady_velocity
 
-    args = ChuteArgs(*(jnp.asarray(v) for v in (80.0, 0.274, 0.93, 0.52, np.deg2rad(24.0), 0.0)))
+    args = _args(80.0, np.deg2rad(24.0))
     u, _ = steady_state(args.theta0, args, 64)
     z = np.arange(1, 65) / 64 * 80.0 * D
     exact = np.asarray(steady_velocity(z, args.theta0, 80 * D)) / float(Material().velocity_scale)
@@ -41,7 +46,7 @@ def test_subcritical_layer_stays_at_rest():
     _, u = relax(50 * D, 14.0, 10.0)
     assert float(jnp.max(jnp.abs(u))) < 1e-6
     # one huge implicit step from rest: zero to round-off of the free-fall gain dt sin(theta)
-    args = ChuteArgs(*(jnp.asarray(v) for v in (50.0, 0.274, 0.93, 0.52, np.deg2rad(14.0), 0.0)))
+    args = _args(50.0, np.deg2rad(14.0))
     dt = 1e4
     u1, _, ok = implicit_step(jnp.zeros(64), static_stress(args.theta0, args, 64), dt, args.theta0, args)
     assert bool(ok) and float(jnp.max(jnp.abs(u1))) < 64 * np.finfo(float).eps * dt * np.sin(args.theta0)
@@ -49,7 +54,7 @@ def test_subcritical_layer_stays_at_rest():
 
 def test_momentum_balance_of_one_step():
     """Sum of m du over the layer = dt (total weight * sin(theta) - basal stress)."""
-    args = ChuteArgs(*(jnp.asarray(v) for v in (40.0, 0.274, 0.93, 0.52, np.deg2rad(21.0), 0.0)))
+    args = _args(40.0, np.deg2rad(21.0))
     u0, tau0 = steady_state(np.deg2rad(23.0), args, 64)
     dt = 3.0
     u1, tau1, ok = implicit_step(u0, tau0, dt, args.theta0, args)

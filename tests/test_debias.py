@@ -8,7 +8,8 @@ import pytest
 from granular_jax import Material, Protocol
 from granular_jax import calibrate as C
 from granular_jax.continuum import SolverOptions
-from granular_jax.debias import angle_term, debias, validate_angles
+from granular_jax.debias import angle_term, debias
+from granular_jax.tables import validate_angles
 from granular_jax.sweep import solve_batch
 
 OPT = SolverOptions(n_cells=32)

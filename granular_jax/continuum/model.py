@@ -32,23 +32,30 @@ import jax
 import jax.numpy as jnp
 from jax.lax.linalg import tridiagonal_solve
 
+from ..protocol import Protocol
+
 
 class ChuteArgs(eqx.Module):
     """Dimensionless inputs of one solve (all traced, so they vmap and differentiate).
 
-    H: layer thickness h/d; mu_s, beta: rheology; phi: solid fraction;
-    theta0: initial angle [rad]; theta_dot: rate [rad per sqrt(d/g)].
+    H: layer thickness h/d; mu_s, beta: rheology; phi: solid fraction; protocol: the
+    :class:`~granular_jax.protocol.Protocol` with time in units of sqrt(d/g) (theta0 [rad],
+    theta_dot [rad per sqrt(d/g)]): ``args.protocol.theta(t)`` is the inclination.
     """
 
     H: jax.Array
     mu_s: jax.Array
     beta: jax.Array
     phi: jax.Array
-    theta0: jax.Array
-    theta_dot: jax.Array
+    protocol: Protocol
 
-    def theta(self, t):
-        return self.theta0 + self.theta_dot * t
+    @property
+    def theta0(self):
+        return self.protocol.theta0
+
+    @property
+    def theta_dot(self):
+        return self.protocol.theta_dot
 
 
 def node_masses(args: ChuteArgs, n: int):

@@ -16,7 +16,7 @@ import optimistix as optx
 
 from .._checks import check_finite, check_positive, check_range
 from ..params import Material, Rheology
-from ..protocol import Protocol
+from ..protocol import THETA_LIMIT_DEG, Protocol
 from .model import ChuteArgs, node_heights, steady_state
 from .solver import ARREST_FLOOR, ViscoplasticEuler, acceleration
 
@@ -37,7 +37,7 @@ class SolverOptions(eqx.Module):
     rtol: float = eqx.field(static=True, default=1e-5)
     atol: float = eqx.field(static=True, default=1e-7)
     max_steps: int = eqx.field(static=True, default=16384)
-    theta_limit_deg: float = eqx.field(static=True, default=80.0)
+    theta_limit_deg: float = eqx.field(static=True, default=THETA_LIMIT_DEG)
 
     def __check_init__(self):
         if self.n_cells < 2:
@@ -72,8 +72,8 @@ def chute_args(h, protocol: Protocol, rheology: Rheology, material: Material) ->
         mu_s=jnp.asarray(rheology.mu_s, dtype=float),
         beta=jnp.asarray(rheology.beta, dtype=float),
         phi=jnp.asarray(material.phi, dtype=float),
-        theta0=jnp.asarray(protocol.theta0, dtype=float),
-        theta_dot=jnp.asarray(protocol.theta_dot * material.time_scale, dtype=float),
+        protocol=jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype=float),
+                                        protocol.in_time_unit(material.time_scale)),
     )
 
 
@@ -133,13 +133,12 @@ def threshold_angle(
         return detect.crossing(y[-1] * u_scale)
 
     event = dfx.Event(cond_fn, root_finder=optx.Bisection(rtol=1e-12, atol=1e-12))
-    limit = jnp.where(protocol.is_stop > 0.5, -1.0, 1.0) * jnp.deg2rad(options.theta_limit_deg)
-    t1 = (limit - args.theta0) / args.theta_dot
+    t1 = args.protocol.limit_time(options.theta_limit_deg)
     dt0, dtmax = _ramp_steps(args)
     sol = _solve(args, initial_velocity(args, protocol, n), t1, dt0, options, dfx.SaveAt(t1=True), event, dtmax)
     detected = sol.result == dfx.RESULTS.event_occurred
     t_event = sol.ts[-1]
-    theta = jnp.rad2deg(args.theta(t_event))
+    theta = jnp.rad2deg(args.protocol.theta(t_event))
     return RampResult(
         theta_deg=jnp.where(detected, theta, jnp.nan),
         detected=detected,
@@ -167,13 +166,13 @@ def history(
     """
     n = options.n_cells
     args = chute_args(h, protocol, rheology, material)
-    t_end = float((np.deg2rad(theta_end_deg) - float(args.theta0)) / float(args.theta_dot))
+    t_end = float(args.protocol.time_at(np.deg2rad(theta_end_deg)))
     if t_end <= 0:
         raise ValueError(f"theta_end must lie beyond theta0 in the ramp direction, got {theta_end_deg:g} deg")
     ts = np.linspace(0.0, t_end, num_saves)
     t_prof = t_end  # always one extra save, so every history has the same shape (one compile)
     if profile_at_deg is not None:
-        tp = (np.deg2rad(profile_at_deg) - float(args.theta0)) / float(args.theta_dot)
+        tp = float(args.protocol.time_at(np.deg2rad(profile_at_deg)))
         t_prof = tp if 0 < tp < t_end else t_end
     ts = np.sort(np.append(ts, t_prof))
     sol = _history_solve(args, initial_velocity(args, protocol, n), jnp.asarray(ts), options)
@@ -182,7 +181,7 @@ def history(
     ys = np.asarray(sol.ys) * float(material.velocity_scale)
     out = dict(
         t_s=ts * float(material.time_scale),
-        theta_deg=np.rad2deg(float(args.theta0) + float(args.theta_dot) * ts),
+        theta_deg=np.rad2deg(np.asarray(args.protocol.theta(jnp.asarray(ts)))),
         u_top_m_s=ys[:, -1],
     )
     if profile_at_deg is not None and t_prof < t_end:
@@ -233,9 +232,7 @@ def relax(
     Returns (z [m] (n,), u [m/s] (n,)) at the end: the transient approach to eq 6.
     """
     n = options.n_cells
-    prot = Protocol(theta0=jnp.deg2rad(theta_deg), theta_dot=jnp.asarray(0.0), u_threshold=jnp.asarray(0.0),
-                    is_stop=jnp.asarray(0.0))
-    args = chute_args(h, prot, rheology, material)
+    args = chute_args(h, Protocol.constant(theta_deg), rheology, material)
     t1 = jnp.asarray(duration_s / material.time_scale, dtype=float)
     y0 = jnp.zeros(n) if u0 is None else jnp.asarray(u0) / material.velocity_scale
     sol = _solve(args, y0, t1, 1e-3 * t1, options, dfx.SaveAt(t1=True))

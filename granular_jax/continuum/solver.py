@@ -53,12 +53,12 @@ class ViscoplasticEuler(dfx.AbstractAdaptiveSolver):
         return 2
 
     def init(self, terms, t0, t1, y0, args: ChuteArgs):
-        return static_stress(args.theta(t0), args, y0.shape[-1]), jnp.zeros_like(y0)
+        return static_stress(args.protocol.theta(t0), args, y0.shape[-1]), jnp.zeros_like(y0)
 
     def step(self, terms, t0, t1, y0, args: ChuteArgs, solver_state, made_jump):
         tau0, a0 = solver_state
         dt = t1 - t0
-        y1, tau1, ok = implicit_step(y0, tau0, dt, args.theta(t1), args)
+        y1, tau1, ok = implicit_step(y0, tau0, dt, args.protocol.theta(t1), args)
         a1 = (y1 - y0) / dt
         y_error = jnp.where(ok, 0.5 * dt * (a1 - a0), jnp.inf)
         y1_dense = y1
@@ -81,5 +81,5 @@ def acceleration(t, u, args: ChuteArgs):
     (the solver itself never calls it: it takes whole implicit steps).
     """
     dt = 1e-6 * jnp.ones_like(t)
-    u1, _, _ = implicit_step(u, static_stress(args.theta(t), args, u.shape[-1]), dt, args.theta(t + dt), args)
+    u1, _, _ = implicit_step(u, static_stress(args.protocol.theta(t), args, u.shape[-1]), dt, args.protocol.theta(t + dt), args)
     return (u1 - u) / dt

@@ -119,7 +119,7 @@ def test_start_stop_angles(campaign, tmp_path):
     assert det  # a 6 d layer starts below 50 deg and stops above 0 deg
     for r in det:
         assert (20.0 < r["theta_deg"] < 50.0) if r["protocol"] == "start" else (0.0 < r["theta_deg"] < 30.0)
-    from granular_jax.debias import read_angles
+    from granular_jax.tables import read_angles
     m = read_angles(str(tmp_path / "angles.csv"))
     assert len(m["theta_deg"]) == len(det)
 
