@@ -1,7 +1,7 @@
 """DEM against continuum start/stop angles (the paper's central comparison, Fig. 3 with markers).
 
 The DEM angles come as an ``angles.csv`` table, the same format the debias fit reads
-(:data:`granular_jax.debias.REQUIRED`: one row per run, ``protocol, h_over_d (with d_m) or h_m,
+(:data:`granular_jax.tables.ANGLES`: one row per run, ``protocol, h_over_d (with d_m) or h_m,
 rate_deg_s, theta_deg, u_t_m_s``); repeated packings are rows with the same protocol, h and rate.
 The continuum is swept on a fine h grid at the same rates and thresholds, with the rheology
 given (e.g. calibrated against DEM flow curves). Stop thresholds: the DEM's (7e-4 m/s in the
@@ -14,10 +14,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from .debias import read_angles
 from .params import Material, Rheology
 from .protocol import START_THETA0_DEG, STOP_THETA0_DEG
 from .sweep import sweep
+from .tables import read_angles
 
 
 def ramp_origin(m: dict, protocol: str) -> float:
