@@ -1,4 +1,5 @@
-"""The paper's continuum figures (Figs. 2, 3, 4) from ``sweep`` datasets and ``history`` dicts."""
+"""Every figure of the package: the paper's continuum figures (Figs. 2, 3, 4) from ``sweep``
+datasets and ``history`` dicts, and the calibration figure of ``granular-jax calibrate``."""
 
 from __future__ import annotations
 
@@ -6,7 +7,10 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
 from .io import atomic_write  # noqa: E402
+from .protocol import START_THETA0_DEG, STOP_THETA0_DEG  # noqa: E402
 
 RATE_COLOURS = {0.1: "tab:blue", 1.0: "tab:orange", 10.0: "tab:green"}
 
@@ -134,7 +138,7 @@ def figure2(histories, qs, path, profile_deg=20.0):
             ax_t.plot(t, hist["u_top_m_s"], color=c, lw=2)
         ax_p.plot(qs["u_profile_m_s"], qs["z_m"] / qs["d_m"], "k--", label="quasi-static (eq 6)")
         th = qs["theta_deg"]
-        keep = th >= 8.0 if prot == "start" else th <= 24.0
+        keep = th >= START_THETA0_DEG if prot == "start" else th <= STOP_THETA0_DEG
         ax_th.plot(th[keep], qs["u_top_m_s"][keep], "k--")
         if prot == "start":
             ax_t.set_xlim(left=-5.0)
@@ -153,3 +157,45 @@ def figure2(histories, qs, path, profile_deg=20.0):
     fig.suptitle(f"h = {qs['h_over_d']:g} d", y=1.0)
     fig.tight_layout()
     _save(fig, path)
+
+
+def calibration_figure(res, steady, local, path) -> None:
+    """A calibration (``granular-jax calibrate``): mu against I with mu_s + beta I (left);
+    u_top against angle per thickness with eq 6 at the fitted parameters (right).
+
+    res: :class:`granular_jax.calibrate.FitResult`; steady: the steady data
+    (:func:`granular_jax.tables.steady_data`); local: dict(I=, mu=) or None.
+    """
+    from .calibrate import steady_model
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    ax = axes[0]
+    if local is not None and len(local["I"]):
+        ax.plot(local["I"], local["mu"], ".", ms=3, color="0.5", label="data")
+        ii = np.linspace(0, float(np.max(local["I"])), 50)
+        ax.plot(ii, res.mu_s + res.beta * ii, "r-", label=f"{res.mu_s:.3f} + {res.beta:.3f} I")
+        ax.legend(fontsize=8)
+    else:
+        ax.text(0.5, 0.5, "no local (I, mu) data", ha="center", transform=ax.transAxes)
+    ax.set_xlabel("I")
+    ax.set_ylabel("mu")
+    ax = axes[1]
+    hd = np.round(steady["h_m"] / steady["d_m"], 6)
+    params = dict(mu_s=res.mu_s, beta=res.beta)
+    if "phi" in res.values:
+        params["phi"] = res.phi
+    for i, h in enumerate(sorted(set(hd.tolist()))):
+        s = hd == h
+        c = plt.cm.viridis(i / max(1, len(set(hd.tolist())) - 1) * 0.85)
+        ax.plot(steady["angle_deg"][s], steady["u_top_m_s"][s], "o", color=c, label=f"h = {h:g} d")
+        a = np.linspace(steady["angle_deg"][s].min() - 1, steady["angle_deg"][s].max() + 1, 60)
+        dd, ph = float(steady["d_m"][s][0]), float(steady["phi"][s][0])
+        u = np.asarray(steady_model(params, np.deg2rad(a), h * dd, dd, ph))
+        ax.plot(a, u, "-", color=c)
+    ax.set_xlabel("angle [deg]")
+    ax.set_ylabel("u_top [m/s]")
+    ax.legend(fontsize=8)
+    ax.set_title("lines: eq 6 with the fitted mu_s, beta", fontsize=9)
+    fig.tight_layout()
+    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=120, format="png"))
+    plt.close(fig)

@@ -27,14 +27,14 @@ def test_calibrate_steady_and_local(tmp_path, capsys):
 
 
 def _write_dem_run(root, prot="start"):
-    """A DEM-like run directory: timeseries.csv (t, theta, u_top) and result.json."""
+    """A DEM-like run directory: timeseries.csv (t_s, theta_deg, u_top_m_s) and result.json,
+    written through granular_jax.tables as ``dem run`` writes them."""
     import jax
 
     jax.config.update("jax_enable_x64", True)
     from granular_jax import Material, Protocol, Rheology
-    from granular_jax.continuum import surface_velocity
-    from granular_jax.continuum import SolverOptions
-    from granular_jax.io import write_csv, write_json
+    from granular_jax.continuum import SolverOptions, surface_velocity
+    from granular_jax.tables import write_result, write_timeseries
 
     run = root / f"run_{prot}"
     run.mkdir()
@@ -42,10 +42,10 @@ def _write_dem_run(root, prot="start"):
     h = 20.0 if prot == "start" else 30.0
     t = np.linspace(0.0, 1.2, 65)[1:]
     u = np.asarray(surface_velocity(t, h * 7.5e-4, p, Rheology(), Material(), SolverOptions(n_cells=32)))
-    write_csv(str(run / "timeseries.csv"), dict(t=t, theta=np.rad2deg(float(p.theta0) + float(p.theta_dot) * t),
-                                               u_top=u))
-    write_json(str(run / "result.json"), dict(parameters=dict(protocol=prot, rate_deg_s=10.0),
-                                              packing_meta=dict(h=h, material=dict(d=7.5e-4, phi=0.52))))
+    theta = np.rad2deg(float(p.theta0) + float(p.theta_dot) * t)
+    write_timeseries(str(run / "timeseries.csv"), dict(t_s=t, theta_deg=theta, u_top_m_s=u))
+    write_result(str(run / "result.json"), dict(parameters=dict(protocol=prot, rate_deg_s=10.0),
+                                                packing_meta=dict(h=h, material=dict(d=7.5e-4, phi=0.52))))
     return str(run / "timeseries.csv")
 
 
@@ -57,6 +57,20 @@ def test_calibrate_transient_from_dem_run_dirs(tmp_path):
     assert rc == 0
     cal = json.loads((out / "calibration.json").read_text())
     assert cal["mu_s"] == pytest.approx(0.274, rel=1e-5) and cal["beta"] == pytest.approx(0.93, rel=1e-5)
+
+
+def test_calibrate_transient_bad_series_exits_2_naming_file_row_column(tmp_path, capsys):
+    ts = _write_dem_run(tmp_path, "start")
+    lines = open(ts).read().splitlines()
+    lines[4] = lines[3]  # data row 4 repeats row 3's time: t_s not increasing
+    open(ts, "w").write("\n".join(lines) + "\n")
+    out = tmp_path / "cal"
+    assert main(["calibrate", "--runs", f"{DATA}/runs.csv", "--timeseries", ts, "--loss", "transient",
+                 "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and ts in err and "row 4" in err, err
+    assert " t_s " in err or "'t_s'" in err, err  # the column
+    assert not out.exists()
 
 
 def _bad_runs(tmp_path, drop=None, steady="true"):

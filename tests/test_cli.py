@@ -4,6 +4,7 @@ import csv
 import os
 import shutil
 import subprocess
+import sys
 
 import pytest
 import xarray as xr
@@ -38,6 +39,54 @@ def test_bad_input_exits_2_with_one_line_and_writes_nothing(argv, message, tmp_p
     assert code == 2
     assert len(err.splitlines()) == 1 and message in err, err
     assert not out.exists()
+
+
+@pytest.mark.parametrize("argv,message", [
+    (["rotate"], "invalid choice: 'rotate'"),
+    (["sweep", "--bogus", "1"], "unrecognized arguments: --bogus"),
+    (["quasi-static", "--h"], "expected one argument"),
+    ([], "required: command"),
+])
+def test_unknown_command_or_flag_exits_2_with_one_line(argv, message, capsys):
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and message in err, err
+
+
+def test_missing_dependency_and_blow_up_exit_with_one_line(monkeypatch, capsys):
+    import types
+
+    from granular_jax.cli import continuum
+
+    class BlowUpError(RuntimeError):  # stands in for granular_jax.dem.runs.BlowUpError (no DEM loaded here)
+        pass
+
+    monkeypatch.setitem(sys.modules, "granular_jax.dem.runs", types.SimpleNamespace(BlowUpError=BlowUpError))
+
+    def missing(args):
+        raise ModuleNotFoundError("No module named 'h5netcdf'", name="h5netcdf")
+
+    def blow_up(args):
+        raise BlowUpError("grains left the box at t = 0.1 s\n(details)")
+
+    monkeypatch.setattr(continuum, "cmd_sweep", missing)
+    assert main(["sweep"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "'h5netcdf' is not installed" in err, err
+    monkeypatch.setattr(continuum, "cmd_sweep", blow_up)
+    assert main(["sweep"]) == 3
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "grains left the box" in err, err
+
+
+def test_python_m_granular_jax_cli(tmp_path):
+    p = subprocess.run([sys.executable, "-m", "granular_jax.cli", "quasi-static", "--h", "10", "--rate", "10"],
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert "15.323" in p.stdout and "89.4" in p.stdout
+    p = subprocess.run([sys.executable, "-m", "granular_jax.cli", "sweep", "--h", "0"], capture_output=True,
+                       text=True, timeout=300)
+    assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1 and "h must be > 0" in p.stderr
 
 
 def test_quasi_static_table(capsys):

@@ -67,3 +67,15 @@ def test_cli_writes_table_and_figure(tmp_path):
         rows = list(csv.DictReader(f))
     assert len(rows) == 2 and "theta_continuum_deg" in rows[0]
     assert (out / "compare.png").stat().st_size > 10000
+
+
+def test_cli_bad_calibration_exits_2_naming_the_key(tmp_path, capsys):
+    path = tmp_path / "angles.csv"
+    path.write_text(ROWS)
+    cal = tmp_path / "calibration.json"
+    cal.write_text('{"beta": 0.9, "mu_s_stderr": 0.01}')
+    out = tmp_path / "out"
+    assert main(["compare", "--dem-angles", str(path), "--calibration", str(cal), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "'mu_s'" in err and str(cal) in err, err
+    assert not out.exists()

@@ -11,48 +11,43 @@ from __future__ import annotations
 import os
 import time
 
+from .. import tables
+from ..io import write_csv
+from .common import add_material, check_n_cells, check_out, enable_x64, material, prepare_out
+
 
 def register(subparsers) -> None:
     p = subparsers.add_parser("debias",
                               help="infer mu_s, beta and the inertia-free angle from measured start/stop angles")
     p.add_argument("--data", required=True, help="angles.csv: h_m (or h_over_d,d_m), rate_deg_s, protocol, theta_deg, "
-                   "u_t_m_s (start rows); optional theta_std_deg, phi, theta0_deg")
+                   "u_t_m_s (start rows); optional theta_std_deg, phi, theta0_deg (granular_jax.tables.ANGLES)")
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--fit-phi", action="store_true", help="also fit phi (degenerate with beta in these data)")
-    p.add_argument("--rho", type=float, default=2500.0, help="grain density [kg/m^3]")
+    add_material(p, rheology=False, grain=False)  # d and phi come from the table (per row)
     p.add_argument("--n-cells", type=int, default=64, help="grid cells of the transient solves (default 64)")
     p.add_argument("--no-figure", action="store_true", help="skip the figure (it needs extra solves)")
     p.set_defaults(func=cmd_debias)
 
 
 def cmd_debias(args) -> int:
-    from ._checks import check_positive, check_range
-
-    check_positive("rho", args.rho, "kg/m^3")
-    check_range("n_cells", args.n_cells, 3, 4097)
-    if os.path.exists(args.out) and not os.path.isdir(args.out):
-        raise ValueError(f"out: {args.out!r} exists and is not a directory")
-    from .debias import read_angles
-
-    m = read_angles(args.data)
+    _, mat = material(args)
+    n_cells = check_n_cells(args.n_cells)
+    check_out(args.out)
+    m = tables.read_angles(args.data)
     fit = ("mu_s", "beta", "phi") if args.fit_phi else ("mu_s", "beta")
     if len(m["theta_deg"]) < len(fit):
         raise ValueError(f"{args.data}: {len(m['theta_deg'])} measurement(s), fewer than the {len(fit)} parameters")
-    from .cli import _prepare_out, _x64
-
-    _x64()
-    from .continuum.ramps import SolverOptions
-    from .debias import debias, figure, table
-    from .io import write_csv, write_json
-    from .params import Material
+    enable_x64()
+    from ..continuum.ramps import SolverOptions
+    from ..debias import debias, figure, table
 
     t0 = time.perf_counter()
-    res = debias(m, fit=fit, material=Material(rho=args.rho), options=SolverOptions(n_cells=int(args.n_cells)))
+    res = debias(m, fit=fit, material=mat, options=SolverOptions(n_cells=n_cells))
     wall = time.perf_counter() - t0
-    _prepare_out(args.out)
+    prepare_out(args.out)
     out = res.summary()
-    out.update(data=os.path.abspath(args.data), wall_s=wall, n_cells=int(args.n_cells))
-    write_json(os.path.join(args.out, "debias.json"), out)
+    out.update(data=os.path.abspath(args.data), wall_s=wall, n_cells=n_cells)
+    tables.write_debias(os.path.join(args.out, "debias.json"), out)
     write_csv(os.path.join(args.out, "debias.csv"), table(res))
     written = ["debias.json", "debias.csv"]
     if not args.no_figure:

@@ -1,0 +1,102 @@
+"""What every ``granular-jax`` command shares: one-line errors, number parsing, output
+directories, float64, the material flags and the exit statuses.
+
+Exit statuses: 0 success; :data:`EXIT_USAGE` (2) bad input or a missing optional
+dependency (one line naming the parameter or the package, nothing written);
+:data:`EXIT_BLOWUP` (3) a DEM run blew up (the last good checkpoint is kept and named);
+130 interrupted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+from .._checks import check_range, parse_numbers
+from ..params import Material, Rheology
+
+EXIT_USAGE = 2
+EXIT_BLOWUP = 3
+N_CELLS_RANGE = (3, 4097)  # grid cells of continuum solves (open interval)
+
+
+class Parser(argparse.ArgumentParser):
+    """An argument parser whose errors are one line (no usage dump) and exit 2."""
+
+    def error(self, message):
+        raise ValueError(f"{self.prog}: {message}")
+
+
+def numbers(name: str):
+    """argparse ``type=``: ``10,20,30`` or an inclusive range ``10:150:10`` -> list of floats."""
+
+    def parse(text):
+        try:
+            return parse_numbers(name, text)
+        except ValueError as e:
+            raise argparse.ArgumentTypeError(str(e)) from None
+
+    parse.__name__ = name
+    return parse
+
+
+def enable_x64(enabled: bool = True) -> None:
+    """float64 for the computation (the library itself never flips this)."""
+    if enabled:
+        import jax
+
+        jax.config.update("jax_enable_x64", True)
+
+
+def check_out(path: str, name: str = "out") -> None:
+    """Raise unless ``path`` can become an output directory (its parent exists, it is not a
+    file). Nothing is created: call before any work."""
+    if not path:
+        raise ValueError(f"{name} must be a path")
+    parent = os.path.dirname(os.path.abspath(path)) or "."
+    if os.path.exists(path) and not os.path.isdir(path):
+        raise ValueError(f"{name}: {path!r} exists and is not a directory")
+    if not os.path.isdir(parent):
+        raise ValueError(f"{name}: parent directory {parent!r} does not exist")
+
+
+def prepare_out(path: str, name: str = "out") -> str:
+    """:func:`check_out`, then create the directory; returns ``path``."""
+    check_out(path, name)
+    os.makedirs(path, exist_ok=True)
+    return path
+
+
+def check_n_cells(n_cells: int) -> int:
+    check_range("n_cells", n_cells, *N_CELLS_RANGE)
+    return int(n_cells)
+
+
+def add_material(p, *, rheology: bool = True, grain: bool = True, table_defaults: bool = False) -> None:
+    """The material flags with the paper's values (Table II) as defaults: ``--mu-s --beta``
+    (``rheology``), ``--phi --d`` (``grain``) and ``--rho``.
+
+    ``table_defaults``: ``--phi`` and ``--d`` only fill in where an input table gives no value
+    (their default is None, read as the paper's value by :func:`material`)."""
+    m, r = Material(), Rheology()
+    if rheology:
+        p.add_argument("--mu-s", type=float, default=r.mu_s, help=f"static friction coefficient (default {r.mu_s})")
+        p.add_argument("--beta", type=float, default=r.beta, help=f"mu(I) slope beta (default {r.beta})")
+    if grain:
+        where = " where a table gives none" if table_defaults else ""
+        p.add_argument("--phi", type=float, default=None if table_defaults else m.phi,
+                       help=f"solid fraction{where} (default {m.phi})")
+        p.add_argument("--d", type=float, default=None if table_defaults else m.d,
+                       help=f"grain diameter [m]{where} (default {m.d})")
+    p.add_argument("--rho", type=float, default=m.rho, help=f"grain density [kg/m^3] (default {m.rho})")
+
+
+def material(args) -> tuple[Rheology | None, Material]:
+    """(Rheology, Material) from :func:`add_material`'s flags, validated. The Rheology is
+    None where the command has no ``--mu-s/--beta``; absent or None ``--phi/--d`` take the
+    paper's values."""
+    m = Material()
+    rheology = Rheology(mu_s=args.mu_s, beta=args.beta).validate() if hasattr(args, "mu_s") else None
+    d, phi = getattr(args, "d", None), getattr(args, "phi", None)
+    mat = Material(rho=args.rho, d=m.d if d is None else d, phi=m.phi if phi is None else phi).validate()
+    return rheology, mat
