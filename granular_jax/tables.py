@@ -384,7 +384,7 @@ def read_timeseries(path: str) -> dict:
     t = cols["t_s"]
     bad = np.flatnonzero(np.diff(t) <= 0)
     if bad.size:
-        raise _bad(path, int(bad[0]) + 1, "t_s", f"must increase, got {t[bad[0] + 1]!r} after {t[bad[0]]!r}")
+        raise _bad(path, int(bad[0]) + 1, "t_s", f"must increase, got {_show(t[bad[0] + 1])} after {_show(t[bad[0]])}")
     return cols
 
 
