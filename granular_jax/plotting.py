@@ -1,5 +1,5 @@
 """Every figure of the package: the paper's continuum figures (Figs. 2, 3, 4) from ``sweep``
-datasets and ``history`` dicts, and the calibration figure of ``granular-jax calibrate``."""
+datasets and ``history`` dicts, and the figures of ``granular-jax calibrate`` and ``debias``."""
 
 from __future__ import annotations
 
@@ -198,4 +198,44 @@ def calibration_figure(res, steady, local, path) -> None:
     ax.set_title("lines: eq 6 with the fitted mu_s, beta", fontsize=9)
     fig.tight_layout()
     atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=120, format="png"))
+    plt.close(fig)
+
+
+def debias_figure(result, path: str, curves: dict | None = None) -> None:
+    """``granular-jax debias``: measured angles (a :class:`granular_jax.debias.DebiasResult`)
+    against h/d per rate with the fitted transient curves (solid) and the
+    quasi-static ones (dashed), as in the paper's Figs. 3 and 6a."""
+    from .debias import model_curves
+
+    curves = model_curves(result) if curves is None else curves
+    r = result.rows
+    rates = sorted(set(float(a) for a in r["rate_deg_s"]))
+    colors = {a: plt.cm.viridis(i / max(1, len(rates) - 1) * 0.85) for i, a in enumerate(rates)}
+    fig, ax = plt.subplots(figsize=(6.4, 4.6))
+    hd = r["h_m"] / r["d_m"]
+    for prot, marker in (("start", "^"), ("stop", "v")):
+        sel = r["is_stop"] == (prot == "stop")
+        for a in rates:
+            s = sel & (r["rate_deg_s"] == a)
+            if s.any():
+                ax.errorbar(hd[s], r["theta_deg"][s], yerr=r["theta_std_deg"][s] if np.any(r["theta_std_deg"][s] != 1)
+                            else None, fmt=marker, color=colors[a], ms=6, mfc="none" if prot == "stop" else colors[a],
+                            label=f"{prot}, {a:g} deg/s")
+    qs_done = set()
+    for (prot, rate, ut), c in curves.items():
+        ax.plot(c["h_over_d"], c["theta_deg"], "-", color=colors[rate], lw=1.2)
+        key = (prot, ut)
+        if key not in qs_done:
+            ax.plot(c["h_over_d"], c["theta_qs_deg"], "--", color="0.4", lw=1)
+            qs_done.add(key)
+    ax.axhline(result.theta_repose_deg, color="k", lw=0.6, ls=":")
+    ax.set_xscale("log")
+    ax.set_xlabel("h / d")
+    ax.set_ylabel("angle [deg]")
+    ax.set_title(f"mu_s = {result.mu_s:.4f} +- {result.mu_s_stderr:.2g}, beta = {result.beta:.3f} +- "
+                 f"{result.beta_stderr:.2g}\narctan(mu_s) = {result.theta_repose_deg:.2f} +- "
+                 f"{result.theta_repose_stderr_deg:.2f} deg (dotted); dashed: quasi-static (eqs 6, 7)", fontsize=9)
+    ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=130, format="png"))
     plt.close(fig)

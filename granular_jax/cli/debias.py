@@ -39,7 +39,8 @@ def cmd_debias(args) -> int:
         raise ValueError(f"{args.data}: {len(m['theta_deg'])} measurement(s), fewer than the {len(fit)} parameters")
     enable_x64()
     from ..continuum.ramps import SolverOptions
-    from ..debias import debias, figure, table
+    from ..debias import debias, table
+    from ..plotting import debias_figure
 
     t0 = time.perf_counter()
     res = debias(m, fit=fit, material=mat, options=SolverOptions(n_cells=n_cells))
@@ -51,7 +52,7 @@ def cmd_debias(args) -> int:
     write_csv(os.path.join(args.out, "debias.csv"), table(res))
     written = ["debias.json", "debias.csv"]
     if not args.no_figure:
-        figure(res, os.path.join(args.out, "debias.png"))
+        debias_figure(res, os.path.join(args.out, "debias.png"))
         written.append("debias.png")
     print(f"mu_s = {res.mu_s:.5g} +- {res.mu_s_stderr:.2g}, beta = {res.beta:.5g} +- {res.beta_stderr:.2g}, "
           f"arctan(mu_s) = {res.theta_repose_deg:.3f} +- {res.theta_repose_stderr_deg:.3f} deg "

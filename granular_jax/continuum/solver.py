@@ -81,5 +81,6 @@ def acceleration(t, u, args: ChuteArgs):
     (the solver itself never calls it: it takes whole implicit steps).
     """
     dt = 1e-6 * jnp.ones_like(t)
-    u1, _, _ = implicit_step(u, static_stress(args.protocol.theta(t), args, u.shape[-1]), dt, args.protocol.theta(t + dt), args)
+    theta = args.protocol.theta
+    u1, _, _ = implicit_step(u, static_stress(theta(t), args, u.shape[-1]), dt, theta(t + dt), args)
     return (u1 - u) / dt
