@@ -174,7 +174,10 @@ def _make_step(state: _State, terms, names, fixed, optimizer, lm: bool):
     else:
         lam = state.lam
         direction = g
-    updates, opt_state = optimizer.update(direction, state.opt_state, z)
+    # optax's adam bias correction computes ``decay ** count`` (python float ** int32 step
+    # count), which jax_numpy_dtype_promotion='strict' rejects: the mixing is optax's own.
+    with jax.numpy_dtype_promotion("standard"):
+        updates, opt_state = optimizer.update(direction, state.opt_state, z)
     trial = optax.apply_updates(z, updates)
     new = _State(z, r_acc, j_acc, l_acc, lam, trial, opt_state, jnp.max(jnp.abs(updates)))
     return new, loss, accept

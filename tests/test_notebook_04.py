@@ -1,21 +1,21 @@
-"""Execute notebooks/04_debias.ipynb at its small size (GRANULAR_JAX_SMALL=1)."""
+"""Executes notebooks/04_debias.ipynb at its small size (GRANULAR_JAX_SMALL=1).
 
-import os
+nbformat / nbclient are imported plainly, as in the other notebook tests: without the test extra
+this file fails to collect instead of skipping.
+"""
 
-import pytest
+import pathlib
 
-nbformat = pytest.importorskip("nbformat")
-nbclient = pytest.importorskip("nbclient")
+import nbformat
+from nbclient import NotebookClient
 
-NB = os.path.join(os.path.dirname(__file__), "..", "notebooks", "04_debias.ipynb")
+NB = pathlib.Path(__file__).resolve().parents[1] / "notebooks" / "04_debias.ipynb"
 
 
 def test_notebook_04_runs(tmp_path, monkeypatch):
     monkeypatch.setenv("GRANULAR_JAX_SMALL", "1")
     nb = nbformat.read(NB, as_version=4)
-    client = nbclient.NotebookClient(nb, timeout=300, kernel_name="python3",
-                                     resources={"metadata": {"path": str(tmp_path)}})
-    client.execute()
+    NotebookClient(nb, timeout=300, kernel_name="python3", resources={"metadata": {"path": str(tmp_path)}}).execute()
     text = "".join(o.get("text", "") for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", []))
     assert "mu_s = 0.3" in text and "inertia-free angle" in text
     assert (tmp_path / "figures" / "04_debias.png").exists()
