@@ -16,6 +16,7 @@ motion bound is exceeded) single and vmapped. --only LABEL[,LABEL] runs just tho
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import resource
 import sys
 import time
@@ -40,8 +41,9 @@ def main(argv=None):
 
     from granular_jax.params import Contact, Material
     from granular_jax.dem.prepare import build_chute
-    from granular_jax.dem.runs import advance, constant_angle, new_sim, stack_members
-    from granular_jax.dem.system import Chute, Law, Units
+    from granular_jax.dem.runs import advance, new_sim, stack_members
+    from granular_jax.protocol import Protocol
+    from granular_jax.dem.system import Law, Units
 
     mat = Material()
     units = Units.of(mat)
@@ -58,15 +60,14 @@ def main(argv=None):
         xb = (np.arange(chute.n_base) + 0.5) * lx / chute.n_base
         pos = np.concatenate([np.stack([xb, base], 1), np.stack([np.mod(x, lx), z], 1)])
         lz = float(np.ceil(z.max() + 12))
-        chute = Chute(chute.radius, chute.inv_mass, chute.inv_inertia, chute.n_base, chute.lx, lz)
+        chute = dataclasses.replace(chute, lz=lz)
         zeta = np.clip((pos[:, 1] - 1.5) / (z.max() - 1.5), 0.0, 1.0)
         u = a.u_top / units.velocity * (1.0 - (1.0 - zeta) ** 1.5)
         vel = np.where(np.arange(len(pos))[:, None] >= chute.n_base, np.stack([u, np.zeros_like(u)], 1), 0.0)
         return chute, jnp.asarray(pos, dtype), jnp.asarray(vel, dtype)
 
     def make(h, lx, seed, dtype):
-        law = Law.from_si(Contact(), mat, 0.1, a.stiffness_scale)
-        law = Law(*[jnp.asarray(v, dtype) for v in (law.k_n, law.k_t, law.gamma_n, law.gamma_t, law.mu_p, law.dt)])
+        law = Law.from_si(Contact(), mat, 0.1, a.stiffness_scale).astype(dtype)
         chute, pos, vel = lattice(h, lx, seed, dtype)
         return chute, pos, vel, law
 
@@ -98,7 +99,7 @@ def main(argv=None):
         if only is not None and label not in only:
             return None
         chute, pos, vel, law = make(h, lx, 0, dtype)
-        sim = new_sim(pos, vel, jnp.zeros(chute.n, dtype), chute, law, constant_angle(24.0), units,
+        sim = new_sim(pos, vel, jnp.zeros(chute.n, dtype), chute, law, Protocol.constant(24.0), units,
                       schedule=schedule, skin=a.skin)
         return timed(sim, chute.n_mobile, label)
 
@@ -110,7 +111,7 @@ def main(argv=None):
         pos = stack_members([it[1] for it in items])
         vel = stack_members([it[2] for it in items])
         law = stack_members([it[3] for it in items])
-        prot = stack_members([constant_angle(24.0)] * b)
+        prot = stack_members([Protocol.constant(24.0)] * b)
         sim = new_sim(pos, vel, jnp.zeros(pos.shape[:2], dtype), chute, law, prot, units,
                       schedule=schedule, skin=a.skin)
         return timed(sim, b * items[0][0].n_mobile, label)

@@ -53,12 +53,13 @@ def main(argv=None):
     if not a.float32:
         jax.config.update("jax_enable_x64", True)
     from granular_jax._checks import parse_numbers
-    from granular_jax.dem.flowcurve import FlowCurveSettings, flow_curve, start_stop_angles
+    from granular_jax.dem.flowcurve import flow_curve, start_stop_angles
+    from granular_jax.dem.settings import Settings
 
     flow = os.path.join(a.out, "flow")
     os.makedirs(flow, exist_ok=True)
-    st = FlowCurveSettings(lx=a.lx, packings=a.packings, stiffness_scale=a.stiffness_scale, duration_s=a.duration,
-                           pour_s=0.3, flow_s=a.flow_s, settle_s=a.settle_s, float32=a.float32)
+    st = Settings(lx=a.lx, packings=a.packings, stiffness_scale=a.stiffness_scale, duration_s=a.duration, pour_s=0.3,
+                  flow_s=a.flow_s, settle_s=a.settle_s, float32=a.float32)
     h_list, angles = parse_numbers("h", a.h), parse_numbers("angle", a.angle)
     rates = parse_numbers("rates", a.rates)
     print(f"lx_over_d: {a.lx:g}\nh_over_d: {a.h}\nangles_deg: {a.angle}\npackings: {a.packings}\n"

@@ -11,7 +11,7 @@ spread is the sample standard deviation over members (``_std_members``) and the 
 the window of the within-run standard deviation of u_top (``_std_time``). The stiffness
 sensitivity is member 0 at 24 deg re-run from the same pour at the second stiffness for the
 same simulated time. Bagnold: u = u_s - A x^p over 20-80 % of the overburden depth x on the
-ensemble profile at 24 deg (granular_jax.dem.runs.bagnold_fit); --profile-out writes that
+ensemble profile at 24 deg (granular_jax.dem.measure.bagnold_fit); --profile-out writes that
 profile as CSV (SI) so the fit can be redone.
 """
 
@@ -40,11 +40,12 @@ def main(argv=None):
     import numpy as np
 
     from granular_jax.params import Contact, Material
-    from granular_jax.dem.measure import surface_height
+    from granular_jax.dem.measure import bagnold_fit, surface_height
     from granular_jax.io import write_csv
     from granular_jax.dem.prepare import pour
-    from granular_jax.dem.runs import bagnold_fit, constant_angle, ensemble_steady, steady_measure
+    from granular_jax.dem.runs import ensemble_steady, steady_measure
     from granular_jax.dem.system import Law, Units
+    from granular_jax.protocol import Protocol
     import copy
 
     mat, con = Material(), Contact()
@@ -86,7 +87,7 @@ def main(argv=None):
     if not a.skip_compare and 24.0 in a.angles:
         t1 = time.time()
         sim = poured(a.compare_stiffness, 0)
-        sim.protocol = constant_angle(24.0)
+        sim.protocol = Protocol.constant(24.0)
         r = steady_measure(sim, a.duration)
         u2 = float(r["u_top_m_s"])
         tag2 = f"{a.compare_stiffness:g}"

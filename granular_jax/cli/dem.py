@@ -1,315 +1,343 @@
-"""``granular-jax dem prepare|run|plot``: the DEM command line.
+"""``granular-jax dem prepare|run|plot|flow-curve|angles``: the particle model's commands.
 
-The root CLI calls :func:`register` on its subparsers; ``python -m granular_jax.dem.cli``
-works standalone. Bad input raises ``ValueError`` (one line naming the parameter) before
-anything is written; :func:`main` prints it and returns 2.
+Every flag's default is a field of :class:`granular_jax.dem.settings.Settings` (or a grid
+default beside it); the work is done by :mod:`granular_jax.dem` (``prepare``,
+``runs.run_protocol``, ``flowcurve``), this module only parses, validates, wires progress
+and checkpoints and writes the files. Bad input is one line and exit status 2, before
+anything is written. A run that blows up (NaN/inf, grains leaving the box) keeps its last
+good state as ``checkpoint.npz``, names it in one line and exits with status 3
+(:data:`granular_jax.cli.common.EXIT_BLOWUP`); nothing else is written.
 """
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import os
 import sys
 import time
 
-import numpy as np
-
 from .._checks import check_choice, check_nonnegative, check_positive, check_range
+from ..dem.settings import CAMPAIGN_ANGLES, CAMPAIGN_H, CAMPAIGN_RATES, H_OVER_D, Settings
+from ..protocol import KINDS, START_THETA0_DEG, STOP_THETA0_DEG, Protocol, default_threshold
+from .common import check_out, enable_x64, numbers, prepare_out
 
-PROTOCOLS = ("start", "stop", "steady")
-
-
-def _x64(args):
-    import jax
-    if not getattr(args, "float32", False):
-        jax.config.update("jax_enable_x64", True)
+DEFAULTS = Settings()
 
 
-def _check_outdir(path: str, name="out"):
-    if not path:
-        raise ValueError(f"{name} must be a path")
-    parent = os.path.dirname(os.path.abspath(path)) or "."
-    if not os.path.isdir(parent):
-        raise ValueError(f"{name}: directory {parent!r} does not exist")
+# ---------------------------------------------------------------------------------- flags
+
+
+def _flag(p, flag: str, field: str | None, help: str, *, type=float, default=None) -> None:
+    """One flag whose default is the Settings field ``field`` (or ``default``), stated in its help."""
+    value = getattr(DEFAULTS, field) if field is not None else default
+    shown = f"{value:g}" if isinstance(value, float) else value
+    p.add_argument(flag, type=type, default=value, help=f"{help} (default {shown})")
+
+
+def _law_flags(p, *, of_packing: bool = False) -> None:
+    """--stiffness-scale and --dt; ``of_packing`` (dem run): default None, the packing's own."""
+    flags = (("--stiffness-scale", "stiffness_scale", "divide k_n, k_t by this (gamma by its square root)"),
+             ("--dt", "dt_over_tcol", "time step [t_col]"))
+    for flag, field, text in flags:
+        if of_packing:
+            p.add_argument(flag, type=float, default=None, help=f"{text} (default: the packing's)")
+        else:
+            _flag(p, flag, field, text)
+
+
+def _packing_flags(p) -> None:
+    """The flags of a packing: period, seed, contact law, stages, precision."""
+    _flag(p, "--lx", "lx", "period in x [d]")
+    _flag(p, "--seed", "seed", "random seed", type=int)
+    _law_flags(p)
+    _flag(p, "--pour-s", "pour_s", "pour for at most this [s]")
+    _flag(p, "--flow-s", "flow_s", "then flow at 24 deg [s]")
+    _flag(p, "--settle-s", "settle_s", "then settle at 8 deg for at most this [s]")
+    p.add_argument("--float32", action="store_true", help="single precision (needs --stiffness-scale >= 100)")
+
+
+def _campaign_flags(p) -> None:
+    """The flags of dem flow-curve and dem angles (besides their grids)."""
+    _flag(p, "--h", None, "thicknesses [d]", type=numbers("h"), default=CAMPAIGN_H)
+    _packing_flags(p)
+    _flag(p, "--packings", "packings", "packings per thickness", type=int)
+    _flag(p, "--duration", "duration_s", "simulated seconds per angle of the ladder (dem angles: of the steady "
+          "flow at --theta-top)")
+    _flag(p, "--first-factor", "first_factor", "the top angle runs this x duration")
+    _flag(p, "--steady-tol", "steady_tol", "max relative drift of u_top")
+    _flag(p, "--u-flow", "u_flow", "flowing if the late u_top exceeds this [m/s]")
+    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--out", required=True, help="output directory")
+
+
+def _settings(args, **more) -> Settings:
+    """The Settings of a command's flags (those it has), validated."""
+    names = dict(lx="lx", seed="seed", stiffness_scale="stiffness_scale", dt="dt_over_tcol", pour_s="pour_s",
+                 flow_s="flow_s", settle_s="settle_s", float32="float32", packings="packings",
+                 duration="duration_s", first_factor="first_factor", steady_tol="steady_tol", u_flow="u_flow")
+    kw = {field: getattr(args, flag) for flag, field in names.items() if getattr(args, flag, None) is not None}
+    return dataclasses.replace(DEFAULTS, **kw, **more).validate()
+
+
+# ---------------------------------------------------------------------------------- dem prepare
 
 
 def cmd_prepare(args) -> int:
-    from .prepare import check_geometry
-    from .system import check_dt_ratio
-    check_geometry(args.h, args.lx)
-    check_positive("stiffness-scale", args.stiffness_scale)
-    check_dt_ratio(args.dt)
-    for n in ("pour_s", "flow_s", "settle_s"):
-        check_positive(n.replace("_", "-"), getattr(args, n), "s")
-    if args.seed < 0:
-        raise ValueError(f"seed must be >= 0, got {args.seed}")
-    _check_outdir(args.out)
-    _x64(args)
-    import dataclasses
+    from ..dem.prepare import check_geometry
 
-    import jax.numpy as jnp
-
-    from ..params import Contact, Material
-    from .io import save_state
-    from .prepare import prepare
-    from .system import Law, Units
-    mat, con = Material(), Contact()
-    law = Law.from_si(con, mat, args.dt, args.stiffness_scale)
-    sim, info = prepare(args.h, args.lx, args.seed, law, Units.of(mat), pour_s=args.pour_s, flow_s=args.flow_s,
-                        settle_s=args.settle_s, dtype=jnp.float32 if args.float32 else jnp.float64,
-                        log=lambda m: print(m, file=sys.stderr))
-    meta = dict(info, material=dataclasses.asdict(mat) if dataclasses.is_dataclass(mat) else _fields(mat),
-                contact=_fields(con), stiffness_scale=args.stiffness_scale, dt_over_tcol=args.dt,
-                phi_ref=float(mat.phi))
+    st = _settings(args)
+    check_geometry(args.h, st.lx)
     out = args.out if args.out.endswith(".npz") else args.out + ".npz"
-    save_state(out, sim, meta, kind="packing")
-    print(f"wrote {out}: {info['n_mobile']} grains, h = {args.h:g} d, lx = {args.lx:g} d")
+    parent = os.path.dirname(os.path.abspath(out))
+    if not os.path.isdir(parent):
+        raise ValueError(f"out: directory {parent!r} does not exist")
+    if os.path.isdir(out):
+        raise ValueError(f"out: {out!r} is a directory")
+    enable_x64(not st.float32)
+    from ..dem.io import packing_meta, save_state
+    from ..dem.prepare import prepare
+    from ..dem.system import Units
+    from ..params import Contact, Material
+
+    mat, con = Material(), Contact()
+    sim, info = prepare(args.h, st.lx, st.seed, st.law(mat, con), Units.of(mat), pour_s=st.pour_s, flow_s=st.flow_s,
+                        settle_s=st.settle_s, dtype=st.dtype, log=lambda m: print(m, file=sys.stderr))
+    save_state(out, sim, packing_meta(info, mat, con, st.stiffness_scale, st.dt_over_tcol), kind="packing")
+    print(f"wrote {out}: {info['n_mobile']} grains, h = {args.h:g} d, lx = {st.lx:g} d")
     return 0
 
 
-def _fields(mod) -> dict:
-    import dataclasses
-    return {f.name: float(getattr(mod, f.name)) for f in dataclasses.fields(mod)}
+# ---------------------------------------------------------------------------------- dem run
 
 
-def _validate_run(args):
-    check_choice("protocol", args.protocol, PROTOCOLS)
+def _run_protocol(args) -> tuple[str, float, float]:
+    """(protocol name, initial angle [deg], threshold [m/s]) of ``dem run``'s flags, checked:
+    --angle defaults to 8 deg for a start run, 24 deg otherwise (the Protocol itself is made
+    once float64 is on: its leaves are arrays of the run's precision)."""
+    check_choice("protocol", args.protocol, KINDS)
+    angle = args.angle if args.angle is not None else (
+        START_THETA0_DEG if args.protocol == "start" else STOP_THETA0_DEG)
+    check_range("angle", angle, -90, 90, "deg")
     check_positive("rate", args.rate, "deg/s")
-    check_positive("duration", args.duration, "s")
-    check_range("angle", args.angle, -90, 90, "deg")
     if args.ut is not None:
         (check_nonnegative if args.protocol == "stop" else check_positive)("ut", args.ut, "m/s")
+    thr = args.ut if args.ut is not None else default_threshold("start" if args.protocol == "start" else "stop",
+                                                                 dem=True)
+    return args.protocol, angle, thr
+
+
+def _validate_run(args) -> tuple[str, float, float]:
+    run = _run_protocol(args)
+    check_positive("duration", args.duration, "s")
     if args.stiffness_scale is not None:
         check_positive("stiffness-scale", args.stiffness_scale)
     if args.dt is not None:
-        from .system import check_dt_ratio
+        from ..dem.system import check_dt_ratio
         check_dt_ratio(args.dt)
     check_positive("checkpoint-every", args.checkpoint_every, "s")
     check_positive("window", args.window, "s")
     check_nonnegative("preflow", args.preflow, "s")
     if args.snapshot_every is not None:
         check_positive("snapshot-every", args.snapshot_every, "s")
-    _check_outdir(args.out)
-    if os.path.exists(args.out) and not os.path.isdir(args.out):
-        raise ValueError(f"out: {args.out!r} exists and is not a directory")
-    from .io import read_npz
+    check_out(args.out)
+    from ..dem.io import read_npz
     read_npz(args.packing)  # raises a one-line ValueError if not a packing
     if args.resume and not os.path.isfile(os.path.join(args.out, "checkpoint.npz")):
         raise ValueError(f"resume: no checkpoint.npz in {args.out!r}")
+    return run
 
 
 def cmd_run(args) -> int:
-    _validate_run(args)
-    _x64(args)
+    kind, angle, thr = _validate_run(args)
+    enable_x64(not args.float32)
+    protocol = Protocol.make(kind, args.rate, thr, angle, dem=True)
     import jax.numpy as jnp
     from tqdm import tqdm
 
     from .. import __version__
-    from ..protocol import STOP_U_DEM, START_U_T, Protocol
-    from .io import load_sim, profile_sums_from, save_state, write_csv, write_json, write_xyz
-    from .runs import BlowUpError, advance, constant_angle, detect, series_si, steady_measure
+    from ..dem.io import load_checkpoint, load_sim, save_checkpoint, save_state, write_profiles, write_xyz
+    from ..dem.runs import BlowUpError, run_protocol, series_si
+    from ..tables import write_result, write_timeseries
 
     dtype = jnp.float32 if args.float32 else jnp.float64
-    os.makedirs(args.out, exist_ok=True)
     ck = os.path.join(args.out, "checkpoint.npz")
-    thr = args.ut if args.ut is not None else (START_U_T if args.protocol == "start" else STOP_U_DEM)
-    if args.protocol == "start":
-        ramp_p = Protocol.start(args.rate, thr, 8.0 if args.angle == 24.0 else args.angle)
-    elif args.protocol == "stop":
-        ramp_p = Protocol.stop(args.rate, thr, args.angle)
-    else:
-        ramp_p = constant_angle(args.angle)
-    # stages: stop runs first flow steadily at the start angle for --preflow seconds
-    stages = (["preflow", "ramp"] if args.protocol == "stop" and args.preflow > 0 else ["ramp"])
-    stage = 0
-    prev_series = {}
     if args.resume:
-        sim, meta, arr = load_sim(ck, dtype=dtype, exact=True)
-        stage = int(meta["run_stage"])
-        prev_series = {k[2:]: list(np.asarray(v)[None]) for k, v in arr.items() if k.startswith("x_")}
-        resume_sums = profile_sums_from(arr)
+        sim, meta, resume = load_checkpoint(ck, dtype=dtype)
         wall_used = float(meta.get("wall_s", 0.0))
     else:
-        sim, meta, _ = load_sim(args.packing, dtype=dtype, stiffness_scale=args.stiffness_scale,
-                                dt_over_tcol=args.dt)
-        wall_used = 0.0
-        resume_sums = None
+        sim, meta, _ = load_sim(args.packing, dtype=dtype, stiffness_scale=args.stiffness_scale, dt_over_tcol=args.dt)
+        resume, wall_used = None, 0.0
     if args.stiffness_scale is not None:
         meta["stiffness_scale"] = args.stiffness_scale
     if args.dt is not None:
         meta["dt_over_tcol"] = args.dt
-    params = dict(protocol=args.protocol, rate_deg_s=args.rate, threshold_m_s=thr, angle_deg=args.angle,
+    params = dict(protocol=args.protocol, rate_deg_s=args.rate, threshold_m_s=thr, angle_deg=angle,
                   duration_s=args.duration, preflow_s=args.preflow, window_s=args.window, packing=args.packing,
                   stiffness_scale=meta["stiffness_scale"], dt_over_tcol=meta["dt_over_tcol"],
                   float32=bool(args.float32))
-    t_wall0 = time.time()
-    last_ck = [time.time()]
+    prepare_out(args.out)
     xyz = os.path.join(args.out, "snapshots.xyz")
     if not args.resume and os.path.exists(xyz):
         os.remove(xyz)
-    next_snap = [0.0]
-    result = dict(parameters=params, version=__version__, packing_meta={k: meta[k] for k in meta
-                                                                         if k not in ("capacities",)})
+    t_wall0 = time.time()
+    last_ck, next_snap = [time.time()], [0.0]
+
+    def checkpoint(s):
+        save_checkpoint(ck, s, meta, wall_s=wall_used + time.time() - t_wall0, run=params)
+
     pbar = tqdm(total=None, unit="chunk", disable=args.quiet, file=sys.stderr)
 
-    def checkpoint(s, st_idx):
-        m = dict(meta, run_stage=st_idx, wall_s=wall_used + time.time() - t_wall0, run=params)
-        extra = {k: np.concatenate(v, 0) for k, v in s.series.items()}
-        save_state(ck, s, m, kind="checkpoint", extra=extra)
-
-    def on_chunk(s, ser, st_idx):
+    def on_chunk(s, ser):
         pbar.update(1)
-        ss = series_si(s)
-        pbar.set_postfix(t=f"{ss['t'][-1]:.3f}s", theta=f"{ss['theta'][-1]:.2f}", u_top=f"{ss['u_top'][-1]:.4f}")
+        if not args.quiet:
+            u = float(s.series["u_top"][-1][-1]) * s.units.velocity
+            pbar.set_postfix(t=f"{s.time_s:.3f}s", theta=f"{s.theta_deg():.2f}", u_top=f"{u:.4f}")
         if args.snapshot_every is not None and s.time_s >= next_snap[0]:
             write_xyz(xyz, s, s.time_s)
             next_snap[0] = s.time_s + args.snapshot_every
         if time.time() - last_ck[0] >= args.checkpoint_every:
-            checkpoint(s, st_idx)
+            checkpoint(s)
             last_ck[0] = time.time()
 
     try:
-        for st_idx in range(stage, len(stages)):
-            name = stages[st_idx]
-            if st_idx != stage or not args.resume:
-                sim.protocol = constant_angle(args.angle) if name == "preflow" else ramp_p
-                sim.state = sim.state.__class__(sim.state.pos, sim.state.vel, sim.state.omega, sim.state.force,
-                                                sim.state.torque, sim.state.contacts, jnp.zeros((), jnp.int32),
-                                                sim.state.n_sliding)
-                sim.series, sim.chunk = {}, 0
-            else:
-                sim.protocol = constant_angle(args.angle) if name == "preflow" else ramp_p
-                sim.series = prev_series
-            cb = (lambda s, ser, i=st_idx: on_chunk(s, ser, i))
-            dur = args.preflow if name == "preflow" else args.duration
-            # stages run by simulated time (step counter reset per stage), not by chunk count
-            remaining = max(0.0, dur - sim.time_s)
-            if name == "ramp" and args.protocol in ("start", "stop"):
-                def done(s):
-                    first, _, _ = detect(s, args.window)
-                    return bool(np.all(first >= 0)) or abs(s.theta_deg()) > 80
-                if remaining > 0:
-                    advance(sim, duration_s=remaining, on_chunk=cb, stop_when=done)
-            elif name == "ramp":
-                # window: the second half of the stage; a resume continues its profile sums
-                res = steady_measure(sim, remaining, window_start_s=0.5 * dur, on_chunk=cb,
-                                     sums=resume_sums if args.resume and st_idx == stage else None)
-                result.update({k: v for k, v in res.items() if k not in ("profiles", "sums")})
-                if "profiles" in res:
-                    write_csv(os.path.join(args.out, "profiles.csv"), _profiles_si(res["profiles"], sim))
-            elif remaining > 0:
-                advance(sim, duration_s=remaining, on_chunk=cb)
-            if name == "preflow":
-                ss = series_si(sim)
-                result["preflow_u_top_m_s"] = float(np.mean(ss["u_top"][len(ss["u_top"]) // 2:]))
+        res = run_protocol(sim, protocol, args.duration, preflow_s=args.preflow, window_s=args.window, resume=resume,
+                           on_chunk=on_chunk)
     except BlowUpError as e:
+        checkpoint(sim)  # sim holds the last good chunk
+        raise BlowUpError(f"{str(e).splitlines()[0]} (last good checkpoint: {ck})") from None
+    finally:
         pbar.close()
-        raise SystemExit(f"error: {e} (last good checkpoint: {ck if os.path.exists(ck) else 'none'})") from None
-    pbar.close()
-    ss = series_si(sim)
-    write_csv(os.path.join(args.out, "timeseries.csv"), ss)
-    if args.protocol in ("start", "stop"):
-        first, uw, _ = detect(sim, args.window)
-        key = "theta_start_deg" if args.protocol == "start" else "theta_stop_deg"
-        f = int(first[0])
-        result[key] = float(ss["theta"][f]) if f >= 0 else None
-        result["detected"] = f >= 0
-        result["t_detect_s"] = float(ss["t"][f]) if f >= 0 else None
-    result["simulated_s"] = float(ss["t"][-1])
+    result = dict(parameters=params, version=__version__,
+                  packing_meta={k: v for k, v in meta.items() if k != "capacities"})
+    profiles = res.pop("profiles", None)
+    result.update(res)
     result["wall_s"] = wall_used + time.time() - t_wall0
-    result["n_reallocations"] = sim.n_realloc
+    if profiles is not None:
+        write_profiles(os.path.join(args.out, "profiles.csv"), profiles, sim.units)
+    write_timeseries(os.path.join(args.out, "timeseries.csv"), series_si(sim))
     save_state(os.path.join(args.out, "final.npz"), sim, dict(meta, run=params), kind="packing")
-    checkpoint(sim, len(stages) - 1)
-    write_json(os.path.join(args.out, "result.json"), result)
+    checkpoint(sim)
+    write_result(os.path.join(args.out, "result.json"), result)  # last: marks a finished run
     print(f"wrote {args.out}: " + ", ".join(f"{k} = {result[k]}" for k in
                                              ("theta_start_deg", "theta_stop_deg", "u_top_m_s") if k in result))
     return 0
 
 
-def _profiles_si(p, sim):
-    u = sim.units
-    out = dict(z_m=p["z"] * u.length, phi=p["phi"], u_m_s=p["u"] * u.velocity,
-               shear_rate_1_s=p["shear_rate"] / u.time)
-    for k in ("sigma_xz", "sigma_zz", "sigma_xz_kinetic", "sigma_zz_kinetic", "sigma_xz_contact",
-              "sigma_zz_contact", "weight_above"):
-        out[k + "_pa"] = p[k] * u.stress
-    out["I"] = p["I"]
-    out["mu"] = p["mu"]
-    return out
+# ---------------------------------------------------------------------------------- dem plot
 
 
 def cmd_plot(args) -> int:
     if not os.path.isdir(args.run) or not os.path.isfile(os.path.join(args.run, "timeseries.csv")):
         raise ValueError(f"run: {args.run!r} is not a DEM run directory (no timeseries.csv)")
-    from .plot import plot_run
+    from ..dem.plot import plot_run
     paths = plot_run(args.run)
     print("wrote " + ", ".join(paths))
     return 0
 
 
-def register(subparsers) -> argparse.ArgumentParser:
-    """Add ``dem`` with ``prepare``, ``run``, ``plot`` to a root parser's subparsers."""
+# ---------------------------------------------------------------------------------- campaigns
+
+
+def _campaign(args, **more):
+    """(settings, thicknesses) of dem flow-curve / dem angles, validated; nothing written."""
+    from ..dem.flowcurve import check_grid
+    from ..dem.prepare import check_geometry
+
+    st = _settings(args, **more)
+    h_list, _ = check_grid(args.h, getattr(args, "angle", None) or [st.theta_top_deg])
+    for h in h_list:
+        check_geometry(h, st.lx)
+    check_out(args.out)
+    enable_x64(not st.float32)
+    return st, h_list
+
+
+def _log(args):
+    return (lambda m: print(m, file=sys.stderr)) if not args.quiet else None
+
+
+def cmd_flow_curve(args) -> int:
+    from ..dem.flowcurve import check_grid, flow_curve, start_stop_angles
+
+    st, h_list = _campaign(args)
+    _, angles = check_grid(h_list, args.angle)
+    rates = args.rates or []
+    if rates:
+        check_positive("rates", rates, "deg/s")
+    t0 = time.perf_counter()
+    runs, local, kept = flow_curve(h_list, angles, st, out=args.out, progress=not args.quiet, log=_log(args),
+                                   keep=True)
+    n_st = sum(r["steady"] for r in runs)
+    n_fl = sum(r["flowing"] for r in runs)
+    print(f"wrote {args.out}/runs.csv, local.csv, flowcurve.nc: {len(runs)} runs, {n_fl} flowing, {n_st} steady, "
+          f"{len(local)} bulk bins ({time.perf_counter() - t0:.0f} s)")
+    if rates:
+        rows = start_stop_angles(kept, rates, st, out=args.out, progress=not args.quiet)
+        print(f"wrote {args.out}/angles.csv: {sum(r['detected'] for r in rows)} of {len(rows)} ramps detected")
+    return 0
+
+
+def cmd_angles(args) -> int:
+    from ..dem.flowcurve import packings_for_angles, start_stop_angles
+
+    check_positive("rates", args.rates, "deg/s")
+    check_range("theta-top", args.theta_top, 0.0, 90.0, "deg")
+    check_range("theta0", args.theta0, 0.0, 90.0, "deg")
+    st, h_list = _campaign(args, theta_top_deg=args.theta_top, start_theta0_deg=args.theta0)
+    kept = packings_for_angles(h_list, st, log=_log(args))
+    rows = start_stop_angles(kept, args.rates, st, out=args.out, progress=not args.quiet)
+    print(f"wrote {args.out}/angles.csv: {sum(r['detected'] for r in rows)} of {len(rows)} ramps detected")
+    return 0
+
+
+# ---------------------------------------------------------------------------------- register
+
+
+def register(subparsers) -> None:
+    """Add ``dem`` with prepare, run, plot, flow-curve and angles to the root subparsers."""
     dem = subparsers.add_parser("dem", help="2D frictional DEM of the periodic chute")
-    sub = dem.add_subparsers(dest="dem_command")
+    sub = dem.add_subparsers(dest="dem_command", parser_class=type(dem))
     sub.required = True
+
     p = sub.add_parser("prepare", help="pour, flow at 24 deg, settle at 8 deg; write a packing .npz")
-    p.add_argument("--h", type=float, default=20.0, help="layer thickness [d] (mass / (rho phi d L_x))")
-    p.add_argument("--lx", type=float, default=40.0, help="period in x [d]")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--stiffness-scale", type=float, default=100.0, help="divide k_n, k_t by this")
-    p.add_argument("--dt", type=float, default=0.1, help="time step [t_col]")
-    p.add_argument("--pour-s", type=float, default=0.5)
-    p.add_argument("--flow-s", type=float, default=1.0)
-    p.add_argument("--settle-s", type=float, default=1.0)
-    p.add_argument("--float32", action="store_true")
-    p.add_argument("--out", required=True)
+    _flag(p, "--h", None, "layer thickness [d]", default=H_OVER_D)
+    _packing_flags(p)
+    p.add_argument("--out", required=True, help="packing file (.npz)")
     p.set_defaults(func=cmd_prepare)
-    r = sub.add_parser("run", help="start, stop or steady run from a packing")
+
+    r = sub.add_parser("run", help="start, stop or steady run from a packing (exit 3 if it blows up)")
     r.add_argument("packing")
-    r.add_argument("--protocol", default="steady")
-    r.add_argument("--rate", type=float, default=1.0, help="|theta_dot| [deg/s]")
-    r.add_argument("--ut", type=float, default=None, help="threshold [m/s] (start 0.1, stop 7e-4)")
-    r.add_argument("--angle", type=float, default=24.0, help="steady angle / stop start angle [deg]")
-    r.add_argument("--duration", type=float, default=5.0, help="max simulated time [s]")
-    r.add_argument("--preflow", type=float, default=0.5, help="stop runs: steady flow first [s]")
-    r.add_argument("--window", type=float, default=0.01, help="u_top averaging window for detection [s]")
-    r.add_argument("--stiffness-scale", type=float, default=None)
-    r.add_argument("--dt", type=float, default=None, help="time step [t_col]")
-    r.add_argument("--checkpoint-every", type=float, default=120.0, help="wall seconds")
+    _flag(r, "--protocol", None, "start, stop or steady", type=str, default="steady")
+    _flag(r, "--rate", "rate_deg_s", "|theta_dot| [deg/s]")
+    r.add_argument("--ut", type=float, default=None, help="threshold [m/s] (default: start 0.1, stop 7e-4)")
+    r.add_argument("--angle", type=float, default=None,
+                   help="initial angle [deg] (default: start 8, stop and steady 24)")
+    _flag(r, "--duration", "run_s", "simulated time at most [s]")
+    _flag(r, "--preflow", "preflow_s", "stop runs: steady flow at the initial angle first [s]")
+    _flag(r, "--window", "window_s", "u_top averaging window of the detection [s]")
+    _law_flags(r, of_packing=True)
+    _flag(r, "--checkpoint-every", None, "checkpoint every this many wall seconds", default=120.0)
     r.add_argument("--snapshot-every", type=float, default=None, help="simulated seconds (extended XYZ)")
-    r.add_argument("--resume", action="store_true")
+    r.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.npz")
     r.add_argument("--float32", action="store_true")
     r.add_argument("--quiet", action="store_true")
-    r.add_argument("--out", required=True)
+    r.add_argument("--out", required=True, help="output directory")
     r.set_defaults(func=cmd_run)
+
     pl = sub.add_parser("plot", help="u_top(theta), u_top(t), profiles as PNG")
     pl.add_argument("run")
     pl.set_defaults(func=cmd_plot)
-    from .flowcurve import register as register_flowcurve
-    register_flowcurve(sub)
-    return dem
 
+    f = sub.add_parser("flow-curve", help="steady runs over angles x thicknesses -> runs.csv, local.csv")
+    _campaign_flags(f)
+    _flag(f, "--angle", None, "angles [deg]", type=numbers("angle"), default=CAMPAIGN_ANGLES)
+    f.add_argument("--rates", type=numbers("rates"), default=None,
+                   help="also start/stop ramps at these rates [deg/s] -> angles.csv")
+    f.set_defaults(func=cmd_flow_curve)
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="granular-jax")
-    sub = parser.add_subparsers(dest="command")
-    sub.required = True
-    register(sub)
-    return parser
-
-
-def main(argv=None) -> int:
-    """Standalone entry: ``python -m granular_jax.dem.cli [dem] prepare|run|plot ...``."""
-    argv = list(sys.argv[1:] if argv is None else argv)
-    if argv and argv[0] in ("prepare", "run", "plot"):
-        argv = ["dem"] + argv
-    args = build_parser().parse_args(argv)
-    try:
-        return int(args.func(args))
-    except ValueError as e:
-        print(f"error: {str(e).splitlines()[0]}", file=sys.stderr)
-        return 2
-
-
-if __name__ == "__main__":
-    sys.exit(main())
+    a = sub.add_parser("angles", help="start/stop ramps of several packings -> angles.csv")
+    _campaign_flags(a)
+    _flag(a, "--rates", None, "ramp rates [deg/s]", type=numbers("rates"), default=CAMPAIGN_RATES)
+    _flag(a, "--theta-top", "theta_top_deg", "stop ramps start from steady flow here [deg]")
+    _flag(a, "--theta0", "start_theta0_deg", "start ramps start at rest here [deg]")
+    a.set_defaults(func=cmd_angles)

@@ -1,5 +1,6 @@
-"""Files: packings and checkpoints (.npz, written atomically), snapshots (extended XYZ),
-``timeseries.csv`` and ``result.json``.
+"""Files of the particle model: packings and checkpoints (.npz, written atomically), snapshots
+(extended XYZ) and ``profiles.csv`` (the tables ``timeseries.csv`` and ``result.json`` are
+written by :mod:`granular_jax.tables`).
 
 A packing/checkpoint .npz holds, in internal units (length d, time sqrt(d/g), mass rho d^3;
 the SI values of d, g, rho are in ``meta``): pos (N, 2), vel (N, 2), omega (N,),
@@ -9,7 +10,6 @@ table capacities, plus ``meta`` (JSON: kind, all parameters, package version).
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import json
 import os
@@ -17,10 +17,12 @@ import os
 import jax.numpy as jnp
 import numpy as np
 
-from ..io import atomic_write, write_json  # noqa: F401  (write_json: result.json, NaN -> null)
+from ..io import atomic_write, write_csv
 from ..params import Contact, Material
+from ..protocol import START_THETA0_DEG, Protocol
+from .measure import ProfileSums
 from .neighbors import History, capacities
-from .runs import MAX_BLOCK_STEPS, Sim, constant_angle, new_sim
+from .runs import MAX_BLOCK_STEPS, Sim, new_sim
 from .system import Chute, Law, Units
 
 FORMAT = "granular_jax.dem/1"
@@ -78,12 +80,23 @@ def read_npz(path: str):
     return arrays, meta
 
 
-def profile_sums_from(arrays: dict):
+def _profile_sums_from(arrays: dict):
     """The running steady-measurement sums stored by :func:`save_state`, or None."""
-    from .measure import ProfileSums
     if "ps_mass" not in arrays:
         return None
     return ProfileSums(**{f.name: jnp.asarray(arrays["ps_" + f.name]) for f in dataclasses.fields(ProfileSums)})
+
+
+def packing_meta(info: dict, material: Material, contact: Contact, stiffness_scale: float,
+                 dt_over_tcol: float) -> dict:
+    """The ``meta`` of a packing file: :func:`~granular_jax.dem.prepare.prepare`'s info, the
+    material and contact (Table I) and the law's stiffness scale and time step."""
+    return dict(info, material=_fields(material), contact=_fields(contact), stiffness_scale=float(stiffness_scale),
+                dt_over_tcol=float(dt_over_tcol), phi_ref=float(material.phi))
+
+
+def _fields(module) -> dict:
+    return {f.name: float(getattr(module, f.name)) for f in dataclasses.fields(module)}
 
 
 def law_from_meta(meta: dict, stiffness_scale=None, dt_over_tcol=None) -> Law:
@@ -101,12 +114,11 @@ def load_sim(path: str, *, dtype=jnp.float64, protocol=None, stiffness_scale=Non
     the step counter starts at 0. Returns (sim, meta, arrays)."""
     a, meta = read_npz(path)
     units = Units.of(Material(**meta["material"]))
-    law = law_from_meta(meta, stiffness_scale, dt_over_tcol)
-    law = Law(*[jnp.asarray(x, dtype) for x in (law.k_n, law.k_t, law.gamma_n, law.gamma_t, law.mu_p, law.dt)])
+    law = law_from_meta(meta, stiffness_scale, dt_over_tcol).astype(dtype)
     chute = Chute.build(a["diameter"], meta["n_base"], meta["lx"], meta["lz"], dtype)
     hist = History(jnp.asarray(a["idx"]), jnp.asarray(a["shear"], dtype), jnp.asarray(a["bi"]),
                    jnp.asarray(a["bk"]), jnp.asarray(a["bshear"], dtype))
-    protocol = constant_angle(meta.get("rest_deg", 8.0)) if protocol is None else protocol
+    protocol = Protocol.constant(meta.get("rest_deg", START_THETA0_DEG)) if protocol is None else protocol
     kw = dict(skin=meta["skin"], block_steps=meta["block_steps"], blocks_per_chunk=meta["blocks_per_chunk"],
               max_block_steps=meta.get("max_block_steps", MAX_BLOCK_STEPS), history=hist)
     if exact:
@@ -117,6 +129,25 @@ def load_sim(path: str, *, dtype=jnp.float64, protocol=None, stiffness_scale=Non
     if exact:
         sim.chunk = int(meta.get("chunk", 0))
     return sim, meta, a
+
+
+def load_checkpoint(path: str, *, dtype=jnp.float64):
+    """A run's checkpoint (:func:`save_state` with ``kind="checkpoint"``, the series as
+    ``extra``, ``meta["run_stage"]``), restored bit for bit. Returns (sim, meta, resume)
+    with resume = dict(stage, series, sums) for :func:`granular_jax.dem.runs.run_protocol`."""
+    sim, meta, arrays = load_sim(path, dtype=dtype, exact=True)
+    if "run_stage" not in meta:
+        raise ValueError(f"resume: {path!r} is not a checkpoint of a run (no run stage)")
+    sim.stage = int(meta["run_stage"])
+    series = {k[2:]: list(np.asarray(v)[None]) for k, v in arrays.items() if k.startswith("x_")}
+    return sim, meta, dict(stage=sim.stage, series=series, sums=_profile_sums_from(arrays))
+
+
+def save_checkpoint(path: str, sim: Sim, meta: dict, **more) -> None:
+    """Save a running stage (state, stage index ``sim.stage``, series, running profile sums)
+    so that :func:`load_checkpoint` continues it exactly; ``more`` goes into ``meta``."""
+    extra = {k: np.concatenate(v, 0) for k, v in sim.series.items()}
+    save_state(path, sim, dict(meta, run_stage=sim.stage, **more), kind="checkpoint", extra=extra)
 
 
 def write_xyz(path: str, sim: Sim, time_s: float, append: bool = True) -> None:
@@ -142,24 +173,16 @@ def write_xyz(path: str, sim: Sim, time_s: float, append: bool = True) -> None:
         f.write("\n".join(lines) + "\n")
 
 
-def write_csv(path: str, columns: dict) -> None:
-    keys = list(columns)
-    n = len(np.asarray(columns[keys[0]]))
-
-    def w(tmp):
-        with open(tmp, "w", newline="") as f:
-            wr = csv.writer(f)
-            wr.writerow(keys)
-            cols = [np.asarray(columns[k]) for k in keys]
-            for i in range(n):
-                wr.writerow([f"{c[i]:.9g}" if np.ndim(c[i]) == 0 else str(c[i]) for c in cols])
-    atomic_write(path, w)
-
-
-def read_csv(path: str) -> dict:
-    with open(path) as f:
-        rows = list(csv.reader(f))
-    keys = rows[0]
-    data = np.array(rows[1:], dtype=float) if len(rows) > 1 else np.zeros((0, len(keys)))
-    return {k: data[:, i] for i, k in enumerate(keys)}
-
+def write_profiles(path: str, pr: dict, units: Units) -> None:
+    """``profiles.csv`` of a steady run (atomic): the profiles of
+    :func:`granular_jax.dem.measure.profiles` in SI (z_m, phi, u_m_s, shear_rate_1_s, the
+    stresses in Pa, I, mu)."""
+    u = units
+    out = dict(z_m=pr["z"] * u.length, phi=pr["phi"], u_m_s=pr["u"] * u.velocity,
+               shear_rate_1_s=pr["shear_rate"] / u.time)
+    for k in ("sigma_xz", "sigma_zz", "sigma_xz_kinetic", "sigma_zz_kinetic", "sigma_xz_contact",
+              "sigma_zz_contact", "weight_above"):
+        out[k + "_pa"] = pr[k] * u.stress
+    out["I"] = pr["I"]
+    out["mu"] = pr["mu"]
+    write_csv(path, out)

@@ -20,6 +20,10 @@ import numpy as np
 from .contact import contact_forces
 from .system import Chute, Law, wrap_x
 
+Z_BASE = 1.5  # d: the base surface (mean top of the base grains, see prepare.py)
+PHI_MIN = 0.3  # a profile bin is dense (bulk, not the dilute top) if its phi is at least this
+U_FLOW = 5e-3  # m/s: a run flows if its late mean u_top exceeds this (7x the DEM stop threshold)
+STEADY_TOL = 0.05  # a run is steady if the means of the two halves of its window differ by less
 SURFACE_BIN = 1.0  # d: width of the x bins for the local top
 SURFACE_DEPTH = 1.0  # d: a grain is at the surface if its top is within this of the local top
 
@@ -148,12 +152,15 @@ def profile_sums(state, chute: Chute, law: Law, edges) -> ProfileSums:
 profile_sums_jit = jax.jit(profile_sums)
 
 
-@jax.jit
-def profile_sums_batch_jit(state, chute: Chute, law: Law, edges) -> ProfileSums:
-    """:func:`profile_sums` of every member of a batch, summed over members (an ensemble
-    average once :func:`profiles` divides by the snapshot count ``n``)."""
-    per = jax.vmap(profile_sums, in_axes=(0, 0, 0, None))(state, chute, law, edges)
-    return jax.tree_util.tree_map(lambda a: jnp.sum(a, axis=0), per)
+profile_sums_batch_jit = jax.jit(jax.vmap(profile_sums, in_axes=(0, 0, 0, None)))
+"""Per-member :func:`profile_sums` of a batch (leaves with a leading batch axis); summed over
+members (:func:`ensemble_sums`) they give the ensemble average."""
+
+
+def ensemble_sums(s: ProfileSums) -> ProfileSums:
+    """Sums of a batch's members added up (an ensemble average once :func:`profiles` divides
+    by the snapshot count ``n``)."""
+    return jax.tree_util.tree_map(lambda a: np.sum(np.asarray(a), axis=0), s)
 
 
 def add_sums(a: ProfileSums | None, b: ProfileSums) -> ProfileSums:
@@ -202,10 +209,105 @@ def profiles(s: ProfileSums, edges, lx: float, theta: float, d_mean: float = 1.0
                 sigma_zz_contact=-c[:, 3], shear_rate=shear, I=inertial, mu=mu, weight_above=weight)
 
 
-def surface_height(z, phi) -> float:
-    """Free-surface height of a profile [d]: where phi falls to half its bulk value (median
-    of phi over bins with phi > 0.3 above z = 3 d), linearly interpolated between bins."""
+# ------------------------------------------------------------------ a profile's bulk and surface
+
+
+def bulk_phi(phi, phi_min=PHI_MIN) -> float:
+    """Bulk solid fraction of a profile: the median phi over the bins with phi >= phi_min
+    (NaN if there are none). The one definition behind :func:`surface_height`,
+    :func:`bulk` and :func:`bagnold_fit`."""
+    phi = np.nan_to_num(np.asarray(phi, float))
+    dense = phi >= phi_min
+    return float(np.median(phi[dense])) if dense.any() else float("nan")
+
+
+def surface_height(z, phi, phi_min=PHI_MIN, z_base=Z_BASE) -> float:
+    """Free-surface height of a profile [d]: the highest bin centre where phi is at least
+    half the :func:`bulk_phi` (``z_base`` if no bin is dense)."""
     z, phi = np.asarray(z, float), np.nan_to_num(np.asarray(phi, float))
-    bulk = np.median(phi[(z > 3) & (phi > 0.3)])
-    i = int(np.nonzero(phi > 0.5 * bulk)[0][-1])
-    return float(z[i] + (phi[i] - 0.5 * bulk) / (phi[i] - phi[i + 1]) * (z[i + 1] - z[i]))
+    phi_b = bulk_phi(phi, phi_min)
+    filled = np.flatnonzero(phi >= 0.5 * phi_b) if np.isfinite(phi_b) else np.array([], int)
+    return float(z[filled.max()]) if filled.size else float(z_base)
+
+
+def bulk(pr: dict, margin=2.0, phi_min=PHI_MIN, z_base=Z_BASE) -> dict:
+    """The bulk bins of a profile (:func:`profiles`): dense (phi >= phi_min), at least
+    ``margin`` [d] above the base surface ``z_base`` and below the free surface
+    (:func:`surface_height`), with finite I and mu and sigma_zz > 0. Returns mask,
+    z_surface [d], the bulk means phi, I, mu and n_bins."""
+    z, phi = np.asarray(pr["z"]), np.nan_to_num(np.asarray(pr["phi"], float))
+    z_surf = surface_height(z, phi, phi_min, z_base)
+    mask = (phi >= phi_min) & (z >= z_base + margin) & (z <= z_surf - margin)
+    mask &= np.isfinite(pr["I"]) & np.isfinite(pr["mu"]) & (np.asarray(pr["sigma_zz"]) > 0)
+    mean = lambda k: float(np.mean(np.asarray(pr[k])[mask])) if mask.any() else np.nan  # noqa: E731
+    return dict(mask=mask, z_surface=z_surf, phi=mean("phi"), I=mean("I"), mu=mean("mu"), n_bins=int(mask.sum()))
+
+
+def bagnold_fit(z, u, phi, z_base=Z_BASE, lo=0.2, hi=0.8, p_range=(0.3, 4.0)) -> dict:
+    """Fit the steady profile to u(z) = u_s - A x(z)^p over the bulk; Bagnold: p = 3/2.
+
+    z, u, phi: (n_bins,) bin centres [d], velocity, solid fraction of a coarse-grained profile
+    (uniform bins). x is the overburden depth, the mass above z in units of the bulk phi,
+    x(z_k) = dz (phi_k / 2 + sum_{j>k} phi_j) / phi_bulk (:func:`bulk_phi`), so that p is the
+    exponent of u against the pressure P = rho phi_bulk g cos(theta) x that mu(I) relates it
+    to (gamma_dot ~ sqrt(P) at constant I); p, u_s and the fitted bins do not depend on the
+    scale phi_bulk. Unlike h - z it needs no surface height, and u_s is fitted rather than
+    read at a surface, so the dilute, fast top layer does not bend the fit. Bulk: lo H < x <
+    hi H with H = x(z_base), the depth of the layer above the base. Least squares in u:
+    linear in (u_s, A) for each p, p by a grid search refined by golden section over
+    ``p_range``. Returns dict(p, A, u_s, r2, H, n, x, fitted): r2 of u over the n fitted
+    bins, x (n_bins,) the depth of every bin, fitted (n_bins,) the bins used.
+    """
+    z, u, phi = (np.asarray(v, float) for v in (z, u, phi))
+    phi0 = np.nan_to_num(phi)
+    dz = float(np.median(np.diff(z)))
+    above = np.concatenate([np.cumsum(phi0[::-1])[::-1][1:], [0.0]])
+    x = dz * (0.5 * phi0 + above) / bulk_phi(phi0)
+    H = float(np.interp(z_base, z, x))
+    sel = (x > lo * H) & (x < hi * H) & np.isfinite(u)
+    xs, us = x[sel], u[sel]
+    if xs.size < 4:
+        raise ValueError(f"bagnold_fit: only {xs.size} bulk bins (need 4)")
+
+    def solve(p):
+        m = np.stack([np.ones_like(xs), -xs**p], 1)
+        coef, *_ = np.linalg.lstsq(m, us, rcond=None)
+        return coef, float(np.sum((m @ coef - us) ** 2))
+
+    grid = np.linspace(*p_range, 75)
+    k = int(np.argmin([solve(p)[1] for p in grid]))
+    a, b = grid[max(k - 1, 0)], grid[min(k + 1, len(grid) - 1)]
+    g = (np.sqrt(5) - 1) / 2
+    for _ in range(60):
+        c, d = b - g * (b - a), a + g * (b - a)
+        if solve(c)[1] < solve(d)[1]:
+            b = d
+        else:
+            a = c
+    p = 0.5 * (a + b)
+    (u_s, amp), sse = solve(p)
+    r2 = 1.0 - sse / float(np.sum((us - us.mean()) ** 2))
+    return dict(p=float(p), A=float(amp), u_s=float(u_s), r2=float(r2), H=H, n=int(xs.size), x=x, fitted=sel)
+
+
+# ------------------------------------------------------------------ steady flow
+
+
+def steady_stats(u, steady_tol=STEADY_TOL, u_flow=U_FLOW) -> dict:
+    """Steady-flow statistics of the u_top samples of a measurement window [m/s], (n,) or
+    (n, B) for a batch (statistics per member):
+
+    - u_top_m_s, u_top_std_m_s: mean and spread (standard deviation) over the window;
+    - u_late_m_s: the mean over its last quarter; ``flowing``: u_late_m_s > u_flow;
+    - drift: |mean of the second half - mean of the first half| / |window mean|;
+    - steady: flowing and drift < steady_tol (a run still accelerating or decelerating
+      fails it; it is kept and flagged, never dropped).
+    """
+    u = np.asarray(u, float)
+    half, q = len(u) // 2, max(1, len(u) // 4)
+    mean = u.mean(axis=0)
+    drift = np.abs(u[half:].mean(axis=0) - u[:half].mean(axis=0)) / np.maximum(np.abs(mean), 1e-12)
+    late = u[-q:].mean(axis=0)
+    flowing = late > u_flow
+    return dict(u_top_m_s=mean, u_top_std_m_s=u.std(axis=0), u_late_m_s=late, drift=drift, flowing=flowing,
+                steady=flowing & (drift < steady_tol))

@@ -8,38 +8,38 @@ import numpy as np
 
 
 def plot_run(run: str) -> list[str]:
+    """u_top.png (u_top against theta and t) and, for a steady run, profiles.png, written
+    into the run directory of ``granular-jax dem run``; returns their paths."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    import json
-
-    from ..io import atomic_write
+    from ..io import atomic_write, read_csv
     from ..params import Material
-    from .io import read_csv
+    from ..tables import read_result, read_timeseries
 
-    def save(fig, path):
+    out = []
+
+    def save(fig, name):
+        fig.tight_layout()
+        path = os.path.join(run, name)
         atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=120, format="png"))
         plt.close(fig)
+        out.append(path)
 
     d = Material().d
     res = os.path.join(run, "result.json")
     if os.path.isfile(res):  # the grain size of the run, not the default
-        with open(res) as f:
-            d = float(json.load(f).get("packing_meta", {}).get("material", {}).get("d", d))
-    ts = read_csv(os.path.join(run, "timeseries.csv"))
-    out = []
+        d = float(read_result(res).get("packing_meta", {}).get("material", {}).get("d", d))
+    ts = read_timeseries(os.path.join(run, "timeseries.csv"))
     fig, ax = plt.subplots(1, 2, figsize=(9, 3.5))
-    ax[0].plot(ts["theta"], ts["u_top"])
+    ax[0].plot(ts["theta_deg"], ts["u_top_m_s"])
     ax[0].set_xlabel("theta [deg]")
     ax[0].set_ylabel("u_top [m/s]")
-    ax[1].plot(ts["t"], ts["u_top"])
+    ax[1].plot(ts["t_s"], ts["u_top_m_s"])
     ax[1].set_xlabel("t [s]")
     ax[1].set_ylabel("u_top [m/s]")
-    fig.tight_layout()
-    p = os.path.join(run, "u_top.png")
-    save(fig, p)
-    out.append(p)
+    save(fig, "u_top.png")
     prof = os.path.join(run, "profiles.csv")
     if os.path.isfile(prof):
         pr = read_csv(prof)
@@ -59,8 +59,5 @@ def plot_run(run: str) -> list[str]:
         ax[3].plot(pr["I"][ok], pr["mu"][ok], "o")
         ax[3].set_xlabel("I")
         ax[3].set_ylabel("mu")
-        fig.tight_layout()
-        p = os.path.join(run, "profiles.png")
-        save(fig, p)
-        out.append(p)
+        save(fig, "profiles.png")
     return out

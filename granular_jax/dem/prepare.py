@@ -21,8 +21,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._checks import check_positive
+from ..params import Material
+from ..protocol import START_THETA0_DEG, STOP_THETA0_DEG, Protocol
 from .neighbors import dense_capacities
-from .runs import Sim, advance, constant_angle, new_sim, series_si
+from .runs import Sim, advance, new_sim, restart, series_si
+from .settings import Settings
 from .system import Chute, Law, Units
 
 H_MIN = 4.0  # d: thinner layers are not a chute flow
@@ -97,11 +100,8 @@ def build_chute(h: float, lx: float, seed: int, polydispersity=0.2, phi_ref=0.52
 
 
 def _run_stage(sim: Sim, theta_deg: float, duration_s: float, until=None, on_chunk=None):
-    sim.protocol = constant_angle(theta_deg)
-    sim.state = sim.state.__class__(sim.state.pos, sim.state.vel, sim.state.omega, sim.state.force,
-                                    sim.state.torque, sim.state.contacts, jnp.zeros((), jnp.int32),
-                                    sim.state.n_sliding)
-    sim.series, sim.chunk = {}, 0
+    """A stage at a fixed angle from t = 0 (:func:`~granular_jax.dem.runs.restart`)."""
+    restart(sim, Protocol.constant(theta_deg))
     advance(sim, duration_s=duration_s, stop_when=until, on_chunk=on_chunk)
     return series_si(sim)
 
@@ -111,14 +111,14 @@ def at_rest(u_max_m_s):
     def f(sim):
         s = series_si(sim)
         n = sim.blocks_per_chunk
-        ke = s["ke"][-n:].max()
+        ke = s["ke_j"][-n:].max()
         m_tot = float(np.sum(np.asarray(sim.chute.mass)[sim.chute.n_base:])) * sim.units.mass
         v_rms = math.sqrt(2 * ke / m_tot)
-        return sim.chunk >= 2 and v_rms < u_max_m_s and np.abs(s["u_top"][-n:]).max() < u_max_m_s
+        return sim.chunk >= 2 and v_rms < u_max_m_s and np.abs(s["u_top_m_s"][-n:]).max() < u_max_m_s
     return f
 
 
-def pour(h: float, lx: float, seed: int, law: Law, units: Units, *, pour_s=0.4, polydispersity=0.2,
+def pour(h: float, lx: float, seed: int, law: Law, units: Units, *, pour_s=Settings.pour_s, polydispersity=0.2,
          dtype=jnp.float64, on_chunk=None, log=print):
     """The first stage of :func:`prepare` only: the random pour at theta = 0, until the
     layer is nearly at rest (rms and surface velocity below 5 mm/s) or pour_s. Also a start
@@ -127,21 +127,19 @@ def pour(h: float, lx: float, seed: int, law: Law, units: Units, *, pour_s=0.4, 
     rng = np.random.default_rng(seed + 1)
     vel = jnp.asarray(np.where(np.arange(chute.n)[:, None] >= chute.n_base,
                                rng.normal(0, 0.1, size=(chute.n, 2)), 0.0), dtype)
-    law = law.__class__(*[jnp.asarray(x, dtype)
-                          for x in (law.k_n, law.k_t, law.gamma_n, law.gamma_t, law.mu_p, law.dt)])
-    sim = new_sim(pos, vel, jnp.zeros(chute.n, dtype), chute, law, constant_angle(0.0), units,
+    sim = new_sim(pos, vel, jnp.zeros(chute.n, dtype), chute, law.astype(dtype), Protocol.constant(0.0), units,
                   min_capacity=dense_capacities(chute, 0.3))
     info = {}
     s = _run_stage(sim, 0.0, pour_s, until=at_rest(5e-3), on_chunk=on_chunk)
-    info["pour_s"] = float(s["t"][-1])
-    log(f"poured: t = {info['pour_s']:.3f} s, z_max = {s['z_max'][-1] / units.length:.1f} d")
+    info["pour_s"] = float(s["t_s"][-1])
+    log(f"poured: t = {info['pour_s']:.3f} s, z_max = {s['z_max_m'][-1] / units.length:.1f} d")
     info.update(h=float(h), lx=float(lx), seed=int(seed), n_mobile=chute.n_mobile, n_base=chute.n_base)
     return sim, info
 
 
-def prepare(h: float, lx: float, seed: int, law: Law, units: Units, *, pour_s=0.4, flow_s=1.0,
-            settle_s=1.0, flow_deg=24.0, rest_deg=8.0, rest_u=1e-4, polydispersity=0.2, dtype=jnp.float64,
-            on_chunk=None, log=print):
+def prepare(h: float, lx: float, seed: int, law: Law, units: Units, *, pour_s=Settings.pour_s,
+            flow_s=Settings.flow_s, settle_s=Settings.settle_s, flow_deg=STOP_THETA0_DEG, rest_deg=START_THETA0_DEG,
+            rest_u=1e-4, polydispersity=0.2, dtype=jnp.float64, on_chunk=None, log=print):
     """Pour (theta = 0, until at rest or pour_s), flow at ``flow_deg`` for flow_s, settle at
     ``rest_deg`` until the rms and surface velocities are below rest_u [m/s] (or settle_s).
     Every stage runs for its simulated time (not a chunk count). Returns (sim, info) with
@@ -149,12 +147,24 @@ def prepare(h: float, lx: float, seed: int, law: Law, units: Units, *, pour_s=0.
     sim, info = pour(h, lx, seed, law, units, pour_s=pour_s, polydispersity=polydispersity, dtype=dtype,
                      on_chunk=on_chunk, log=log)
     s = _run_stage(sim, flow_deg, flow_s, on_chunk=on_chunk)
-    info["flow_s"] = float(s["t"][-1])
-    info["flow_u_top_m_s"] = float(np.mean(s["u_top"][len(s["u_top"]) // 2:]))
+    info["flow_s"] = float(s["t_s"][-1])
+    info["flow_u_top_m_s"] = float(np.mean(s["u_top_m_s"][len(s["u_top_m_s"]) // 2:]))
     log(f"flowed at {flow_deg:g} deg: {info['flow_s']:.3f} s, u_top = {info['flow_u_top_m_s']:.3f} m/s")
     s = _run_stage(sim, rest_deg, settle_s, until=at_rest(rest_u), on_chunk=on_chunk)
-    info["settle_s"] = float(s["t"][-1])
-    info["settled_u_top_m_s"] = float(s["u_top"][-1])
+    info["settle_s"] = float(s["t_s"][-1])
+    info["settled_u_top_m_s"] = float(s["u_top_m_s"][-1])
     log(f"settled at {rest_deg:g} deg: {info['settle_s']:.3f} s, u_top = {info['settled_u_top_m_s']:.2e} m/s")
     info.update(flow_deg=float(flow_deg), rest_deg=float(rest_deg))
     return sim, info
+
+
+def prepare_packings(h_over_d: float, st: Settings = Settings(), material: Material | None = None,
+                     log=None) -> list[Sim]:
+    """``st.packings`` settled packings of thickness h (seeds st.seed, st.seed + 1000, ...;
+    :func:`prepare` with the settings' stages, law and dtype). They share the grain count
+    (it is fixed by h), so they batch (:func:`granular_jax.dem.runs.batch_sims`)."""
+    material = material or Material()
+    law, units = st.law(material), Units.of(material)
+    log = log or (lambda m: None)
+    return [prepare(h_over_d, st.lx, int(st.seed) + 1000 * k, law, units, pour_s=st.pour_s, flow_s=st.flow_s,
+                    settle_s=st.settle_s, dtype=st.dtype, log=log)[0] for k in range(int(st.packings))]

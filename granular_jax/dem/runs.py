@@ -1,4 +1,4 @@
-"""The driver and the protocols: steady, start and stop runs, single or as a vmapped batch.
+"""The driver and the stages of a run: steady, start and stop runs, single or as a vmapped batch.
 
 The driver advances a :class:`Sim` chunk by chunk (a chunk = ``blocks_per_chunk`` blocks of
 ``block_steps`` steps, one jitted call). After each chunk it checks, outside jit:
@@ -10,6 +10,12 @@ The driver advances a :class:`Sim` chunk by chunk (a chunk = ``blocks_per_chunk`
   (up to ``max_block_steps``), so a flow that slows down rebuilds less often again;
 - NaN/inf or grains leaving the domain -> :class:`BlowUpError` naming the likely cause; the
   state of the last good chunk is kept (``sim`` is not advanced) for the checkpoint.
+
+On top of it, one function per kind of run: :func:`ramp` (start / stop, detection by
+:func:`granular_jax.protocol.first_detection`), :func:`steady_measure` (the one steady
+measurement, windowed by simulated time), :func:`batch_sims` (the one batch builder:
+packings -> a vmapped batch) and :func:`run_protocol` (the stage driver of ``dem run``:
+preflow, ramp or steady run, resume from a checkpoint, the result).
 """
 
 from __future__ import annotations
@@ -24,9 +30,19 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..protocol import STOP_U_DEM, START_U_T, Protocol
+from ..protocol import DETECT_WINDOW_S, Protocol, first_detection, past_limit
 from .integrate import State, initial_state, initial_state_jit, run_blocks_batch, run_blocks_jit
-from .measure import add_sums, observe, profile_sums_batch_jit, profile_sums_jit, profiles
+from .measure import (
+    STEADY_TOL,
+    U_FLOW,
+    add_sums,
+    ensemble_sums,
+    observe,
+    profile_sums_batch_jit,
+    profile_sums_jit,
+    profiles,
+    steady_stats,
+)
 from .neighbors import History, allocate, capacities, grown_capacities
 from .system import Chute, Law, Units
 
@@ -37,12 +53,6 @@ MAX_BLOCK_STEPS = 200  # default cap on block_steps: bounds the spacing of the r
 
 class BlowUpError(RuntimeError):
     """The simulation produced NaN/inf or lost grains; the message names the likely cause."""
-
-
-def constant_angle(theta_deg: float) -> Protocol:
-    """A 'protocol' with theta_dot = 0: the shared theta(t) definition at a fixed angle."""
-    return Protocol(theta0=jnp.deg2rad(jnp.asarray(float(theta_deg))), theta_dot=jnp.asarray(0.0),
-                    u_threshold=jnp.asarray(0.0), is_stop=jnp.asarray(0.0))
 
 
 @dataclasses.dataclass
@@ -66,6 +76,7 @@ class Sim:
     n_realloc: int = 0
     n_stale: int = 0  # chunks redone with shorter blocks
     profile_sums: object = None  # running ProfileSums of a steady measurement (checkpointed)
+    stage: int = 0  # the stage of run_protocol being run (checkpointed)
 
     @property
     def steps_per_chunk(self) -> int:
@@ -189,8 +200,18 @@ def advance(sim: Sim, n_chunks: int | None = None, *, duration_s: float | None =
     return sim
 
 
+def restart(sim: Sim, protocol: Protocol) -> Sim:
+    """Begin a new stage (in place): ``protocol``, t = 0 (the step counter), empty series."""
+    sim.protocol = protocol
+    sim.state = eqx.tree_at(lambda s: s.step, sim.state, jnp.zeros_like(sim.state.step))
+    sim.series, sim.chunk = {}, 0
+    return sim
+
+
 def series_si(sim: Sim) -> dict:
-    """The recorded series in SI: t [s], theta [deg], u_top [m/s], ke [J], n_sliding, z_max [m]."""
+    """The recorded series in SI, named as :data:`granular_jax.tables.TIMESERIES`: t_s [s],
+    theta_deg [deg], u_top_m_s [m/s], ke_j [J], n_sliding, z_max_m [m] ((blocks,) arrays, or
+    (blocks, batch) for a batch)."""
     if not sim.series:
         return {}
     s = {k: np.concatenate(v, axis=0) for k, v in sim.series.items()}
@@ -198,79 +219,61 @@ def series_si(sim: Sim) -> dict:
     dt = np.asarray(sim.law.dt)
     t = s["step"] * (dt if not sim.batched else dt[None, :]) * u.time
     p = jax.tree_util.tree_map(np.asarray, sim.protocol)
-    theta = np.rad2deg(p.theta0 + p.theta_dot * t)
-    return dict(t=t, theta=theta, u_top=s["u_top"] * u.velocity, ke=s["ke"] * u.mass * u.velocity**2,
-                n_sliding=s["n_sliding"], z_max=s["z_max"] * u.length)
+    theta = np.rad2deg(p.theta0 + p.theta_dot * t)  # Protocol.theta in numpy (no float32 rounding)
+    return dict(t_s=t, theta_deg=theta, u_top_m_s=s["u_top"] * u.velocity, ke_j=s["ke"] * u.mass * u.velocity**2,
+                n_sliding=s["n_sliding"], z_max_m=s["z_max"] * u.length)
 
 
 def chunks_for(sim: Sim, duration_s: float) -> int:
+    """Chunks of the current length in ``duration_s`` (an estimate, for progress bars)."""
     dt_s = float(np.asarray(sim.law.dt).reshape(-1)[0]) * sim.units.time
     return max(1, int(math.ceil(duration_s / (dt_s * sim.steps_per_chunk))))
 
 
-def running_mean(x, t, window):
-    """Trailing mean over the samples within ``window`` of each sample's time, t - window < t_k
-    <= t (axis 0; t: (n,) increasing sample times, possibly unevenly spaced)."""
-    x = np.asarray(x, float)
-    t = np.asarray(t, float)
-    c = np.concatenate([np.zeros((1,) + x.shape[1:]), np.cumsum(x, axis=0)])
-    lo = np.searchsorted(t, t - window, side="right")
-    lo = np.minimum(lo, np.arange(len(t)))
-    cnt = (np.arange(len(t)) + 1 - lo).reshape((-1,) + (1,) * (x.ndim - 1))
-    return (c[1:] - c[lo]) / cnt
-
-
-def detect(sim: Sim, window_s: float):
-    """Per member: (index of first block where the windowed u_top crosses the threshold, or -1)."""
+def _detection(sim: Sim, window_s: float):
+    """(first detected block per member or -1, windowed u_top, series) of the recorded
+    ramp (:func:`granular_jax.protocol.first_detection` on the first member's times)."""
     s = series_si(sim)
-    if not s:
-        return None
-    t = s["t"]
-    u = running_mean(s["u_top"], t if t.ndim == 1 else t[:, 0], window_s)
-    p = jax.tree_util.tree_map(np.asarray, sim.protocol)
-    if sim.batched:
-        thr, stop = p.u_threshold[None, :], p.is_stop[None, :] > 0.5
-    else:
-        thr, stop = p.u_threshold, p.is_stop > 0.5
-    hit = np.where(stop, u <= thr, u >= thr)
-    if hit.ndim == 1:
-        hit = hit[:, None]
-    first = np.where(hit.any(axis=0), hit.argmax(axis=0), -1)
-    return first, u, t
+    t = s["t_s"] if s["t_s"].ndim == 1 else s["t_s"][:, 0]
+    first, u = first_detection(sim.protocol, t, s["u_top_m_s"], window_s)
+    return first, u, s
 
 
-def ramp(sim: Sim, *, window_s=0.01, max_duration_s=60.0, on_chunk=None) -> dict:
-    """Start or stop run: advance until every member detects (windowed u_top crosses u_t /
-    u_stop) or theta passes +-80 deg, or max_duration_s. Returns theta at detection [deg]."""
+def _ramp_done(sim: Sim, window_s: float) -> bool:
+    """Every member detected, or the ramp went past the angle at which it gives up."""
+    return bool(np.all(_detection(sim, window_s)[0] >= 0)) or bool(past_limit(sim.theta_deg()))
 
-    def done(s):
-        first, _, _ = detect(s, window_s)
-        return bool(np.all(first >= 0)) or abs(s.theta_deg()) > 80
-    advance(sim, duration_s=max_duration_s, on_chunk=on_chunk, stop_when=done)
-    first, u_win, t = detect(sim, window_s)
-    s = series_si(sim)
-    th = s["theta"] if s["theta"].ndim == 2 else s["theta"][:, None]
+
+def ramp(sim: Sim, *, window_s=DETECT_WINDOW_S, max_duration_s=60.0, on_chunk=None) -> dict:
+    """Start or stop run with ``sim.protocol``: advance until every member detects (windowed
+    u_top crosses u_t / u_stop), theta passes +-THETA_LIMIT_DEG, or max_duration_s. Returns
+    theta at detection [deg] (NaN where not detected), detected, the windowed u_top."""
+    advance(sim, duration_s=max_duration_s, on_chunk=on_chunk, stop_when=lambda s: _ramp_done(s, window_s))
+    first, u_win, s = _detection(sim, window_s)
+    th = s["theta_deg"] if s["theta_deg"].ndim == 2 else s["theta_deg"][:, None]
     theta_det = np.where(first >= 0, th[np.maximum(first, 0), np.arange(th.shape[1])], np.nan)
     return dict(theta_detect_deg=theta_det, detected=first >= 0, u_top_window=u_win)
 
 
-def steady_measure(sim: Sim, duration_s: float, *, transient_fraction=0.5, dz=1.0, on_chunk=None,
-                   window_start_block: int | None = None, sums=None, window_start_s: float | None = None):
-    """Steady run: advance ``duration_s`` of simulated time; the last (1 - transient_fraction)
-    of it is the measurement window. Steady is judged by comparing the mean u_top of the two
-    halves of the window (``drift`` = relative difference; reported, < 0.05 called steady).
-    Profiles are coarse-grained over x and over snapshots taken after every chunk that ends
-    in the window. ``window_start_s`` (simulated time of the window start, overriding
-    transient_fraction) and ``sums`` (profile sums accumulated so far, kept in
+def steady_measure(sim: Sim, duration_s: float, *, transient_fraction=0.5, window_start_s: float | None = None,
+                   steady_tol=STEADY_TOL, u_flow=U_FLOW, dz=1.0, sums=None, on_chunk=None) -> dict:
+    """The steady measurement: advance ``duration_s`` of simulated time at ``sim.protocol``;
+    the last (1 - transient_fraction) of it is the measurement window, by time.
+
+    u_top statistics over the window's blocks (:func:`granular_jax.dem.measure.steady_stats`:
+    u_top_m_s, u_top_std_m_s, u_late_m_s, drift, flowing, steady; per member for a batch),
+    ``window_s`` = (start, end) [s]. Profiles are coarse-grained over x and over snapshots
+    taken after every chunk that ends in the window: ``profiles`` (for a batch the ensemble
+    average over members, same L_x) and, for a batch, ``member_profiles`` (one per member),
+    on bins of ``dz`` from z = 0 up to the escape bound lz - 3 (fixed by the chute, so a
+    resumed measurement has the same bins), empty bins above the layer trimmed; ``sums``
+    the summed snapshots. ``window_start_s`` (simulated time of the window start,
+    overriding transient_fraction) and ``sums`` (profile sums so far, kept in
     ``sim.profile_sums`` after every chunk for checkpoints) continue an interrupted
-    measurement exactly (resume: the window and the profiles then cover the whole run, not
-    only what follows the resume). ``window_start_block``: an explicit series index.
-    For a batch the u_top statistics are per member and the profiles are the ensemble
-    average over members (same L_x)."""
+    measurement exactly (the window and the profiles then cover the whole run, not only
+    what follows the resume)."""
     t_start = sim.time_s
     t_window = t_start + transient_fraction * float(duration_s) if window_start_s is None else float(window_start_s)
-    # bins up to the escape bound lz - 3 (fixed by the chute, so that a resumed measurement
-    # has the same bins); empty bins above the layer are trimmed from the profiles
     nbin = int(math.ceil((sim.chute.lz - 3.0) / dz))
     edges = jnp.asarray(np.arange(nbin + 1) * dz, sim.state.pos.dtype)
     acc = {"sums": sums}
@@ -289,66 +292,95 @@ def steady_measure(sim: Sim, duration_s: float, *, transient_fraction=0.5, dz=1.
         advance(sim, duration_s=duration_s, on_chunk=cb)
     sim.profile_sums = None
     s = series_si(sim)
-    if window_start_block is None:
-        t_rec = s["t"][n_before:] if s["t"].ndim == 1 else s["t"][n_before:, 0]
-        i0 = n_before + int(np.searchsorted(t_rec, t_window * (1 + 1e-12), side="left"))
-    else:
-        i0 = window_start_block
-    u = s["u_top"][i0:]
-    half = len(u) // 2
-    m1, m2 = u[:half].mean(axis=0), u[half:].mean(axis=0)
-    res = dict(u_top_m_s=u.mean(axis=0), u_top_std_m_s=u.std(axis=0),
-               drift=np.abs(m2 - m1) / np.maximum(np.abs(u.mean(axis=0)), 1e-12),
-               window_s=(s["t"][i0], s["t"][-1]))
-    res["steady"] = res["drift"] < 0.05
+    t_rec = s["t_s"][n_before:] if s["t_s"].ndim == 1 else s["t_s"][n_before:, 0]
+    i0 = n_before + int(np.searchsorted(t_rec, t_window * (1 + 1e-12), side="left"))
+    res = steady_stats(s["u_top_m_s"][i0:], steady_tol, u_flow)
+    res["window_s"] = (s["t_s"][i0], s["t_s"][-1])
     if acc["sums"] is not None:
         theta = np.deg2rad(sim.theta_deg())
-        res["sums"] = jax.device_get(acc["sums"])
-        pr = profiles(res["sums"], np.asarray(edges), sim.chute.lx, theta)
-        mass = np.asarray(res["sums"].mass)
+        res["sums"] = sums = jax.device_get(acc["sums"])
+        ens = ensemble_sums(sums) if sim.batched else sums
+        mass = np.asarray(ens.mass)
         occupied = np.nonzero(mass > 1e-9 * mass.max())[0]
-        keep = min(len(pr["z"]), (occupied[-1] + 2) if occupied.size else 1)
-        res["profiles"] = {k: v[:keep] for k, v in pr.items()}
+        keep = min(nbin, (occupied[-1] + 2) if occupied.size else 1)
+
+        def profile(x):
+            return {k: v[:keep] for k, v in profiles(x, np.asarray(edges), sim.chute.lx, theta).items()}
+
+        res["profiles"] = profile(ens)
+        if sim.batched:
+            res["member_profiles"] = [profile(jax.tree_util.tree_map(lambda a, i=i: a[i], sums))
+                                      for i in range(np.asarray(sums.n).shape[0])]
     return res
 
 
-def stack_sims(sims, protocol: Protocol | None = None) -> Sim:
-    """Several single-system Sims with the same grain count (packings of different seeds:
-    the count depends on h and L_x only) as one vmapped batch, starting at step 0.
+# ------------------------------------------------------------------ batches
 
-    The box height becomes the largest member's (a static field), tables are reallocated
-    for the batch at the widest member's capacities, and each member's contact history is
-    carried over by pair. ``protocol``: one for all members (default: each member's own).
-    """
-    n = {s.chute.n for s in sims}
-    nb = {s.chute.n_base for s in sims}
-    lx = {s.chute.lx for s in sims}
-    if len(n) != 1 or len(nb) != 1 or len(lx) != 1 or any(s.batched for s in sims):
-        raise ValueError("stack_sims: members must be single systems with the same grain count, base and L_x")
-    n, nb, lx = n.pop(), nb.pop(), lx.pop()
-    lz = max(s.chute.lz for s in sims)
-    chutes = [Chute(s.chute.radius, s.chute.inv_mass, s.chute.inv_inertia, nb, lx, lz) for s in sims]
-    caps = [capacities(s.state.contacts) for s in sims]
-    k, p = max(c[0] for c in caps), max(c[1] for c in caps)
+
+def stack_members(items):
+    """Stack a list of pytrees along a new leading axis (packings -> a vmapped batch)."""
+    return jax.tree_util.tree_map(lambda *a: jnp.stack(a), *items)
+
+
+def _history(sim: Sim, k: int, p: int) -> History:
+    """A single sim's contact history padded to k grain slots and p base slots."""
+    n, c = sim.chute.n, sim.state.contacts
 
     def pad(a, width, fill):
         a = jnp.asarray(a)
         extra = width - a.shape[-1]
-        return a if extra == 0 else jnp.concatenate(
-            [a, jnp.full(a.shape[:-1] + (extra,), fill, a.dtype)], axis=-1)
+        return a if extra == 0 else jnp.concatenate([a, jnp.full(a.shape[:-1] + (extra,), fill, a.dtype)], axis=-1)
 
-    hist = stack_members([History(pad(s.state.contacts.nbrs.idx, k, n), pad(s.state.contacts.shear, k, 0),
-                                  pad(s.state.contacts.bi, p, n), pad(s.state.contacts.bk, p, n),
-                                  pad(s.state.contacts.bshear, p, 0)) for s in sims])
-    prot = stack_members([protocol if protocol is not None else s.protocol for s in sims])
+    return History(pad(c.nbrs.idx, k, n), pad(c.shear, k, 0), pad(c.bi, p, n), pad(c.bk, p, n), pad(c.bshear, p, 0))
+
+
+def batch_sims(sims, protocols=None) -> Sim:
+    """Several single-system Sims with the same grain count, base and L_x (packings of one
+    thickness and different seeds: the count depends on h and L_x only) as one vmapped
+    batch, starting at step 0.
+
+    The box height becomes the largest member's (a static field), the tables are
+    reallocated for the batch at the widest member's capacities, each member's contact
+    history is carried over by pair, and the batch runs with the shortest member's blocks.
+    ``protocols``: one per member, or one Protocol for all (default: each member's own).
+    Sharded over the batch axis when there are several devices and they divide the batch.
+    """
+    sims = list(sims)
+    key = {(s.chute.n, s.chute.n_base, s.chute.lx) for s in sims}
+    if len(key) != 1 or any(s.batched for s in sims):
+        raise ValueError("batch_sims: members must be single systems with the same grain count, base and L_x, "
+                         f"got (n, n_base, lx) = {sorted(key)}")
+    if protocols is None:
+        protocols = [s.protocol for s in sims]
+    elif isinstance(protocols, Protocol):
+        protocols = [protocols] * len(sims)
+    if len(protocols) != len(sims):
+        raise ValueError(f"batch_sims: need one protocol per member ({len(sims)}), got {len(protocols)}")
+    lz = max(s.chute.lz for s in sims)
+    caps = [capacities(s.state.contacts) for s in sims]
+    k, p = max(c[0] for c in caps), max(c[1] for c in caps)
     st = [s.state for s in sims]
+    arrays = (stack_members([x.pos for x in st]), stack_members([x.vel for x in st]),
+              stack_members([x.omega for x in st]), stack_members([dataclasses.replace(s.chute, lz=lz) for s in sims]),
+              stack_members([s.law for s in sims]), stack_members(protocols),
+              stack_members([_history(s, k, p) for s in sims]))
+    if jax.device_count() > 1 and len(sims) % jax.device_count() == 0:
+        from jax.sharding import Mesh, NamedSharding, PartitionSpec
+        arrays = jax.device_put(arrays, NamedSharding(Mesh(np.array(jax.devices()), ("b",)), PartitionSpec("b")))
+    pos, vel, omega, chute, law, prot, hist = arrays
     s0 = sims[0]
-    return new_sim(stack_members([x.pos for x in st]), stack_members([x.vel for x in st]),
-                   stack_members([x.omega for x in st]), stack_members(chutes), stack_members([s.law for s in sims]),
-                   prot, s0.units, skin=s0.skin, block_steps=min(s.block_steps for s in sims),
-                   blocks_per_chunk=s0.blocks_per_chunk, schedule=s0.schedule, history=hist,
-                   max_block_steps=s0.max_block_steps,
+    return new_sim(pos, vel, omega, chute, law, prot, s0.units, skin=s0.skin,
+                   block_steps=min(s.block_steps for s in sims), blocks_per_chunk=s0.blocks_per_chunk,
+                   schedule=s0.schedule, history=hist, max_block_steps=s0.max_block_steps,
                    min_capacity=(k, p, max(c[2] for c in caps)))
+
+
+def member(sim: Sim, i: int) -> Sim:
+    """Member ``i`` of a batched sim as a single sim (same tables, history kept; new series)."""
+    take = lambda t: jax.tree_util.tree_map(lambda a: a[i], t)  # noqa: E731
+    return dataclasses.replace(sim, state=take(sim.state), chute=take(sim.chute), law=take(sim.law),
+                               protocol=take(sim.protocol), batched=False, series={}, profile_sums=None, chunk=0,
+                               n_realloc=0)
 
 
 def _mean_std(x):
@@ -359,84 +391,99 @@ def _mean_std(x):
     return m, sd
 
 
-def ensemble_ramp(sims, protocol: Protocol, *, window_s=0.01, max_duration_s=60.0, on_chunk=None) -> dict:
-    """Start or stop runs of several packings (same grain count) as one vmapped batch (the
-    paper repeats every start run from 4 packings). Returns per-member ``theta_deg`` (NaN if
-    not detected), ``mean_deg`` and ``std_deg`` (sample standard deviation, ddof = 1, over
-    the detected members), ``detected`` and the batched ``sim``."""
-    batch = stack_sims(sims, protocol)
-    r = ramp(batch, window_s=window_s, max_duration_s=max_duration_s, on_chunk=on_chunk)
-    th = np.asarray(r["theta_detect_deg"], float)
-    m, sd = _mean_std(th)
-    return dict(theta_deg=th, mean_deg=m, std_deg=sd, detected=np.asarray(r["detected"]), sim=batch)
-
-
 def ensemble_steady(sims, theta_deg: float, duration_s: float, *, transient_fraction=0.5, on_chunk=None) -> dict:
-    """Steady runs of several packings at one angle as one vmapped batch: per-member u_top
-    over the window (the last 1 - transient_fraction of the run), its mean and sample
-    standard deviation over members [m/s], and each member's drift (see steady_measure)."""
-    batch = sims if isinstance(sims, Sim) else stack_sims(sims)
+    """Steady runs of several packings at one angle as one vmapped batch
+    (:func:`batch_sims`, :func:`steady_measure`): per-member statistics over the window (the
+    last 1 - transient_fraction of the run), the mean and sample standard deviation of
+    u_top over members (``mean_m_s``, ``std_m_s``) [m/s], the ensemble profiles, ``sim``."""
+    batch = sims if isinstance(sims, Sim) else batch_sims(sims)
     if not batch.batched:
         raise ValueError("ensemble_steady: needs a batch (a list of Sims or a batched Sim)")
-    batch.protocol = stack_members([constant_angle(theta_deg)] * np.asarray(batch.state.step).shape[0])
+    batch.protocol = stack_members([Protocol.constant(theta_deg)] * np.asarray(batch.state.step).shape[0])
     r = steady_measure(batch, duration_s, transient_fraction=transient_fraction, on_chunk=on_chunk)
     m, sd = _mean_std(r["u_top_m_s"])
     return dict(r, mean_m_s=m, std_m_s=sd, sim=batch)
 
 
-def stack_members(items):
-    """Stack a list of pytrees along a new leading axis (packings -> a vmapped batch)."""
-    return jax.tree_util.tree_map(lambda *a: jnp.stack(a), *items)
+# ------------------------------------------------------------------ the stage driver
 
 
-def bagnold_fit(z, u, phi, z_base=1.5, lo=0.2, hi=0.8, p_range=(0.3, 4.0)) -> dict:
-    """Fit the steady profile to u(z) = u_s - A x(z)^p over the bulk; Bagnold: p = 3/2.
+def run_stages(protocol: Protocol, preflow_s: float = 0.0) -> list[str]:
+    """The stages of a run: ``steady`` for a constant angle; ``ramp`` for a start or stop
+    ramp, which a stop ramp with preflow_s > 0 precedes by ``preflow`` (steady flow at its
+    start angle for preflow_s)."""
+    kind = protocol.columns()["protocol"]
+    if kind == "steady":
+        return ["steady"]
+    return (["preflow"] if kind == "stop" and preflow_s > 0 else []) + ["ramp"]
 
-    z, u, phi: (n_bins,) bin centres [d], velocity, solid fraction of a coarse-grained profile
-    (uniform bins). x is the overburden depth, the mass above z in units of the bulk phi,
-    x(z_k) = dz (phi_k / 2 + sum_{j>k} phi_j) / phi_bulk (phi_bulk: median phi over bins with
-    phi > 0.3 above z_base + 1.5 d), so that p is the exponent of u against the pressure
-    P = rho phi_bulk g cos(theta) x that mu(I) relates it to (gamma_dot ~ sqrt(P) at constant I).
-    Unlike h - z it needs no surface height, and u_s is fitted rather than read at a surface,
-    so the dilute, fast top layer does not bend the fit. Bulk: lo H < x < hi H with H =
-    x(z_base), the depth of the layer above the base. Least squares in u: linear in (u_s, A)
-    for each p, p by a grid search refined by golden section over ``p_range``.
-    Returns dict(p, A, u_s, r2, H, n, x, fitted): r2 of u over the n fitted bins, x (n_bins,)
-    the depth of every bin, fitted (n_bins,) the bins used.
+
+def _at_start_angle(protocol: Protocol) -> Protocol:
+    """The constant-angle protocol at ``protocol``'s initial angle (the very same theta0)."""
+    return eqx.tree_at(lambda p: (p.theta_dot, p.u_threshold, p.is_stop, p.hold), protocol,
+                       (jnp.zeros_like(protocol.theta_dot), jnp.full_like(protocol.u_threshold, jnp.inf),
+                        jnp.zeros_like(protocol.is_stop), jnp.zeros_like(protocol.hold)))
+
+
+def run_protocol(sim: Sim, protocol: Protocol, duration_s: float, *, preflow_s: float = 0.0,
+                 window_s: float = DETECT_WINDOW_S, steady_tol=STEADY_TOL, u_flow=U_FLOW, resume: dict | None = None,
+                 on_chunk: Callable | None = None) -> dict:
+    """Run one DEM protocol from a packing, stage by stage (:func:`run_stages`); each stage
+    starts at t = 0 and runs by simulated time.
+
+    - ``preflow`` (stop ramps): steady flow at the ramp's start angle for ``preflow_s``;
+    - ``ramp`` (start / stop): at most ``duration_s``, until detected
+      (:func:`granular_jax.protocol.first_detection` over ``window_s``) or past
+      :data:`granular_jax.protocol.THETA_LIMIT_DEG`;
+    - ``steady`` (a constant angle): ``duration_s``, the window its second half
+      (:func:`steady_measure`).
+
+    ``on_chunk(sim, series_chunk)`` after every good chunk (progress, snapshots, checkpoints:
+    :func:`granular_jax.dem.io.save_checkpoint` saves ``sim`` with its stage ``sim.stage``,
+    series and running profile sums). ``resume`` = dict(stage, series, sums) of such a
+    checkpoint (:func:`granular_jax.dem.io.load_checkpoint`, ``sim`` loaded from it exactly)
+    continues the run bit for bit. A blow-up raises :class:`BlowUpError` with ``sim`` at
+    the last good chunk (a checkpoint of it is a consistent state).
+
+    Returns the result: the steady statistics and ``profiles`` (steady), or
+    theta_start_deg / theta_stop_deg (None if not detected), ``detected`` and
+    ``t_detect_s`` (ramps); ``preflow_u_top_m_s`` (the mean u_top over the second half of
+    the preflow), ``simulated_s`` (of the last stage), ``n_reallocations``, ``stages``.
+    ``sim`` holds the last stage's series (:func:`series_si`).
     """
-    z, u, phi = (np.asarray(v, float) for v in (z, u, phi))
-    phi0 = np.nan_to_num(phi)
-    dz = float(np.median(np.diff(z)))
-    bulk = np.median(phi0[(z > z_base + 1.5) & (phi0 > 0.3)])
-    above = np.concatenate([np.cumsum(phi0[::-1])[::-1][1:], [0.0]])
-    x = dz * (0.5 * phi0 + above) / bulk
-    H = float(np.interp(z_base, z, x))
-    sel = (x > lo * H) & (x < hi * H) & np.isfinite(u)
-    xs, us = x[sel], u[sel]
-    if xs.size < 4:
-        raise ValueError(f"bagnold_fit: only {xs.size} bulk bins (need 4)")
-
-    def solve(p):
-        m = np.stack([np.ones_like(xs), -xs**p], 1)
-        coef, *_ = np.linalg.lstsq(m, us, rcond=None)
-        return coef, float(np.sum((m @ coef - us) ** 2))
-
-    grid = np.linspace(*p_range, 75)
-    k = int(np.argmin([solve(p)[1] for p in grid]))
-    a, b = grid[max(k - 1, 0)], grid[min(k + 1, len(grid) - 1)]
-    g = (np.sqrt(5) - 1) / 2
-    for _ in range(60):
-        c, d = b - g * (b - a), a + g * (b - a)
-        if solve(c)[1] < solve(d)[1]:
-            b = d
+    stages = run_stages(protocol, preflow_s)
+    first = 0 if resume is None else int(resume["stage"])
+    out = {}
+    for i in range(first, len(stages)):
+        name = stages[i]
+        stage_protocol = _at_start_angle(protocol) if name == "preflow" else protocol
+        resumed = resume is not None and i == first
+        sim.stage = i
+        if resumed:
+            sim.protocol, sim.series = stage_protocol, resume["series"]
         else:
-            a = c
-    p = 0.5 * (a + b)
-    (u_s, amp), sse = solve(p)
-    r2 = 1.0 - sse / float(np.sum((us - us.mean()) ** 2))
-    return dict(p=float(p), A=float(amp), u_s=float(u_s), r2=float(r2), H=H, n=int(xs.size), x=x, fitted=sel)
-
-
-__all__ = ["Sim", "new_sim", "advance", "ramp", "steady_measure", "series_si", "BlowUpError",
-           "constant_angle", "stack_members", "bagnold_fit", "stack_sims", "ensemble_ramp", "ensemble_steady",
-           "START_U_T", "STOP_U_DEM"]
+            restart(sim, stage_protocol)
+        dur = preflow_s if name == "preflow" else duration_s
+        remaining = max(0.0, dur - sim.time_s)
+        if name == "steady":
+            res = steady_measure(sim, remaining, window_start_s=0.5 * dur, steady_tol=steady_tol, u_flow=u_flow,
+                                 sums=resume.get("sums") if resumed else None, on_chunk=on_chunk)
+            out.update({k: v for k, v in res.items() if k != "sums"})
+        elif remaining > 0:
+            advance(sim, duration_s=remaining, on_chunk=on_chunk,
+                    stop_when=(lambda s: _ramp_done(s, window_s)) if name == "ramp" else None)
+        if name == "preflow":
+            u = series_si(sim)["u_top_m_s"]
+            out["preflow_u_top_m_s"] = float(np.mean(u[len(u) // 2:]))
+    ss = series_si(sim)
+    if stages[-1] == "ramp":
+        det, _, _ = _detection(sim, window_s)
+        f = int(det[0])
+        key = f"theta_{protocol.columns()['protocol']}_deg"
+        out[key] = float(ss["theta_deg"][f]) if f >= 0 else None
+        out["detected"] = f >= 0
+        out["t_detect_s"] = float(ss["t_s"][f]) if f >= 0 else None
+    out["simulated_s"] = float(ss["t_s"][-1])
+    out["n_reallocations"] = sim.n_realloc
+    out["stages"] = stages
+    return out

@@ -21,6 +21,7 @@ from __future__ import annotations
 import math
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -84,6 +85,10 @@ class Law(eqx.Module):
         return cls(k_n=float(c.k_n) / k_unit, k_t=float(c.k_t) / k_unit,
                    gamma_n=float(c.gamma_n) * u.time, gamma_t=float(c.gamma_t) * u.time,
                    mu_p=float(c.mu_p), dt=dt_over_tcol * t_col / u.time)
+
+    def astype(self, dtype) -> Law:
+        """The same law with every leaf as a ``dtype`` array (float32 or float64 runs)."""
+        return jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), self)
 
 
 # Velocity Verlet is stable for omega_max dt < 2; for the stiffest pair (two of the smallest

@@ -10,7 +10,8 @@ import time
 import numpy as np
 import pytest
 
-from granular_jax.dem.cli import main
+from granular_jax.cli import main
+from granular_jax.io import read_csv
 
 BAD = [
     ["prepare", "--h", "-5", "--out", "{d}/p"],
@@ -27,17 +28,17 @@ BAD = [
 def test_bad_input_exits_2_with_one_line_and_writes_nothing(argv, tmp_path, capsys):
     (tmp_path / "garbage.npz").write_bytes(b"not a zip")
     before = sorted(os.listdir(tmp_path))
-    rc = main([a.format(d=tmp_path) for a in argv])
+    rc = main(["dem"] + [a.format(d=tmp_path) for a in argv])
     err = capsys.readouterr().err.strip()
     assert rc == 2
-    assert len(err.splitlines()) == 1 and err.startswith("error: ")
+    assert len(err.splitlines()) == 1 and err.startswith("granular-jax: error: ")
     assert sorted(os.listdir(tmp_path)) == before
 
 
 def test_run_bad_numbers_on_real_packing(small_packing, tmp_path, capsys):
     path, _ = small_packing
     for extra in (["--protocol", "sideways"], ["--rate", "-1"], ["--dt", "2"], ["--duration", "0"]):
-        rc = main(["run", path, "--out", str(tmp_path / "r")] + extra)
+        rc = main(["dem", "run", path, "--out", str(tmp_path / "r")] + extra)
         err = capsys.readouterr().err.strip()
         assert rc == 2 and len(err.splitlines()) == 1, extra
         assert not (tmp_path / "r").exists()
@@ -48,8 +49,8 @@ def _run(args, cache):
     # first compiles; cached executables are the very same code, so results are unchanged
     env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=str(cache), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
                JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
-    return subprocess.Popen([sys.executable, "-m", "granular_jax.dem.cli", *args], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, env=env)
+    return subprocess.Popen([sys.executable, "-c", "import sys; from granular_jax.cli import main; sys.exit(main())",
+                             *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env)
 
 
 def _checkpoint_step(ck):
@@ -70,7 +71,7 @@ def test_sigkill_and_resume_gives_the_same_final_state(small_packing, tmp_path):
     from granular_jax.dem.io import load_sim
     from granular_jax.dem.runs import steps_for
     total = steps_for(load_sim(path)[0], 0.06)
-    common = ["run", path, "--protocol", "steady", "--angle", "22", "--duration", "0.06", "--quiet"]
+    common = ["dem", "run", path, "--protocol", "steady", "--angle", "22", "--duration", "0.06", "--quiet"]
     cache = tmp_path / "jax_cache"
     part_dir = tmp_path / "part"
     part = _run(common + ["--out", str(part_dir), "--checkpoint-every", "1e-9"], cache)
@@ -92,7 +93,8 @@ def test_sigkill_and_resume_gives_the_same_final_state(small_packing, tmp_path):
     ta = np.loadtxt(tmp_path / "full" / "timeseries.csv", delimiter=",", skiprows=1)
     tb = np.loadtxt(part_dir / "timeseries.csv", delimiter=",", skiprows=1)
     np.testing.assert_array_equal(ta, tb)
-    pa = np.loadtxt(tmp_path / "full" / "profiles.csv", delimiter=",", skiprows=1)
-    pb = np.loadtxt(part_dir / "profiles.csv", delimiter=",", skiprows=1)
-    assert pa.shape[0] > 5
-    np.testing.assert_array_equal(pa, pb)
+    pa = read_csv(str(tmp_path / "full" / "profiles.csv"))
+    pb = read_csv(str(part_dir / "profiles.csv"))
+    assert len(pa["z_m"]) > 5 and list(pa) == list(pb)
+    for k in pa:
+        np.testing.assert_array_equal(pa[k], pb[k], err_msg=k)

@@ -9,7 +9,8 @@ from granular_jax.params import Contact, Material
 from granular_jax.dem.integrate import energy, initial_state, run_blocks_jit
 from granular_jax.dem.measure import observe, profile_sums_jit, add_sums, profiles
 from granular_jax.dem.neighbors import allocate, match_dense
-from granular_jax.dem.runs import advance, constant_angle, new_sim, series_si
+from granular_jax.dem.runs import advance, new_sim, series_si
+from granular_jax.protocol import Protocol
 from granular_jax.dem.system import Chute, Law, Units
 from granular_jax.dem.io import load_sim
 
@@ -27,7 +28,7 @@ def _collide(dt_ratio, n_phase=8):
     pos = jnp.asarray(np.stack([np.r_[np.full(n_phase, 3.0), 4.0 + gap], np.r_[z, z]], 1))
     vel = jnp.asarray(np.stack([np.r_[np.full(n_phase, 0.5), np.full(n_phase, -0.5)], np.zeros(2 * n_phase)], 1))
     c, _ = allocate(pos, ch, 0.3)
-    prot = constant_angle(0.0)
+    prot = Protocol.constant(0.0)
     st = initial_state(pos, vel, jnp.zeros(2 * n_phase), c, ch, law, prot, U.time)
     nsteps = int(0.004 / law.dt)
     st, ser, fl = run_blocks_jit(st, ch, law, prot, U.time, observe, n_blocks=1, block_steps=nsteps, skin=0.3)
@@ -69,7 +70,7 @@ def test_frictionless_elastic_gas_conserves_energy(dt_ratio):
     vel = jnp.asarray(np.concatenate([np.zeros((len(db), 2)), rng.normal(0, 2.0, (n, 2))]))
     from granular_jax.dem.prepare import truncated_gaussian
     ch = Chute.build(np.concatenate([db, truncated_gaussian(rng, n)]), len(db), 12.0, 60.0)
-    sim = new_sim(pos, vel, jnp.zeros(ch.n), ch, law, constant_angle(0.0), U, skin=0.5, block_steps=20,
+    sim = new_sim(pos, vel, jnp.zeros(ch.n), ch, law, Protocol.constant(0.0), U, skin=0.5, block_steps=20,
                   blocks_per_chunk=50, max_block_steps=20)  # 1000-step chunks
     e0 = float(energy(sim.state, ch, law, 0.0))
     es = []
@@ -135,7 +136,7 @@ def test_overflow_reallocates_and_redoes_the_chunk():
     vel = jnp.asarray(np.where(np.arange(ch.n)[:, None] >= ch.n_base, rng.normal(0, 0.3, (ch.n, 2)), 0.0))
     out = []
     for cap in (None, (20, 60, 12)):
-        sim = new_sim(pos, vel, jnp.zeros(ch.n), ch, law, constant_angle(0.0), U, min_capacity=cap,
+        sim = new_sim(pos, vel, jnp.zeros(ch.n), ch, law, Protocol.constant(0.0), U, min_capacity=cap,
                       max_block_steps=50)  # 1000-step chunks
         if cap is None:
             c, _ = allocate(pos, ch, sim.skin, capacity_multiplier=1.0)
@@ -178,11 +179,11 @@ def test_rest_at_8_deg_and_flow_at_24(small_packing):
     path, info = small_packing
     assert info["flow_s"] >= 0.2 * (1 - 1e-9)  # a stage runs to its simulated time
     assert info["flow_u_top_m_s"] > 0.05
-    sim, _, _ = load_sim(path, protocol=constant_angle(8.0))
+    sim, _, _ = load_sim(path, protocol=Protocol.constant(8.0))
     advance(sim, duration_s=0.2)
     s = series_si(sim)
-    assert s["t"][-1] >= 0.2 * (1 - 1e-9)
-    assert np.abs(s["u_top"]).max() < 1e-3
+    assert s["t_s"][-1] >= 0.2 * (1 - 1e-9)
+    assert np.abs(s["u_top_m_s"]).max() < 1e-3
 
 
 @pytest.mark.parametrize("p_true", [1.0, 1.5, 2.0])
@@ -191,7 +192,7 @@ def test_bagnold_fit_recovers_the_exponent_through_a_dilute_surface(p_true):
     velocity, u = u_s - A X^p with X the exact overburden depth
     X = (w/2) ln(1 + exp(-2 (z - c)/w)); the fit (midpoint-rule depth from the binned phi)
     recovers p and u_s."""
-    from granular_jax.dem.runs import bagnold_fit
+    from granular_jax.dem.measure import bagnold_fit
     z = np.arange(0.5, 30.0, 1.0)
     c, w = 22.0, 0.8
     phi = np.where(z > 1.5, 0.3 * (1 - np.tanh((z - c) / w)), 0.0)
@@ -211,7 +212,7 @@ BAGNOLD_TOL = 0.15  # on the exponent p (3/2 +- 0.15)
 def test_steady_profile_at_24_deg_is_bagnold():
     """Steady flow at 24 deg on the small chute (h = 20 d, L_x = 20 d, stiffness / 1000, two
     poured packings as one vmapped batch, 4 s; the window is the second half).
-    Fit (:func:`granular_jax.dem.runs.bagnold_fit`): u = u_s - A x^p over 20-80 % of the
+    Fit (:func:`granular_jax.dem.measure.bagnold_fit`): u = u_s - A x^p over 20-80 % of the
     overburden depth x on the ensemble profile; Bagnold: p = 3/2. MEASURED on this very case
     (benchmarks/dem_steady.py, 2026-12-14): steady (drift 2 %), u_top 0.768 m/s, p = 1.424,
     r^2 0.9999; the test passes with --runslow (6 min). (The earlier fit, log-log against
@@ -220,7 +221,8 @@ def test_steady_profile_at_24_deg_is_bagnold():
     benchmarks/dem_steady.py (``bagnold_exponent_24deg_k1000``)."""
     import copy
     from granular_jax.dem.prepare import pour
-    from granular_jax.dem.runs import bagnold_fit, ensemble_steady
+    from granular_jax.dem.measure import bagnold_fit
+    from granular_jax.dem.runs import ensemble_steady
     c = BAGNOLD_CASE
     law = Law.from_si(Contact(), MAT, 0.1, c["stiffness"])
     sims = [pour(c["h"], c["lx"], s, law, U, pour_s=0.4, log=lambda m: None)[0] for s in range(c["members"])]

@@ -10,22 +10,26 @@ import json
 import os
 import pathlib
 
+import jax
 import numpy as np
 import pytest
 
-from granular_jax.dem.flowcurve import FlowCurveSettings, bulk, flow_curve, start_stop_angles
+from granular_jax.dem.flowcurve import flow_curve, start_stop_angles
+from granular_jax.dem.measure import bulk
+from granular_jax.dem.settings import Settings
 from granular_jax.io import read_csv
 from granular_jax.tables import LOCAL_COLUMNS, RUNS_COLUMNS, read_local, read_runs
 
 DATA = pathlib.Path(__file__).resolve().parents[1] / "data" / "flowcurve_small"
-SETTINGS = FlowCurveSettings(lx=6.0, packings=2, stiffness_scale=3e4, duration_s=0.06, first_factor=1.0,
-                             steady_tol=1.0, pour_s=0.05, flow_s=0.03, settle_s=0.03)
+SETTINGS = Settings(lx=6.0, packings=2, stiffness_scale=3e4, duration_s=0.06, first_factor=1.0, steady_tol=1.0,
+                    pour_s=0.05, flow_s=0.03, settle_s=0.03)
 
 
 @pytest.fixture(scope="module")
 def campaign(tmp_path_factory):
     out = str(tmp_path_factory.mktemp("flow"))
-    runs, local, kept = flow_curve([6.0], [4.0, 30.0], SETTINGS, out=out, progress=False, keep=True)
+    with jax.numpy_dtype_promotion("standard"):  # as small_packing (tests/dem/conftest.py)
+        runs, local, kept = flow_curve([6.0], [4.0, 30.0], SETTINGS, out=out, progress=False, keep=True)
     return out, runs, local, kept
 
 

@@ -1,0 +1,91 @@
+"""Every default of the DEM in one place: :class:`Settings` (the ``granular-jax dem`` flags
+read their defaults from its fields, and so do :func:`granular_jax.dem.prepare` and the
+campaigns of :mod:`granular_jax.dem.flowcurve`), plus the default grids of the campaigns.
+
+Stiffness: Table I divided by ``stiffness_scale`` (gamma by its square root), 100 by
+default (float32 needs >= 100, see :mod:`granular_jax.dem.system`); the calibration of
+``docs/dem_calibration`` ran at 1e4 and passes it explicitly.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax.numpy as jnp
+
+from .._checks import check_positive, check_range
+from ..params import Contact, Material
+from ..protocol import DETECT_WINDOW_S
+from .measure import PHI_MIN, STEADY_TOL, U_FLOW
+from .system import Law, check_dt_ratio
+
+H_OVER_D = 20.0  # d: the thickness of one packing (dem prepare)
+CAMPAIGN_H = "20,30"  # d: the thicknesses of a campaign (dem flow-curve, dem angles)
+CAMPAIGN_ANGLES = "20:26:1"  # deg: the angle ladder of a flow curve
+CAMPAIGN_RATES = "10,20"  # deg/s: the ramp rates of dem angles
+
+
+@dataclasses.dataclass(frozen=True)
+class Settings:
+    """The numbers of a DEM packing, run and campaign besides its grid (SI / d units as named).
+
+    Packings (:func:`granular_jax.dem.prepare.prepare`): pour (theta = 0, at most pour_s),
+    flow at 24 deg for flow_s, settle at 8 deg (at most settle_s). Steady runs: the last
+    ``1 - transient_fraction`` of a run is its measurement window
+    (:func:`granular_jax.dem.runs.steady_measure`). Campaigns: ``packings`` packings per
+    thickness descend the angle ladder, ``duration_s`` per angle (``first_factor`` times
+    that for the top angle, from rest); start ramps begin at rest at ``start_theta0_deg``,
+    stop ramps from steady flow at ``theta_top_deg``. ``dem run``: at most ``run_s`` of
+    simulated time; stop runs first flow steadily for ``preflow_s``.
+    """
+
+    # a packing
+    lx: float = 40.0  # period [d]
+    seed: int = 0
+    stiffness_scale: float = 100.0  # k_n, k_t divided by this (gamma by its sqrt)
+    dt_over_tcol: float = 0.1  # time step [t_col]
+    pour_s: float = 0.4
+    flow_s: float = 1.0
+    settle_s: float = 1.0
+    float32: bool = False
+    # steady runs
+    transient_fraction: float = 0.5
+    steady_tol: float = STEADY_TOL
+    u_flow: float = U_FLOW  # m/s
+    dz: float = 1.0  # profile bin [d]
+    margin: float = 2.0  # d: bulk bins this far from base and surface
+    phi_min: float = PHI_MIN
+    # campaigns
+    packings: int = 2
+    duration_s: float = 1.0  # per ladder step [s]
+    first_factor: float = 2.0  # the top angle runs first_factor x duration_s (from rest)
+    start_theta0_deg: float = 14.0  # start ramps of a campaign begin at rest here
+    theta_top_deg: float = 26.0  # stop ramps of dem angles begin from steady flow here
+    # ramps and dem run
+    rate_deg_s: float = 1.0
+    window_s: float = DETECT_WINDOW_S  # u_top averaging window of the detection [s]
+    run_s: float = 5.0  # dem run: simulated time at most [s]
+    preflow_s: float = 0.5  # dem run: stop runs flow steadily at their start angle first [s]
+
+    def validate(self) -> Settings:
+        check_positive("lx", self.lx, "d")
+        if int(self.packings) < 1:
+            raise ValueError(f"packings must be >= 1, got {self.packings}")
+        if int(self.seed) < 0:
+            raise ValueError(f"seed must be >= 0, got {self.seed}")
+        check_positive("stiffness-scale", self.stiffness_scale)
+        check_dt_ratio(self.dt_over_tcol)
+        for k in ("duration_s", "first_factor", "u_flow", "dz", "pour_s", "flow_s", "settle_s", "steady_tol",
+                  "window_s"):
+            check_positive(k.replace("_", "-"), getattr(self, k))
+        check_range("transient-fraction", self.transient_fraction, 0.0, 1.0)
+        check_range("phi-min", self.phi_min, 0.0, 1.0)
+        return self
+
+    def law(self, material: Material | None = None, contact: Contact | None = None) -> Law:
+        """The contact law (Table I / stiffness_scale) with this time step, in internal units."""
+        return Law.from_si(contact or Contact(), material or Material(), self.dt_over_tcol, self.stiffness_scale)
+
+    @property
+    def dtype(self):
+        return jnp.float32 if self.float32 else jnp.float64
