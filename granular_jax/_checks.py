@@ -2,6 +2,17 @@
 
 Every check raises ``ValueError`` with one line that names the parameter, the allowed
 range and the value received; the CLI turns it into exit status 2.
+
+The checks also work on traced values (inside ``jax.jit`` / ``jax.vmap`` / ``jax.grad``),
+where Python cannot see the numbers: each check *returns* its value, and a traced value
+comes back wrapped with :func:`equinox.error_if`, which raises at run time with the same
+one-line message (the value itself is not known when the message is made). The check only
+fires if the returned value is used, so callers write ``h = check_positive("h", h, "m")``
+and compute with the returned ``h``. At run time the error's message contains that line;
+its type is ``equinox.EquinoxRuntimeError`` under ``equinox.filter_jit`` or eager vmap/grad,
+and under ``jax.jit`` whatever jax makes of a failed callback: ``jax.errors.JaxRuntimeError``
+(a ``RuntimeError``) on the first call, ``ValueError`` on later cached calls with jax 0.10.
+``EQX_ON_ERROR=nan`` turns these run-time errors into NaNs, ``EQX_ON_ERROR=off`` removes them.
 """
 
 from __future__ import annotations
@@ -9,12 +20,14 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable
 
+import equinox as eqx
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 
 def _traced(value) -> bool:
-    """Values inside jit/vmap cannot be checked in Python; they are checked at the API."""
+    """True for values inside jit/vmap/grad: their numbers are checked at run time."""
     return any(isinstance(v, jax.core.Tracer) for v in jax.tree_util.tree_leaves(value))
 
 
@@ -33,9 +46,28 @@ def _fmt(value) -> str:
     return "[" + ", ".join(f"{v:g}" for v in arr[:6]) + (", ...]" if arr.size > 6 else "]")
 
 
-def check_finite(name: str, value) -> None:
+def _unit(unit: str) -> str:
+    return f" {unit}" if unit else ""
+
+
+def _traced_check(name: str, value, bad, requirement: str):
+    """``value`` with a run-time check: non-finite elements or ``bad(value)`` raise
+    "<name> must be finite" / "<name> <requirement>" (a traced value: no number shown)."""
+    v = jnp.asarray(value)
+    if not jnp.issubdtype(v.dtype, jnp.inexact):
+        v = v.astype(float)  # compare in floating point (strict dtype promotion)
+    nonfinite = ~jnp.isfinite(v)
+    pred = nonfinite if bad is None else nonfinite | bad(v)
+    suffix = " (a traced value, inside jit/vmap/grad)"
+    msgs = [f"{name} {requirement}{suffix}", f"{name} must be finite{suffix}"]
+    # under vmap the message of the largest index over the batch is shown: non-finite first
+    return eqx.branched_error_if(value, pred, jnp.where(nonfinite, 1, 0), msgs)
+
+
+def check_finite(name: str, value):
+    """Return ``value``; raise unless every element is a finite number."""
     if _traced(value):
-        return
+        return _traced_check(name, value, None, "must be finite")
     try:
         arr = _values(value)
     except ValueError:
@@ -44,41 +76,46 @@ def check_finite(name: str, value) -> None:
         raise ValueError(f"{name} has no values")
     if not np.all(np.isfinite(arr)):
         raise ValueError(f"{name} must be finite, got {_fmt(arr)}")
+    return value
 
 
-def check_positive(name: str, value, unit: str = "") -> None:
-    """Raise unless every element of ``value`` is finite and > 0."""
+def check_positive(name: str, value, unit: str = ""):
+    """Return ``value``; raise unless every element is finite and > 0."""
     if _traced(value):
-        return
+        return _traced_check(name, value, lambda v: v <= 0, f"must be > 0{_unit(unit)}")
     check_finite(name, value)
     arr = _values(value)
     if np.any(arr <= 0):
         bad = arr[arr <= 0][0]
-        raise ValueError(f"{name} must be > 0{(' ' + unit) if unit else ''}, got {bad:g}")
+        raise ValueError(f"{name} must be > 0{_unit(unit)}, got {bad:g}")
+    return value
 
 
-def check_nonnegative(name: str, value, unit: str = "") -> None:
+def check_nonnegative(name: str, value, unit: str = ""):
+    """Return ``value``; raise unless every element is finite and >= 0."""
     if _traced(value):
-        return
+        return _traced_check(name, value, lambda v: v < 0, f"must be >= 0{_unit(unit)}")
     check_finite(name, value)
     arr = _values(value)
     if np.any(arr < 0):
         bad = arr[arr < 0][0]
-        raise ValueError(f"{name} must be >= 0{(' ' + unit) if unit else ''}, got {bad:g}")
+        raise ValueError(f"{name} must be >= 0{_unit(unit)}, got {bad:g}")
+    return value
 
 
-def check_range(name: str, value, lo: float, hi: float, unit: str = "", *, open_: bool = True) -> None:
-    """Raise unless lo < value < hi (or lo <= value <= hi with ``open_=False``)."""
+def check_range(name: str, value, lo: float, hi: float, unit: str = "", *, open_: bool = True):
+    """Return ``value``; raise unless lo < value < hi (or lo <= value <= hi with ``open_=False``)."""
+    lb, rb = ("(", ")") if open_ else ("[", "]")
+    requirement = f"must be in {lb}{lo:g}, {hi:g}{rb}{_unit(unit)}"
     if _traced(value):
-        return
+        bad = (lambda v: (v <= lo) | (v >= hi)) if open_ else (lambda v: (v < lo) | (v > hi))
+        return _traced_check(name, value, bad, requirement)
     check_finite(name, value)
     arr = _values(value)
     bad = (arr <= lo) | (arr >= hi) if open_ else (arr < lo) | (arr > hi)
     if np.any(bad):
-        lb, rb = ("(", ")") if open_ else ("[", "]")
-        raise ValueError(
-            f"{name} must be in {lb}{lo:g}, {hi:g}{rb}{(' ' + unit) if unit else ''}, got {arr[bad][0]:g}"
-        )
+        raise ValueError(f"{name} {requirement}, got {arr[bad][0]:g}")
+    return value
 
 
 def parse_numbers(name: str, text: str) -> list[float]:
@@ -124,7 +161,8 @@ def parse_numbers(name: str, text: str) -> list[float]:
     return out
 
 
-def check_choice(name: str, value: str, choices: Iterable[str]) -> None:
+def check_choice(name: str, value: str, choices: Iterable[str]) -> str:
     choices = tuple(choices)
     if value not in choices:
         raise ValueError(f"{name} must be one of {', '.join(choices)}; got {value!r}")
+    return value

@@ -42,7 +42,7 @@ import optax
 from .continuum.ramps import SolverOptions, surface_velocity
 from .params import Material, Rheology
 from .protocol import Protocol
-from .rheology import steady_surface_velocity
+from .rheology import _steady_surface_velocity
 
 PARAM_NAMES = ("mu_s", "beta", "phi")
 LOSSES = ("local", "steady", "transient")
@@ -340,10 +340,13 @@ def local_guess(I, mu) -> dict:
 
 
 def steady_model(params, theta, h, d, phi, g=9.81):
-    """eq 6 surface velocity [m/s] for arrays theta [rad], h [m], d [m], phi (per row)."""
+    """eq 6 surface velocity [m/s] for arrays theta [rad], h [m], d [m], phi (per row).
+
+    Unchecked (the data were checked on reading): a trial step of the fit that leaves the
+    domain (phi = exp(z) > 1, an overflow) is rejected on its loss instead of raising."""
     rheo = Rheology(mu_s=params["mu_s"], beta=params["beta"])
     mat = Material(d=d, phi=params.get("phi", phi), g=g)
-    return steady_surface_velocity(theta, h, rheo, mat)
+    return _steady_surface_velocity(theta, h, rheo, mat)
 
 
 def _steady_fn(params, data):

@@ -7,6 +7,7 @@ they can be swept with ``vmap`` and differentiated.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import equinox as eqx
@@ -29,11 +30,15 @@ class Material(eqx.Module):
     g: float = 9.81
 
     def validate(self) -> Material:
-        check_positive("rho", self.rho, "kg/m^3")
-        check_positive("d", self.d, "m")
-        check_range("phi", self.phi, 0.0, 1.0)
-        check_positive("g", self.g, "m/s^2")
-        return self
+        """The checked material: ``ValueError`` naming a concrete bad field; traced fields
+        come back with run-time checks (:mod:`granular_jax._checks`): compute with the result."""
+        return dataclasses.replace(
+            self,
+            rho=check_positive("rho", self.rho, "kg/m^3"),
+            d=check_positive("d", self.d, "m"),
+            phi=check_range("phi", self.phi, 0.0, 1.0),
+            g=check_positive("g", self.g, "m/s^2"),
+        )
 
     @property
     def velocity_scale(self):
@@ -53,9 +58,8 @@ class Rheology(eqx.Module):
     beta: float = 0.93
 
     def validate(self) -> Rheology:
-        check_positive("mu_s", self.mu_s)
-        check_positive("beta", self.beta)
-        return self
+        """The checked rheology (as :meth:`Material.validate`)."""
+        return dataclasses.replace(self, mu_s=check_positive("mu_s", self.mu_s), beta=check_positive("beta", self.beta))
 
     def mu(self, inertial_number):
         """mu(I) = mu_s + beta I (eq 4)."""

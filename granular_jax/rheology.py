@@ -1,20 +1,34 @@
 """mu(I) rheology and the quasi-static theory of the inclined layer (paper eqs 5-9).
 
 All functions take SI quantities, are pure jax.numpy, differentiable and vmappable.
-Angles are in radians unless a name ends in ``_deg``.
+Angles are in radians unless a name ends in ``_deg``. Inputs are checked
+(:mod:`granular_jax._checks`): a concrete bad value raises ``ValueError`` naming the
+parameter and its range; inside jit/vmap/grad the same message is raised at run time.
 """
 
 from __future__ import annotations
+
+import math
 
 import jax
 import jax.numpy as jnp
 import optimistix as optx
 
+from ._checks import check_finite, check_positive, check_range
 from .params import Material, Rheology
+
+_HALF_PI = 0.5 * math.pi
+
+
+def _angle(name, theta):
+    return check_range(name, theta, -_HALF_PI, _HALF_PI, "rad")
 
 
 def inertial_number(shear_rate, sigma_zz, material: Material = Material()):
     """I = |du/dz| d sqrt(rho / sigma_zz)  (eq 5). shear_rate [1/s], sigma_zz [Pa]."""
+    shear_rate = check_finite("shear_rate", shear_rate)
+    sigma_zz = check_positive("sigma_zz", sigma_zz, "Pa")
+    material = material.validate()
     return jnp.abs(shear_rate) * material.d * jnp.sqrt(material.rho / sigma_zz)
 
 
@@ -24,6 +38,13 @@ def steady_velocity(z, theta, h, rheology: Rheology = Rheology(), material: Mate
     u(z) = 2 (tan theta - mu_s) sqrt(phi g cos theta) / (3 beta d) [h^{3/2} - (h - z)^{3/2}]
     for tan theta > mu_s, and 0 otherwise. z, h in m; 0 <= z <= h.
     """
+    h, theta, z = check_positive("h", h, "m"), _angle("theta", theta), check_finite("z", z)
+    return _steady_velocity(z, theta, h, rheology.validate(), material.validate())
+
+
+def _steady_velocity(z, theta, h, rheology: Rheology, material: Material):
+    """eq 6 without the input checks (for fits, whose trial steps may leave the domain and
+    are then rejected on their non-finite or larger loss rather than raising)."""
     excess = jnp.maximum(jnp.tan(theta) - rheology.mu_s, 0.0)
     pref = 2.0 * excess * jnp.sqrt(material.phi * material.g * jnp.cos(theta)) / (3.0 * rheology.beta * material.d)
     depth = jnp.clip(h - z, 0.0, None)
@@ -32,12 +53,18 @@ def steady_velocity(z, theta, h, rheology: Rheology = Rheology(), material: Mate
 
 def steady_surface_velocity(theta, h, rheology: Rheology = Rheology(), material: Material = Material()):
     """u(h) of eq 6 [m/s]: the quasi-static surface velocity on a slope theta [rad]."""
-    return steady_velocity(h, theta, h, rheology, material)
+    h, theta = check_positive("h", h, "m"), _angle("theta", theta)
+    return _steady_surface_velocity(theta, h, rheology.validate(), material.validate())
+
+
+def _steady_surface_velocity(theta, h, rheology: Rheology, material: Material):
+    """u(h) of eq 6 without the input checks (see :func:`_steady_velocity`)."""
+    return _steady_velocity(h, theta, h, rheology, material)
 
 
 def theta_stop_qs(rheology: Rheology = Rheology()):
     """Quasi-static stopping angle arctan(mu_s) [rad] (eq 6 with u_t = 0)."""
-    return jnp.arctan(rheology.mu_s)
+    return jnp.arctan(rheology.validate().mu_s)
 
 
 def theta_start_qs(h, u_t, rheology: Rheology = Rheology(), material: Material = Material()):
@@ -48,12 +75,14 @@ def theta_start_qs(h, u_t, rheology: Rheology = Rheology(), material: Material =
     unique and is found by bisection in x = tan(theta) - mu_s; the gradient comes from the
     implicit function theorem (optimistix ImplicitAdjoint).
     """
+    h, u_t = check_positive("h", h, "m"), check_positive("u_t", u_t, "m/s")
+    rheology, material = rheology.validate(), material.validate()
     h, u_t = jnp.asarray(h, dtype=float), jnp.asarray(u_t, dtype=float)
 
     def residual(log_x, args):
         h_, u_ = args
         theta = jnp.arctan(rheology.mu_s + jnp.exp(log_x))
-        return jnp.log(steady_surface_velocity(theta, h_, rheology, material)) - jnp.log(u_)
+        return jnp.log(_steady_surface_velocity(theta, h_, rheology, material)) - jnp.log(u_)
 
     def one(h_, u_):
         zero = jnp.zeros((), h_.dtype)
@@ -76,13 +105,15 @@ def critical_thickness(theta_dot, rheology: Rheology = Rheology(), material: Mat
     reading pass ``theta_dot = rate_deg_s`` (a number in deg/s used as if it were rad/s),
     as :func:`critical_thickness_deg_reading` does.
     """
+    theta_dot = check_finite("theta_dot", theta_dot)
+    rheology, material = rheology.validate(), material.validate()
     h_c_32 = rheology.beta * material.d / jnp.abs(theta_dot) * jnp.sqrt(material.g / material.phi)
     return h_c_32 ** (2.0 / 3.0)
 
 
 def critical_thickness_deg_reading(rate_deg_s, rheology: Rheology = Rheology(), material: Material = Material()):
     """h_c [m] as the paper's Fig. 3 marks it: eq 9 with theta_dot entered in deg/s."""
-    return critical_thickness(rate_deg_s, rheology, material)
+    return critical_thickness(check_finite("rate_deg_s", rate_deg_s), rheology, material)
 
 
 def inertia_rate_threshold(h, theta, rheology: Rheology = Rheology(), material: Material = Material()):
@@ -90,6 +121,8 @@ def inertia_rate_threshold(h, theta, rheology: Rheology = Rheology(), material: 
 
     |theta_dot| > beta d / h^{3/2} sqrt(g / phi) sqrt(cos theta) / [1/cos theta - (tan theta - mu_s) sin theta / 2].
     """
+    h, theta = check_positive("h", h, "m"), _angle("theta", theta)
+    rheology, material = rheology.validate(), material.validate()
     bracket = 1.0 / jnp.cos(theta) - 0.5 * (jnp.tan(theta) - rheology.mu_s) * jnp.sin(theta)
     scale = rheology.beta * material.d / h**1.5 * jnp.sqrt(material.g / material.phi)
     return scale * jnp.sqrt(jnp.cos(theta)) / bracket

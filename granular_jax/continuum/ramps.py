@@ -59,19 +59,20 @@ class RampResult(eqx.Module):
 
 
 def chute_args(h, protocol: Protocol, rheology: Rheology, material: Material) -> ChuteArgs:
-    """Dimensionless :class:`ChuteArgs` from SI inputs (checked here when they are concrete
-    values; inside jit/vmap the callers' API checks them)."""
-    check_positive("h", h, "m")
-    check_positive("mu_s", rheology.mu_s)
-    check_positive("beta", rheology.beta)
-    check_range("phi", material.phi, 0.0, 1.0)
-    check_positive("d", material.d, "m")
-    check_finite("theta_dot", protocol.theta_dot)
+    """Dimensionless :class:`ChuteArgs` from SI inputs, checked: concrete bad values raise
+    ``ValueError``; traced ones (inside jit/vmap/grad) carry a run-time check with the same
+    message (:mod:`granular_jax._checks`), so the solve fails naming the parameter."""
+    h = check_positive("h", h, "m")
+    mu_s = check_positive("mu_s", rheology.mu_s)
+    beta = check_positive("beta", rheology.beta)
+    phi = check_range("phi", material.phi, 0.0, 1.0)
+    d = check_positive("d", material.d, "m")
+    protocol = eqx.tree_at(lambda p: p.theta_dot, protocol, check_finite("theta_dot", protocol.theta_dot))
     return ChuteArgs(
-        H=jnp.asarray(h / material.d, dtype=float),
-        mu_s=jnp.asarray(rheology.mu_s, dtype=float),
-        beta=jnp.asarray(rheology.beta, dtype=float),
-        phi=jnp.asarray(material.phi, dtype=float),
+        H=jnp.asarray(h / d, dtype=float),
+        mu_s=jnp.asarray(mu_s, dtype=float),
+        beta=jnp.asarray(beta, dtype=float),
+        phi=jnp.asarray(phi, dtype=float),
         protocol=jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype=float),
                                         protocol.in_time_unit(material.time_scale)),
     )
