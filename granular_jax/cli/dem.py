@@ -18,7 +18,7 @@ import time
 
 from .._checks import check_choice, check_nonnegative, check_positive, check_range
 from ..dem.settings import CAMPAIGN_ANGLES, CAMPAIGN_H, CAMPAIGN_RATES, H_OVER_D, Settings
-from ..protocol import KINDS, START_THETA0_DEG, STOP_THETA0_DEG, Protocol, default_threshold
+from ..protocol import KINDS, START_THETA0_DEG, START_U_T, STOP_THETA0_DEG, STOP_U_DEM, Protocol, default_threshold
 from .common import check_out, enable_x64, numbers, prepare_out
 
 DEFAULTS = Settings()
@@ -309,9 +309,11 @@ def register(subparsers) -> None:
     r.add_argument("packing")
     _flag(r, "--protocol", None, "start, stop or steady", type=str, default="steady")
     _flag(r, "--rate", "rate_deg_s", "|theta_dot| [deg/s]")
-    r.add_argument("--ut", type=float, default=None, help="threshold [m/s] (default: start 0.1, stop 7e-4)")
+    r.add_argument("--ut", type=float, default=None,
+                   help=f"threshold [m/s] (default: start {START_U_T:g}, stop {STOP_U_DEM:g})")
     r.add_argument("--angle", type=float, default=None,
-                   help="initial angle [deg] (default: start 8, stop and steady 24)")
+                   help=f"initial angle [deg] (default: start {START_THETA0_DEG:g}, stop and steady "
+                   f"{STOP_THETA0_DEG:g})")
     _flag(r, "--duration", "run_s", "simulated time at most [s]")
     _flag(r, "--preflow", "preflow_s", "stop runs: steady flow at the initial angle first [s]")
     _flag(r, "--window", "window_s", "u_top averaging window of the detection [s]")

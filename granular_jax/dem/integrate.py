@@ -97,7 +97,8 @@ def forces(pos, vel, omega, contacts: Contacts, chute: Chute, law: Law, gvec):
 
 
 def _theta(protocol, step, law, time_unit):
-    return protocol.theta((step * law.dt) * time_unit)
+    dt = jnp.asarray(law.dt)
+    return protocol.theta((step.astype(dt.dtype) * dt) * time_unit)
 
 
 def initial_state(pos, vel, omega, contacts: Contacts, chute: Chute, law: Law, protocol, time_unit,

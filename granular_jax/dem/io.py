@@ -99,7 +99,7 @@ def _fields(module) -> dict:
     return {f.name: float(getattr(module, f.name)) for f in dataclasses.fields(module)}
 
 
-def law_from_meta(meta: dict, stiffness_scale=None, dt_over_tcol=None) -> Law:
+def _law_from_meta(meta: dict, stiffness_scale=None, dt_over_tcol=None) -> Law:
     mat = Material(**meta["material"])
     con = Contact(**meta["contact"])
     s = meta["stiffness_scale"] if stiffness_scale is None else stiffness_scale
@@ -114,7 +114,7 @@ def load_sim(path: str, *, dtype=jnp.float64, protocol=None, stiffness_scale=Non
     the step counter starts at 0. Returns (sim, meta, arrays)."""
     a, meta = read_npz(path)
     units = Units.of(Material(**meta["material"]))
-    law = law_from_meta(meta, stiffness_scale, dt_over_tcol).astype(dtype)
+    law = _law_from_meta(meta, stiffness_scale, dt_over_tcol).astype(dtype)
     chute = Chute.build(a["diameter"], meta["n_base"], meta["lx"], meta["lz"], dtype)
     hist = History(jnp.asarray(a["idx"]), jnp.asarray(a["shear"], dtype), jnp.asarray(a["bi"]),
                    jnp.asarray(a["bk"]), jnp.asarray(a["bshear"], dtype))

@@ -49,7 +49,7 @@ def u_top(pos, vel, chute: Chute):
     cnt = jax.ops.segment_sum(surf.astype(vel.dtype), b, nb)
     occ = cnt > 0
     ub = num / jnp.where(occ, cnt, 1.0)
-    return jnp.sum(jnp.where(occ, ub, 0.0)) / jnp.maximum(jnp.sum(occ), 1)
+    return jnp.sum(jnp.where(occ, ub, 0.0)) / jnp.maximum(jnp.sum(occ), 1).astype(ub.dtype)
 
 
 def kinetic_energy(vel, omega, chute: Chute):

@@ -71,6 +71,15 @@ def grain_neighbor_fns(lx: float, lz: float, n_base: int, r_cut: float, capacity
         custom_mask_function=mask_base)
 
 
+def _jax_md(fn, *args):
+    """Call a jax-md neighbour-list function under standard dtype promotion: jax-md casts
+    the box to float32 (``f32(box)`` in jax_md/partition.py) and mixes it with the
+    positions' dtype, which strict promotion (``jax_numpy_dtype_promotion="strict"``)
+    rejects. The values are those of standard promotion either way."""
+    with jax.numpy_dtype_promotion("standard"):
+        return fn(*args)
+
+
 class History(eqx.Module):
     """Stored contact history (what a packing file or checkpoint keeps): the tables' index
     arrays and springs, to be pair-matched onto freshly built tables."""
@@ -122,7 +131,8 @@ def match_dense(old_idx, old_shear, new_idx):
 
 
 def _pair_key(i, k, n):
-    return i.astype(jnp.int64 if jax.config.jax_enable_x64 else jnp.int32) * (n + 1) + k
+    key_dtype = jnp.int64 if jax.config.jax_enable_x64 else jnp.int32
+    return i.astype(key_dtype) * (n + 1) + k.astype(key_dtype)
 
 
 def match_sparse(old_i, old_k, old_s, new_i, new_k, n: int):
@@ -152,7 +162,7 @@ def base_candidates(pos, chute: Chute, skin: float, capacity: int):
     w = _base_window(chute, skin)
     x = pos[:, 0]
     k0 = jnp.floor(x / pitch - 0.5).astype(jnp.int32) - (w // 2 - 1)
-    ks = jnp.mod(k0[:, None] + jnp.arange(w)[None, :], nb)  # (N, w) base indices
+    ks = jnp.mod(k0[:, None] + jnp.arange(w, dtype=jnp.int32)[None, :], nb)  # (N, w) base indices
     d = pos[ks] - pos[:, None, :]
     dx = wrap_x(d[..., 0], chute.lx)
     reach = chute.radius[:, None] + chute.radius[ks] + skin
@@ -181,7 +191,7 @@ def slot_constants(chute: Chute, idx):
 
 def rebuild(contacts: Contacts, pos, chute: Chute, skin: float) -> Contacts:
     """Rebuild both tables at ``pos`` keeping capacities, carry history by pair (jit-able)."""
-    nbrs = contacts.nbrs.update(pos)
+    nbrs = _jax_md(contacts.nbrs.update, pos)
     shear = match_dense(contacts.nbrs.idx, contacts.shear, nbrs.idx)
     bi, bk, count = base_candidates(pos, chute, skin, contacts.bi.shape[0])
     bshear = match_sparse(contacts.bi, contacts.bk, contacts.bshear, bi, bk, chute.n)
@@ -211,7 +221,7 @@ def allocate(pos, chute: Chute, skin: float, capacity_multiplier: float = 1.25, 
     fns = grain_neighbor_fns(chute.lx, chute.lz, chute.n_base, r_cut, capacity_multiplier)
     occ, cells, bcount = [], [], []
     for b in range(posb.shape[0]):
-        nb_ = fns.allocate(posb[b])
+        nb_ = _jax_md(fns.allocate, posb[b])
         occ.append(nb_.max_occupancy)
         cells.append(nb_.cell_list_capacity)
         ch = jax.tree_util.tree_map(lambda a, b=b: a[b], cb)
@@ -226,7 +236,7 @@ def allocate(pos, chute: Chute, skin: float, capacity_multiplier: float = 1.25, 
         if exact:  # resume: the very shapes of the checkpoint (so sums run in the same order)
             k, p, c = min_capacity
     k = min(k, chute.n - 1)
-    first = fns.allocate(posb[0])
+    first = _jax_md(fns.allocate, posb[0])
     # jax-md makes a new cell-list closure per allocation; reuse one so that shapes, not
     # function identities, decide when a jitted chunk is retraced.
     cl_fn = _CELL_FNS.setdefault(id(fns), first.cell_list_fn)
@@ -234,7 +244,7 @@ def allocate(pos, chute: Chute, skin: float, capacity_multiplier: float = 1.25, 
     dtype = pos.dtype
 
     def build(p_, ch, old_c):
-        nbrs = template.update(p_)
+        nbrs = _jax_md(template.update, p_)
         bi, bk, cnt = base_candidates(p_, ch, skin, p)
         if old_c is None:
             shear = jnp.zeros(nbrs.idx.shape, dtype)

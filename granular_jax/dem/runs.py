@@ -408,7 +408,7 @@ def ensemble_steady(sims, theta_deg: float, duration_s: float, *, transient_frac
 # ------------------------------------------------------------------ the stage driver
 
 
-def run_stages(protocol: Protocol, preflow_s: float = 0.0) -> list[str]:
+def _run_stages(protocol: Protocol, preflow_s: float = 0.0) -> list[str]:
     """The stages of a run: ``steady`` for a constant angle; ``ramp`` for a start or stop
     ramp, which a stop ramp with preflow_s > 0 precedes by ``preflow`` (steady flow at its
     start angle for preflow_s)."""
@@ -428,7 +428,7 @@ def _at_start_angle(protocol: Protocol) -> Protocol:
 def run_protocol(sim: Sim, protocol: Protocol, duration_s: float, *, preflow_s: float = 0.0,
                  window_s: float = DETECT_WINDOW_S, steady_tol=STEADY_TOL, u_flow=U_FLOW, resume: dict | None = None,
                  on_chunk: Callable | None = None) -> dict:
-    """Run one DEM protocol from a packing, stage by stage (:func:`run_stages`); each stage
+    """Run one DEM protocol from a packing, stage by stage (:func:`_run_stages`); each stage
     starts at t = 0 and runs by simulated time.
 
     - ``preflow`` (stop ramps): steady flow at the ramp's start angle for ``preflow_s``;
@@ -451,7 +451,7 @@ def run_protocol(sim: Sim, protocol: Protocol, duration_s: float, *, preflow_s: 
     the preflow), ``simulated_s`` (of the last stage), ``n_reallocations``, ``stages``.
     ``sim`` holds the last stage's series (:func:`series_si`).
     """
-    stages = run_stages(protocol, preflow_s)
+    stages = _run_stages(protocol, preflow_s)
     first = 0 if resume is None else int(resume["stage"])
     out = {}
     for i in range(first, len(stages)):

@@ -98,3 +98,24 @@ def test_sigkill_and_resume_gives_the_same_final_state(small_packing, tmp_path):
     assert len(pa["z_m"]) > 5 and list(pa) == list(pb)
     for k in pa:
         np.testing.assert_array_equal(pa[k], pb[k], err_msg=k)
+
+
+def test_blowup_exits_3_naming_the_checkpoint(small_packing, tmp_path, capsys):
+    """A grain launched upwards leaves the box: BlowUpError, exit 3, one line naming the
+    checkpoint of the last good chunk; no result, series or final state is written."""
+    import equinox as eqx
+
+    from granular_jax.dem.io import load_checkpoint, load_sim, save_state
+    path, _ = small_packing
+    sim, meta, _ = load_sim(path)
+    sim.state = eqx.tree_at(lambda s: s.vel, sim.state, sim.state.vel.at[-1, 1].set(20.0))
+    bad = str(tmp_path / "launched.npz")
+    save_state(bad, sim, meta)
+    out = tmp_path / "r"
+    rc = main(["dem", "run", bad, "--protocol", "steady", "--angle", "22", "--duration", "0.1", "--quiet",
+               "--out", str(out)])
+    err = capsys.readouterr().err.strip()
+    assert rc == 3 and len(err.splitlines()) == 1, err
+    assert "blew up" in err and str(out / "checkpoint.npz") in err
+    assert sorted(os.listdir(out)) == ["checkpoint.npz"]
+    load_checkpoint(str(out / "checkpoint.npz"))  # a consistent state to inspect or resume

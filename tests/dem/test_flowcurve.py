@@ -10,7 +10,6 @@ import json
 import os
 import pathlib
 
-import jax
 import numpy as np
 import pytest
 
@@ -28,8 +27,7 @@ SETTINGS = Settings(lx=6.0, packings=2, stiffness_scale=3e4, duration_s=0.06, fi
 @pytest.fixture(scope="module")
 def campaign(tmp_path_factory):
     out = str(tmp_path_factory.mktemp("flow"))
-    with jax.numpy_dtype_promotion("standard"):  # as small_packing (tests/dem/conftest.py)
-        runs, local, kept = flow_curve([6.0], [4.0, 30.0], SETTINGS, out=out, progress=False, keep=True)
+    runs, local, kept = flow_curve([6.0], [4.0, 30.0], SETTINGS, out=out, progress=False, keep=True)
     return out, runs, local, kept
 
 
