@@ -62,9 +62,9 @@ class Protocol(eqx.Module):
     def start(cls, rate_deg_s=1.0, u_t=START_U_T, theta0_deg=START_THETA0_DEG, hold=False) -> Protocol:
         """Start run: rest at theta0_deg, ramp up at rate_deg_s (> 0) until u_top >= u_t
         (then hold the angle if ``hold``)."""
-        check_positive("rate", rate_deg_s, "deg/s (a magnitude: start ramps up)")
-        check_positive("u_t", u_t, "m/s")
-        check_range("theta0", theta0_deg, -90.0, 90.0, "deg")
+        rate_deg_s = check_positive("rate", rate_deg_s, "deg/s (a magnitude: start ramps up)")
+        u_t = check_positive("u_t", u_t, "m/s")
+        theta0_deg = check_range("theta0", theta0_deg, -90.0, 90.0, "deg")
         u = jnp.asarray(u_t, dtype=float)
         return cls(theta0=jnp.deg2rad(theta0_deg), theta_dot=jnp.deg2rad(rate_deg_s), u_threshold=u,
                    is_stop=jnp.zeros_like(u), hold=jnp.full_like(u, float(bool(hold))))
@@ -73,9 +73,9 @@ class Protocol(eqx.Module):
     def stop(cls, rate_deg_s=1.0, u_stop=STOP_U_CONTINUUM, theta0_deg=STOP_THETA0_DEG) -> Protocol:
         """Stop run: steady flow at theta0_deg, ramp down at rate_deg_s (a magnitude > 0)
         until u_top <= u_stop."""
-        check_positive("rate", rate_deg_s, "deg/s (a magnitude: stop ramps down)")
-        check_nonnegative("u_stop", u_stop, "m/s")
-        check_range("theta0", theta0_deg, -90.0, 90.0, "deg")
+        rate_deg_s = check_positive("rate", rate_deg_s, "deg/s (a magnitude: stop ramps down)")
+        u_stop = check_nonnegative("u_stop", u_stop, "m/s")
+        theta0_deg = check_range("theta0", theta0_deg, -90.0, 90.0, "deg")
         u = jnp.asarray(u_stop, dtype=float)
         return cls(theta0=jnp.deg2rad(theta0_deg), theta_dot=-jnp.deg2rad(rate_deg_s), u_threshold=u,
                    is_stop=jnp.ones_like(u), hold=jnp.zeros_like(u))
@@ -83,7 +83,7 @@ class Protocol(eqx.Module):
     @classmethod
     def constant(cls, theta_deg) -> Protocol:
         """A fixed angle (steady runs, preparation stages): theta_dot = 0, never detected."""
-        check_range("angle", theta_deg, -90.0, 90.0, "deg")
+        theta_deg = check_range("angle", theta_deg, -90.0, 90.0, "deg")
         th = jnp.deg2rad(jnp.asarray(theta_deg, dtype=float))
         return cls(theta0=th, theta_dot=jnp.zeros_like(th), u_threshold=jnp.full_like(th, jnp.inf),
                    is_stop=jnp.zeros_like(th), hold=jnp.zeros_like(th))
