@@ -21,14 +21,26 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+from typing import TYPE_CHECKING
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax_md import partition
 
 from .system import Chute, wrap_x
+
+if TYPE_CHECKING:
+    from jax_md import partition
+
+
+def _partition():
+    """``jax_md.partition``, imported on first use: importing jax-md builds its rigid-body
+    shapes (seconds, and with dtype mixing that strict promotion rejects), which a command
+    line that never runs the DEM should not pay."""
+    with jax.numpy_dtype_promotion("standard"):
+        from jax_md import partition
+    return partition
 
 
 def displacement_periodic_x(lx: float):
@@ -65,6 +77,7 @@ def grain_neighbor_fns(lx: float, lz: float, n_base: int, r_cut: float, capacity
         row = jnp.arange(n)[:, None]
         return jnp.where((row < n_base) | (idx < n_base), n, idx)
 
+    partition = _partition()
     return partition.neighbor_list(
         displacement, jnp.array([lx, lz]), r_cut, dr_threshold=0.0,
         capacity_multiplier=capacity_multiplier, format=partition.NeighborListFormat.Dense,
@@ -282,9 +295,10 @@ def grown_capacities(contacts: Contacts) -> tuple[int, int, int]:
     k, p, c = capacities(contacts)
     code = np.asarray(jax.device_get(contacts.nbrs.error.code))
     need = int(np.max(np.asarray(jax.device_get(contacts.base_need))))
-    if np.any(code & partition.PEC.NEIGHBOR_LIST_OVERFLOW):
+    pec = _partition().PEC
+    if np.any(code & pec.NEIGHBOR_LIST_OVERFLOW):
         k = int(math.ceil(1.25 * k)) + 1
-    if np.any(code & partition.PEC.CELL_LIST_OVERFLOW):
+    if np.any(code & pec.CELL_LIST_OVERFLOW):
         c = int(math.ceil(1.25 * c)) + 1
     if need > p:
         p = int(math.ceil(1.25 * need)) + 4
