@@ -46,10 +46,11 @@ def write_csv(path: str, rows: list[dict] | dict) -> None:
     """Write a table: a list of row dicts, or a dict of equal-length columns.
     Non-finite numbers are written as empty cells (missing), never as NaN."""
     if isinstance(rows, dict):
-        keys = list(rows)
+        keys = list(rows)  # a dict of empty columns still writes its header
         cols = [np.asarray(rows[k]) for k in keys]
         rows = [dict(zip(keys, (c[i] for c in cols))) for i in range(len(cols[0]) if cols else 0)]
-    keys = list(rows[0]) if rows else []
+    else:
+        keys = list(rows[0]) if rows else []
 
     def w(tmp):
         with open(tmp, "w", newline="") as f:

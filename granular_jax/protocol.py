@@ -167,11 +167,17 @@ class Protocol(eqx.Module):
         start: u_top - u_t;  stop: u_stop - u_top (arrest at u_stop = 0 gives exactly 0;
         a reversing layer gives > 0).
         """
-        return jnp.where(self.is_stop > 0.5, self.u_threshold - u_top, u_top - self.u_threshold)
+        xp = _array_module(u_top, self.u_threshold, self.is_stop)
+        return xp.where(self.is_stop > 0.5, self.u_threshold - u_top, u_top - self.u_threshold)
 
     def detected(self, u_top):
         """Whether u_top [m/s] meets this protocol's threshold (``crossing >= 0``)."""
         return self.crossing(u_top) >= 0
+
+
+def _array_module(*values):
+    """numpy for numpy/Python inputs (sampled series compare in float64), jax.numpy otherwise."""
+    return np if all(isinstance(v, (np.ndarray, np.generic, float, int)) for v in values) else jnp
 
 
 def default_threshold(protocol: str, dem: bool = False) -> float:
@@ -208,10 +214,10 @@ def first_detection(protocol: Protocol, t, u_top, window_s=DETECT_WINDOW_S):
     ((B,) int, -1 where never), and the windowed u_top (same shape as u_top).
     """
     u = running_mean(u_top, t, window_s)
-    p = protocol
-    if u.ndim == 2:
-        import jax
-        p = jax.tree_util.tree_map(lambda a: np.asarray(a)[None, :], protocol)
+    import jax
+
+    p = jax.tree_util.tree_map(lambda a: np.asarray(a, dtype=np.float64)[None, :] if u.ndim == 2
+                               else np.asarray(a, dtype=np.float64), protocol)
     hit = np.asarray(p.detected(u))
     if hit.ndim == 1:
         hit = hit[:, None]

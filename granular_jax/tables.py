@@ -112,7 +112,7 @@ TIMESERIES = Table("timeseries.csv", (
     Column("z_max_m", "highest grain centre [m]"),
 ))
 # JSON documents: the keys a reader needs (numbers unless said), everything else is kept
-RESULT_KEYS = ("parameters",)  # dict: protocol, rate_deg_s, threshold_m_s, angle_deg, ... (see dem.runs)
+RESULT_KEYS = ("parameters",)  # dict: protocol, rate_deg_s, threshold_m_s, angle_deg, ... (see dem.runs.run_protocol)
 CALIBRATION_KEYS = ("mu_s", "beta")
 DEBIAS_KEYS = ("mu_s", "beta", "theta_repose_deg")
 

@@ -70,3 +70,9 @@ def test_write_checks_columns(tmp_path):
     with pytest.raises(ValueError, match="missing column"):
         write_local(str(tmp_path / "l.csv"), [dict(run=0, I=0.1)])
     assert not (tmp_path / "l.csv").exists()
+
+
+def test_empty_local_table_keeps_its_header(tmp_path):
+    q = tmp_path / "local.csv"
+    write_local(str(q), [])
+    assert q.read_text().strip() == ",".join(LOCAL_COLUMNS)
