@@ -2,7 +2,8 @@
 of a 24 deg chute flow, single systems of about 400, 4000 and 20000 grains in float32 and
 float64, and a vmapped batch of 8 packings of 400; peak memory. Prints `key: value` lines.
 
-    python benchmarks/bench_dem.py [--quick] [--steps 2000] [--schedule-study]
+    python benchmarks/bench_dem.py [--quick] [--steps 2000] [--schedule-study] [--split]
+        [--hlo-dump DIR] [--hlo-count FILE_OR_DIR]
 
 Start configuration: a jittered lattice (no overlaps) over the rough base at the
 stiffness used by the CLI (k / 100), moving with the steady 24 deg Bagnold profile
@@ -11,17 +12,258 @@ so that the grains move as far per step as in the flow (that, through the skin, 
 often the tables are rebuilt); warmed up (tables reallocated as needed), then timed.
 --schedule-study also times the "cond" rebuild schedule (rebuild inside the step when the
 motion bound is exceeded) single and vmapped. --only LABEL[,LABEL] runs just those cases.
+--split prints, for each single case, the time per step of the neighbour rebuild (amortised
+over the block), the grain-grain pair forces, the base forces and the rest of the step
+(integration, gravity, sums), each timed in its own jitted loop. --hlo-dump DIR dumps the
+optimised HLO of the jitted chunk (XLA_FLAGS=--xla_dump_to=DIR) and prints its op counts
+(fusions, gathers, scatters, while loops); --hlo-count prints those counts of a dump already made.
+The lattice, case and timing helpers are shared with benchmarks/gpu_check.py.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import glob
+import os
+import re
 import resource
 import sys
 import time
 
 import jax
+
+
+def lattice(h, lx, seed, dtype, u_top=0.76):
+    """(chute, pos, vel): a jittered lattice of about h x lx grains over the rough base moving
+    with the 24 deg Bagnold profile of surface velocity u_top [m/s]."""
+    import jax.numpy as jnp
+    import numpy as np
+
+    from granular_jax.dem.prepare import build_chute
+    from granular_jax.dem.system import Units
+    from granular_jax.params import Material
+
+    units = Units.of(Material())
+    chute, _ = build_chute(h, lx, seed, dtype=dtype)
+    rng = np.random.default_rng(seed)
+    n = chute.n_mobile
+    per_row = int(lx // 1.22)
+    i = np.arange(n)
+    x = ((i % per_row) + 0.5 * ((i // per_row) % 2) + 0.5) * lx / per_row + rng.uniform(-0.05, 0.05, n)
+    z = 3.6 + (i // per_row) * 1.06
+    base = np.asarray(jax.device_get(chute.radius[: chute.n_base]))
+    xb = (np.arange(chute.n_base) + 0.5) * lx / chute.n_base
+    pos = np.concatenate([np.stack([xb, base], 1), np.stack([np.mod(x, lx), z], 1)])
+    lz = float(np.ceil(z.max() + 12))
+    chute = dataclasses.replace(chute, lz=lz)
+    zeta = np.clip((pos[:, 1] - 1.5) / (z.max() - 1.5), 0.0, 1.0)
+    u = u_top / units.velocity * (1.0 - (1.0 - zeta) ** 1.5)
+    vel = np.where(np.arange(len(pos))[:, None] >= chute.n_base, np.stack([u, np.zeros_like(u)], 1), 0.0)
+    return chute, jnp.asarray(pos, dtype), jnp.asarray(vel, dtype)
+
+
+def make_case(h, lx, seed, dtype, stiffness_scale=100.0, u_top=0.76):
+    from granular_jax.dem.system import Law
+    from granular_jax.params import Contact, Material
+
+    law = Law.from_si(Contact(), Material(), 0.1, stiffness_scale).astype(dtype)
+    chute, pos, vel = lattice(h, lx, seed, dtype, u_top)
+    return chute, pos, vel, law
+
+
+def single_sim(h, lx, dtype, *, schedule="fixed", skin=0.3, stiffness_scale=100.0, u_top=0.76):
+    """(sim, mobile grains) of one chute of about h x lx grains."""
+    import jax.numpy as jnp
+
+    from granular_jax.dem.runs import new_sim
+    from granular_jax.dem.system import Units
+    from granular_jax.params import Material
+    from granular_jax.protocol import Protocol
+
+    chute, pos, vel, law = make_case(h, lx, 0, dtype, stiffness_scale, u_top)
+    sim = new_sim(pos, vel, jnp.zeros(chute.n, dtype), chute, law, Protocol.constant(24.0), Units.of(Material()),
+                  schedule=schedule, skin=skin)
+    return sim, chute.n_mobile
+
+
+def batch_sim(b, h, lx, dtype, *, schedule="fixed", skin=0.3, stiffness_scale=100.0, u_top=0.76):
+    """(sim, mobile grains in all) of a vmapped batch of b chutes (seeds 0..b-1)."""
+    import jax.numpy as jnp
+
+    from granular_jax.dem.runs import new_sim, stack_members
+    from granular_jax.dem.system import Units
+    from granular_jax.params import Material
+    from granular_jax.protocol import Protocol
+
+    items = [make_case(h, lx, s, dtype, stiffness_scale, u_top) for s in range(b)]
+    chute = stack_members([it[0] for it in items])
+    pos = stack_members([it[1] for it in items])
+    vel = stack_members([it[2] for it in items])
+    law = stack_members([it[3] for it in items])
+    prot = stack_members([Protocol.constant(24.0)] * b)
+    sim = new_sim(pos, vel, jnp.zeros(pos.shape[:2], dtype), chute, law, prot, Units.of(Material()),
+                  schedule=schedule, skin=skin)
+    return sim, b * items[0][0].n_mobile
+
+
+def steps_done(sim):
+    import numpy as np
+    return int(np.asarray(sim.state.step).reshape(-1)[0])
+
+
+def timed(sim, n_mobile, label, *, steps=2000, warmup=3000, out=print):
+    """Particle-steps/s of ``sim`` after a warm-up (compile, compaction, reallocations)."""
+    from granular_jax.dem.runs import advance
+
+    advance(sim, max(1, warmup // sim.steps_per_chunk))  # compile + compaction + reallocations
+    advance(sim, 1)  # compile of the final shapes
+    jax.block_until_ready(sim.state.pos)
+    for _attempt in range(4):  # a window with a reallocation times a recompile: redo it
+        before, stale_before, s0 = sim.n_realloc, sim.n_stale, steps_done(sim)
+        t0 = time.perf_counter()
+        advance(sim, max(1, steps // sim.steps_per_chunk))
+        jax.block_until_ready(sim.state.pos)
+        wall = time.perf_counter() - t0
+        if sim.n_realloc == before:
+            break
+    rate = n_mobile * (steps_done(sim) - s0) / wall  # steps counted: blocks may have changed length
+    out(f"particle_steps_per_s_{label}: {rate:.4g}")
+    print(f"#   {label}: K={sim.state.contacts.capacity} block_steps={sim.block_steps} "
+          f"reallocs={sim.n_realloc} stale_redos_in_window={sim.n_stale - stale_before} wall={wall:.2f}s",
+          file=sys.stderr, flush=True)
+    return rate
+
+
+def _loop_time(fn, carry, reps):
+    """Seconds per iteration of ``carry = fn(carry)`` in a jitted fori_loop (after compile)."""
+    from jax import lax
+
+    run = jax.jit(lambda c, n: lax.fori_loop(0, n, lambda i, x: fn(x), c))
+    jax.block_until_ready(run(carry, 2))
+    best = float("inf")
+    for _ in range(3):
+        t0 = time.perf_counter()
+        jax.block_until_ready(run(carry, reps))
+        best = min(best, time.perf_counter() - t0)
+    return best / reps
+
+
+def step_split(sim, n_mobile, label, reps=400):
+    """Per-step split of one (single-system) chunk step: neighbour rebuild (amortised over
+    block_steps), grain-grain pair forces, base forces, and the rest (integration, gravity,
+    sums); printed as `key: value` lines in microseconds per step."""
+    import equinox as eqx
+    import jax.numpy as jnp
+
+    from granular_jax.dem import integrate as ig
+    from granular_jax.dem.neighbors import rebuild
+
+    st, ch, law, skin = sim.state, sim.chute, sim.law, sim.skin
+    tu = sim.units.time
+
+    def k_rebuild(c):
+        return rebuild(c, st.pos, ch, skin)
+
+    # the loops carry the history and the positions (nudged by 1e-12 of the force, so that
+    # nothing is loop-invariant) and accumulate every output, so that nothing is dead code
+    hist = "hshear" if hasattr(st.contacts, "hshear") else "shear"  # the history the kernel carries
+
+    def nudge(pos, fx, fz):
+        return pos + 1e-12 * jnp.stack([fx, fz], axis=1).astype(pos.dtype)
+
+    def k_grain(carry):
+        c, pos, acc = carry
+        fx, fz, ft, shear, slide = ig.grain_forces(pos, st.vel, st.omega, c, ch, law)
+        acc = acc + ft + jnp.sum(slide)
+        return eqx.tree_at(lambda q: getattr(q, hist), c, shear), nudge(pos, fx, fz), acc
+
+    def k_base(carry):
+        c, pos, acc = carry
+        bx, bz, bt, bshear, bslide = ig.base_forces(pos, st.vel, st.omega, c, ch, law)
+        acc = acc + jnp.sum(bt) + jnp.sum(bslide)
+        return eqx.tree_at(lambda q: q.bshear, c, bshear), pos + 1e-12 * jnp.sum(bx + bz).astype(pos.dtype), acc
+
+    def k_forces(carry):
+        c, pos, acc = carry
+        f, t, shear, bshear, ns = ig.forces(pos, st.vel, st.omega, c, ch, law, jnp.zeros(2, pos.dtype))
+        acc = acc + t + ns
+        return eqx.tree_at(lambda q: (getattr(q, hist), q.bshear), c, (shear, bshear)), nudge(pos, f[:, 0], f[:, 1]), acc
+
+    def k_step(s):
+        return ig.verlet_step(s, ch, law, sim.protocol, tu)
+
+    t_reb = _loop_time(k_rebuild, st.contacts, max(4, reps // 20)) / sim.block_steps
+    zero = jnp.zeros(st.pos.shape[:1], st.pos.dtype)
+    if hasattr(ig, "grain_forces"):
+        t_grain = _loop_time(k_grain, (st.contacts, st.pos, zero), reps)
+        t_base = _loop_time(k_base, (st.contacts, st.pos, zero[0]), reps)
+    else:  # the code before the split existed (reference runs)
+        t_grain = t_base = float("nan")
+    t_forces = _loop_time(k_forces, (st.contacts, st.pos, zero), reps)
+    t_step = _loop_time(k_step, st, reps)
+    tot = t_step + t_reb
+    for key, val in (("rebuild", t_reb), ("grain_pairs", t_grain), ("base_pairs", t_base),
+                     ("forces_all", t_forces), ("integration_rest", t_step - t_forces),
+                     ("step_no_rebuild", t_step), ("step_total", tot)):
+        print(f"split_{label}_{key}_us: {1e6 * val:.1f}")
+    print(f"split_{label}_block_steps: {sim.block_steps}")
+    print(f"split_{label}_particle_steps_per_s: {n_mobile / tot:.4g}", flush=True)
+
+
+_OPS = ("fusion", "gather", "scatter", "while", "sort", "dynamic-slice", "dynamic-update-slice", "reduce",
+        "custom-call", "call", "conditional")
+_SKIP = ("parameter", "constant", "get-tuple-element", "tuple", "bitcast")
+
+
+def hlo_counts(path, out=print):
+    """Op counts of an optimised HLO module (a file, or the largest *after_optimizations.txt of a
+    dump directory): ``_all`` counts every instruction, fused computations included; ``_top``
+    those outside fusion bodies (what the CPU runtime dispatches one by one). Also the number
+    of dispatched instructions in the body of every while loop (the innermost is one step)."""
+    if os.path.isdir(path):
+        files = glob.glob(os.path.join(path, "*after_optimizations.txt"))
+        files = [f for f in files if "run_blocks" in os.path.basename(f)] or files
+        path = max(files, key=os.path.getsize)
+    text = open(path).read()
+    comps = {}
+    name = None
+    for line in text.split("\n"):
+        head = re.match(r"^(?:ENTRY )?%?([\w.\-]+) [(].*[{]\s*$", line)
+        if head:
+            name = head.group(1)
+            comps[name] = []
+        elif line.startswith("}"):
+            name = None
+        elif name is not None:
+            m = re.search(r"[\]})] ([a-z][\w\-]*)\(", line.split(" = ", 1)[-1] if " = " in line else "")
+            if m:
+                comps[name].append((m.group(1), line))
+    fused = set()
+    bodies = []
+    for instrs in comps.values():
+        for op, line in instrs:
+            if op == "fusion":
+                fused.update(re.findall(r"calls=%?([\w.\-]+)", line))
+            if op == "while":
+                bodies += re.findall(r"body=%?([\w.\-]+)", line)
+    total, top = {k: 0 for k in _OPS}, {k: 0 for k in _OPS}
+    for cname, instrs in comps.items():
+        for op, _ in instrs:
+            if op in total:
+                total[op] += 1
+                if cname not in fused:
+                    top[op] += 1
+    out(f"hlo_module: {os.path.basename(path)}")
+    for k in _OPS:
+        key = k.replace("-", "_")
+        out(f"hlo_{key}_all: {total[k]}")
+        out(f"hlo_{key}_top: {top[k]}")
+    for b in bodies:
+        ops = [op for op, _ in comps.get(b, []) if op not in _SKIP]
+        summary = ",".join(f"{o}={ops.count(o)}" for o in sorted(set(ops)))
+        out(f"hlo_while_body_{b}_dispatched: {len(ops)} ({summary})")
+    return total, top
 
 
 def main(argv=None):
@@ -34,87 +276,40 @@ def main(argv=None):
     ap.add_argument("--stiffness-scale", type=float, default=100.0)
     ap.add_argument("--skin", type=float, default=0.3, help="neighbour skin [d]")
     ap.add_argument("--u-top", type=float, default=0.76, help="surface velocity of the imposed profile [m/s]")
+    ap.add_argument("--split", action="store_true", help="per-step split of each single case")
+    ap.add_argument("--hlo-dump", default=None, help="dump the optimised HLO into DIR and print op counts")
+    ap.add_argument("--hlo-count", default=None, help="print op counts of a dumped module (file or dir) and exit")
     a = ap.parse_args(argv)
+    if a.hlo_count:
+        hlo_counts(a.hlo_count)
+        return
+    if a.hlo_dump:  # read when the backend starts, i.e. after this point
+        # prepended: XLA stops parsing XLA_FLAGS at a token without "--"
+        os.environ["XLA_FLAGS"] = (f"--xla_dump_to={a.hlo_dump} --xla_dump_hlo_module_re=.*run_blocks.* "
+                                   + os.environ.get("XLA_FLAGS", "")).strip()
     jax.config.update("jax_enable_x64", True)  # float32 runs cast their arrays explicitly
     import jax.numpy as jnp
-    import numpy as np
-
-    from granular_jax.params import Contact, Material
-    from granular_jax.dem.prepare import build_chute
-    from granular_jax.dem.runs import advance, new_sim, stack_members
-    from granular_jax.protocol import Protocol
-    from granular_jax.dem.system import Law, Units
-
-    mat = Material()
-    units = Units.of(mat)
-
-    def lattice(h, lx, seed, dtype):
-        chute, _ = build_chute(h, lx, seed, dtype=dtype)
-        rng = np.random.default_rng(seed)
-        n = chute.n_mobile
-        per_row = int(lx // 1.22)
-        i = np.arange(n)
-        x = ((i % per_row) + 0.5 * ((i // per_row) % 2) + 0.5) * lx / per_row + rng.uniform(-0.05, 0.05, n)
-        z = 3.6 + (i // per_row) * 1.06
-        base = np.asarray(jax.device_get(chute.radius[: chute.n_base]))
-        xb = (np.arange(chute.n_base) + 0.5) * lx / chute.n_base
-        pos = np.concatenate([np.stack([xb, base], 1), np.stack([np.mod(x, lx), z], 1)])
-        lz = float(np.ceil(z.max() + 12))
-        chute = dataclasses.replace(chute, lz=lz)
-        zeta = np.clip((pos[:, 1] - 1.5) / (z.max() - 1.5), 0.0, 1.0)
-        u = a.u_top / units.velocity * (1.0 - (1.0 - zeta) ** 1.5)
-        vel = np.where(np.arange(len(pos))[:, None] >= chute.n_base, np.stack([u, np.zeros_like(u)], 1), 0.0)
-        return chute, jnp.asarray(pos, dtype), jnp.asarray(vel, dtype)
-
-    def make(h, lx, seed, dtype):
-        law = Law.from_si(Contact(), mat, 0.1, a.stiffness_scale).astype(dtype)
-        chute, pos, vel = lattice(h, lx, seed, dtype)
-        return chute, pos, vel, law
 
     only = None if a.only is None else set(a.only.split(","))
+    kw = dict(skin=a.skin, stiffness_scale=a.stiffness_scale, u_top=a.u_top)
 
-    def steps_done(sim):
-        return int(np.asarray(sim.state.step).reshape(-1)[0])
-
-    def timed(sim, n_mobile, label):
-        advance(sim, max(1, a.warmup // sim.steps_per_chunk))  # compile + compaction + reallocations
-        advance(sim, 1)  # compile of the final shapes
-        jax.block_until_ready(sim.state.pos)
-        for _attempt in range(4):  # a window with a reallocation times a recompile: redo it
-            before, stale_before, s0 = sim.n_realloc, sim.n_stale, steps_done(sim)
-            t0 = time.perf_counter()
-            advance(sim, max(1, a.steps // sim.steps_per_chunk))
-            jax.block_until_ready(sim.state.pos)
-            wall = time.perf_counter() - t0
-            if sim.n_realloc == before:
-                break
-        rate = n_mobile * (steps_done(sim) - s0) / wall  # steps counted: blocks may have changed length
-        print(f"particle_steps_per_s_{label}: {rate:.4g}", flush=True)
-        print(f"#   {label}: K={sim.state.contacts.capacity} block_steps={sim.block_steps} "
-              f"reallocs={sim.n_realloc} stale_redos_in_window={sim.n_stale - stale_before} wall={wall:.2f}s",
-              file=sys.stderr, flush=True)
-        return rate
+    def emit(line):
+        print(line, flush=True)
 
     def single(h, lx, dtype, label, schedule="fixed"):
         if only is not None and label not in only:
             return None
-        chute, pos, vel, law = make(h, lx, 0, dtype)
-        sim = new_sim(pos, vel, jnp.zeros(chute.n, dtype), chute, law, Protocol.constant(24.0), units,
-                      schedule=schedule, skin=a.skin)
-        return timed(sim, chute.n_mobile, label)
+        sim, n = single_sim(h, lx, dtype, schedule=schedule, **kw)
+        rate = timed(sim, n, label, steps=a.steps, warmup=a.warmup, out=emit)
+        if a.split and schedule == "fixed":
+            step_split(sim, n, label)
+        return rate
 
     def batch(b, h, lx, dtype, label, schedule="fixed"):
         if only is not None and label not in only:
             return None
-        items = [make(h, lx, s, dtype) for s in range(b)]
-        chute = stack_members([it[0] for it in items])
-        pos = stack_members([it[1] for it in items])
-        vel = stack_members([it[2] for it in items])
-        law = stack_members([it[3] for it in items])
-        prot = stack_members([Protocol.constant(24.0)] * b)
-        sim = new_sim(pos, vel, jnp.zeros(pos.shape[:2], dtype), chute, law, prot, units,
-                      schedule=schedule, skin=a.skin)
-        return timed(sim, b * items[0][0].n_mobile, label)
+        sim, n = batch_sim(b, h, lx, dtype, schedule=schedule, **kw)
+        return timed(sim, n, label, steps=a.steps, warmup=a.warmup, out=emit)
 
     sizes = [("N400", 20, 20), ("N4000", 20, 200)] + ([] if a.quick else [("N20000", 40, 500)])
     for dt_name, dtype in (("f32", jnp.float32), ("f64", jnp.float64)):
@@ -125,6 +320,8 @@ def main(argv=None):
         single(20, 20, jnp.float32, "N400_f32_cond", schedule="cond")
         batch(8, 20, 20, jnp.float32, "batch8x400_f32_cond", schedule="cond")
     print(f"peak_rss_mb: {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f}")
+    if a.hlo_dump:
+        hlo_counts(a.hlo_dump)
 
 
 if __name__ == "__main__":

@@ -51,29 +51,40 @@ def gravity_vector(theta, dtype):
     return jnp.stack([jnp.sin(theta), -jnp.cos(theta)]).astype(dtype)
 
 
-def forces(pos, vel, omega, contacts: Contacts, chute: Chute, law: Law, gvec):
-    """Total force (N, 2), torque (N,), new history (N,K), (P,) and number of sliding contacts.
+def grain_forces(pos, vel, omega, contacts: Contacts, chute: Chute, law: Law):
+    """Grain-grain part: per-grain sums (fx, fz, ft) (N,), new history (W, N) of the half
+    table, sliding mask (W, N).
 
-    The grain-grain slots are evaluated slot-major, (K, N): the sums over a grain's K
-    neighbours then run over the leading axis, which XLA vectorises along N (row sums over a
-    short minor axis of length K do not vectorise: twice the time on a CPU)."""
+    Each pair is evaluated once, in its owner's row of the slot-major half table (W, N)
+    (sums over the leading slot axis vectorise along N); the partner gathers its share
+    through the reverse table (force -F, the same f_t: its torque is R_j f_t), so no
+    scatter. The fields are gathered one by one (one packed (N, 5) gather measured slower)."""
     n = chute.n
     rad = chute.radius
-    idx = contacts.nbrs.idx
-    idx_t = idx.T  # (K, N): each field gathered straight into the slot-major layout
-    valid = idx_t < n
-    dx = wrap_x(pos[:, 0][idx_t] - pos[None, :, 0], chute.lx)
-    dz = pos[:, 1][idx_t] - pos[None, :, 1]
-    dux = vel[:, 0][idx_t] - vel[None, :, 0]
-    duz = vel[:, 1][idx_t] - vel[None, :, 1]
-    w_sum = (rad * omega)[None, :] + contacts.r_j.T * omega[idx_t]
-    fx, fz, ft, shear, _, slide = contact_forces(dx, dz, dux, duz, w_sum, contacts.r_sum.T, contacts.m_eff.T,
-                                                 contacts.shear.T, valid, law)
-    shear = shear.T
-    fxs = jnp.sum(fx, axis=0)
-    fzs = jnp.sum(fz, axis=0)
-    fts = jnp.sum(ft, axis=0)
-    # grain-base pairs (sparse, scatter-add onto the mobile grain)
+    h = contacts.hidx
+    valid = h < n
+    dx = wrap_x(pos[:, 0][h] - pos[None, :, 0], chute.lx)
+    dz = pos[:, 1][h] - pos[None, :, 1]
+    dux = vel[:, 0][h] - vel[None, :, 0]
+    duz = vel[:, 1][h] - vel[None, :, 1]
+    w_sum = (rad * omega)[None, :] + contacts.hr_j * omega[h]
+    fx, fz, ft, shear, _, slide = contact_forces(dx, dz, dux, duz, w_sum, contacts.hr_sum, contacts.hm_eff,
+                                                 contacts.hshear, valid, law)
+    rev = contacts.rev
+
+    def partner(f):  # (W, N) per owner slot -> the partner's (W, N) share via the reverse table
+        return jnp.concatenate([f.reshape(-1), jnp.zeros((1,), f.dtype)])[rev]
+
+    fxs = jnp.sum(fx, axis=0) - jnp.sum(partner(fx), axis=0)
+    fzs = jnp.sum(fz, axis=0) - jnp.sum(partner(fz), axis=0)
+    fts = jnp.sum(ft, axis=0) + jnp.sum(partner(ft), axis=0)
+    return fxs, fzs, fts, shear, slide
+
+
+def base_forces(pos, vel, omega, contacts: Contacts, chute: Chute, law: Law):
+    """Grain-base part: per-pair (bx, bz, bt) on the mobile grain bi, new history (P,), sliding."""
+    n = chute.n
+    rad = chute.radius
     bi, bk = contacts.bi, contacts.bk
     bvalid = bi < n
     pb = jnp.concatenate([pos, vel, omega[:, None]], axis=1)[bi]
@@ -84,6 +95,20 @@ def forces(pos, vel, omega, contacts: Contacts, chute: Chute, law: Law, gvec):
     m_b = 1.0 / jnp.where(bvalid, chute.inv_mass[bi], 1.0)
     bx, bz, bt, bshear, _, bslide = contact_forces(dxb, dzb, -pb[:, 2], -pb[:, 3], rad_i * pb[:, 4],
                                                    rad_i + rad[bk], m_b, contacts.bshear, bvalid, law)
+    return bx, bz, bt, bshear, bslide
+
+
+def forces(pos, vel, omega, contacts: Contacts, chute: Chute, law: Law, gvec):
+    """Total force (N, 2), torque (N,), new history (W, N) (half table), (P,) and number of
+    sliding contacts."""
+    rad = chute.radius
+    # materialise the inputs once: fused into the gathers, the half-step updates producing
+    # them would be recomputed for every slot of every field
+    pos, vel, omega = lax.optimization_barrier((pos, vel, omega))
+    fxs, fzs, fts, shear, slide = grain_forces(pos, vel, omega, contacts, chute, law)
+    # grain-base pairs (sparse, scatter-add onto the mobile grain)
+    bx, bz, bt, bshear, bslide = base_forces(pos, vel, omega, contacts, chute, law)
+    bi = contacts.bi
     fxs = fxs.at[bi].add(bx, mode="drop")
     fzs = fzs.at[bi].add(bz, mode="drop")
     fts = fts.at[bi].add(bt, mode="drop")
@@ -92,7 +117,7 @@ def forces(pos, vel, omega, contacts: Contacts, chute: Chute, law: Law, gvec):
     f = jnp.stack([fxs + mass * gvec[0], fzs + mass * gvec[1]], axis=1)
     f = jnp.where(mob[:, None], f, 0.0)
     torque = jnp.where(mob, rad * fts, 0.0)
-    n_slide = (jnp.sum(slide) // 2 + jnp.sum(bslide)).astype(jnp.int32)
+    n_slide = (jnp.sum(slide) + jnp.sum(bslide)).astype(jnp.int32)
     return f, torque, shear, bshear, n_slide
 
 
@@ -125,7 +150,7 @@ def verlet_step(state: State, chute: Chute, law: Law, protocol, time_unit) -> St
     f, t, shear, bshear, ns = forces(pos, vh, wh, state.contacts, chute, law, g)
     vel = vh + 0.5 * dt * f * im
     omega = wh + 0.5 * dt * t * chute.inv_inertia
-    contacts = eqx.tree_at(lambda c: (c.shear, c.bshear), state.contacts, (shear, bshear))
+    contacts = eqx.tree_at(lambda c: (c.hshear, c.bshear), state.contacts, (shear, bshear))
     return State(pos, vel, omega, f, t, contacts, step, ns)
 
 

@@ -11,8 +11,18 @@ Two tables, both rebuilt together at the start of every block of steps:
   grains a mobile grain can touch are found arithmetically; the pairs within reach
   (R_i + R_k + skin) are compacted into a short sparse list (i, k) of static capacity.
 
+- half table (what the force kernel reads): after each jax-md build, the pairs within reach
+  of each other (|r_ij| < R_i + R_j + skin, the same motion bound as the cutoff covers) are
+  compacted into a slot-major table ``hidx`` (W, N) holding every pair once, in the row of
+  its owner (i < j owns (i, j) when i + j is odd, j owns it when even: balanced rows whatever
+  the numbering); ``rev`` (W, N) lists for every grain the flat half slots (q N + owner) whose
+  partner it is, so that it gathers its share (-F, the same f_t) instead of a scatter. One
+  spring per contact (``hshear``), as in LAMMPS. W = :func:`half_width` (K).
+
 History (the tangential spring s of eq A5) is stored per slot and carried to the new table
-by matching the pair (i, j), never the slot position. A list that would need more slots
+by matching the pair (i, j), never the slot position. The stored layout (``Contacts.shear``,
+what packings and checkpoints keep) is that of the jax-md table ``nbrs.idx`` (N, K), both
+copies of a pair holding its spring. A list that would need more slots
 than allocated sets ``overflow``; the driver then reallocates and redoes the chunk.
 """
 
@@ -104,33 +114,114 @@ class History(eqx.Module):
     bshear: jnp.ndarray
 
 
+def half_width(k: int) -> int:
+    """Slots W of the half table and of the reverse table for a jax-md table of K slots (a
+    function of K, so that the capacities (K, P, cell) saved with a checkpoint fix every shape)."""
+    return max(2, int(math.ceil(0.5 * k)) + 1)
+
+
 class Contacts(eqx.Module):
     """Neighbour tables with their history.
 
-    nbrs: jax-md NeighborList, idx (N, K), pad value N; shear: (N, K) s of slot (i, idx[i,k]);
-    r_sum, m_eff, r_j: (N, K) slot constants (R_i + R_j, 1/(1/m_i+1/m_j), R_j);
+    nbrs: jax-md NeighborList, idx (N, K), pad value N (the full table);
+    r_sum, m_eff, r_j: (N, K) full-table slot constants (R_i + R_j, 1/(1/m_i+1/m_j), R_j);
+    hidx: (W, N) half table, pad N; hshear: (W, N) its springs; hr_sum, hm_eff, hr_j: (W, N)
+    its slot constants; rev: (W, N) flat half slots (q N + i) where the grain is the partner,
+    pad W N; full_slot: (N, K) flat half slot of each full slot (pad W N), so that
+    ``shear`` (N, K) is the history in the full layout;
     bi, bk: (P,) base pairs (mobile i, base k), pad N; bshear: (P,); ref_pos: (N, 2) positions
     at the last rebuild; overflow: sticky flag; base_need: the most base pairs any rebuild
-    found (int32, running max), so that a base-table overflow is grown to what is needed
-    without inflating the grain table (jax-md's error code says which of its buffers
-    overflowed: see :func:`grown_capacities`).
+    found (int32, running max), half_need: the most half or reverse slots any row needed
+    (running max), so that an overflow grows only what is needed (jax-md's error code says
+    which of its buffers overflowed: see :func:`grown_capacities`).
     """
 
     nbrs: partition.NeighborList
-    shear: jnp.ndarray
     r_sum: jnp.ndarray
     m_eff: jnp.ndarray
     r_j: jnp.ndarray
+    hidx: jnp.ndarray
+    hshear: jnp.ndarray
+    hr_sum: jnp.ndarray
+    hm_eff: jnp.ndarray
+    hr_j: jnp.ndarray
+    rev: jnp.ndarray
+    full_slot: jnp.ndarray
     bi: jnp.ndarray
     bk: jnp.ndarray
     bshear: jnp.ndarray
     ref_pos: jnp.ndarray
     overflow: jnp.ndarray
     base_need: jnp.ndarray
+    half_need: jnp.ndarray
+
+    @property
+    def shear(self):
+        """History in the layout of ``nbrs.idx`` (N, K): both slots of a pair hold its spring."""
+        flat = jnp.concatenate([self.hshear.reshape(self.hshear.shape[:-2] + (-1,)),
+                                jnp.zeros(self.hshear.shape[:-2] + (1,), self.hshear.dtype)], axis=-1)
+        if flat.ndim == 1:
+            return flat[self.full_slot]
+        return jax.vmap(lambda f, s: f[s])(flat.reshape(-1, flat.shape[-1]),
+                                            self.full_slot.reshape((-1,) + self.full_slot.shape[-2:])
+                                            ).reshape(self.full_slot.shape)
 
     @property
     def capacity(self) -> tuple[int, int]:
         return int(self.nbrs.idx.shape[-1]), int(self.bi.shape[-1])
+
+
+def half_tables(chute: Chute, idx, pos, skin: float, width: int):
+    """Half table of a full Dense table ``idx`` (N, K) at ``pos`` (see the module docstring).
+
+    Returns (hidx (W, N), rev (W, N), full_slot (N, K), need): need is the most half or
+    reverse slots any row needs (> W: overflow)."""
+    n, k = idx.shape
+    rad = chute.radius
+    i = jnp.arange(n, dtype=idx.dtype)[:, None]
+    real = idx < n
+    jj = jnp.where(real, idx, 0)
+    d = pos[jj] - pos[:, None, :]
+    dx = wrap_x(d[..., 0], chute.lx)
+    reach = rad[:, None] + rad[jj] + skin
+    near = real & (dx * dx + d[..., 1] ** 2 < reach * reach)
+    own = near & ((((i + idx) % 2) == 1) == (i < idx))
+    rank = jnp.cumsum(own, axis=1, dtype=idx.dtype) - 1  # slot of an owned pair in its owner's half row
+    q = jnp.arange(width, dtype=idx.dtype)
+    hit = own[None, :, :] & (rank[None, :, :] == q[:, None, None])  # (W, N, K)
+    hidx = jnp.where(jnp.any(hit, axis=2), jnp.sum(jnp.where(hit, idx[None], 0), axis=2), n).astype(idx.dtype)
+    pad = width * n
+    # a pair owned by the partner j: its slot is q N + j where hidx[q, j] == i
+    hj = hidx.T[jj]  # (N, K, W)
+    other = near & ~own & jnp.any(hj == i[:, :, None], axis=2)
+    q_other = jnp.argmax(hj == i[:, :, None], axis=2).astype(idx.dtype)
+    slot_own = jnp.where(rank < width, rank * n + i, pad)
+    full_slot = jnp.where(own, slot_own, jnp.where(other, q_other * n + jj, pad)).astype(idx.dtype)
+    rrank = jnp.cumsum(other, axis=1, dtype=idx.dtype) - 1
+    rhit = other[None, :, :] & (rrank[None, :, :] == q[:, None, None])
+    rev = jnp.where(jnp.any(rhit, axis=2), jnp.sum(jnp.where(rhit, full_slot[None], 0), axis=2), pad)
+    need = jnp.maximum(jnp.max(jnp.sum(own, axis=1)), jnp.max(jnp.sum(near & ~own, axis=1)))
+    return hidx, rev.astype(idx.dtype), full_slot, need.astype(jnp.int32)
+
+
+@functools.partial(jax.jit, static_argnames=("skin",))
+def _half_need_jit(chute, idx, pos, skin):
+    return half_tables(chute, idx, pos, skin, 1)[3]
+
+
+def _assemble(chute: Chute, nbrs, full_shear, pos, skin, bi, bk, bshear, overflow, base_need, half_need):
+    """Contacts from a fresh jax-md table and its history in the full layout."""
+    n = chute.n
+    width = half_width(nbrs.idx.shape[-1])
+    hidx, rev, full_slot, need = half_tables(chute, nbrs.idx, pos, skin, width)
+    hshear = match_dense(nbrs.idx, full_shear, hidx.T).T
+    r_sum, m_eff, r_j = slot_constants(chute, nbrs.idx)
+    hr_sum, hm_eff, hr_j = (a.T for a in slot_constants(chute, hidx.T))
+    need = jnp.maximum(half_need, need)
+    overflow = overflow | (need > width)
+    del n
+    return Contacts(nbrs, r_sum, m_eff, r_j, hidx, hshear, hr_sum, hm_eff, hr_j, rev, full_slot, bi, bk, bshear,
+                    pos, overflow, base_need, need)
 
 
 def match_dense(old_idx, old_shear, new_idx):
@@ -208,10 +299,9 @@ def rebuild(contacts: Contacts, pos, chute: Chute, skin: float) -> Contacts:
     shear = match_dense(contacts.nbrs.idx, contacts.shear, nbrs.idx)
     bi, bk, count = base_candidates(pos, chute, skin, contacts.bi.shape[0])
     bshear = match_sparse(contacts.bi, contacts.bk, contacts.bshear, bi, bk, chute.n)
-    r_sum, m_eff, r_j = slot_constants(chute, nbrs.idx)
     overflow = contacts.overflow | (nbrs.did_buffer_overflow != 0) | (count > contacts.bi.shape[0])
     need = jnp.maximum(contacts.base_need, count.astype(jnp.int32))
-    return Contacts(nbrs, shear, r_sum, m_eff, r_j, bi, bk, bshear, pos, overflow, need)
+    return _assemble(chute, nbrs, shear, pos, skin, bi, bk, bshear, overflow, need, contacts.half_need)
 
 
 _CELL_FNS: dict = {}
@@ -232,14 +322,17 @@ def allocate(pos, chute: Chute, skin: float, capacity_multiplier: float = 1.25, 
     cb = chute if batched else jax.tree_util.tree_map(lambda a: a[None], chute)
     r_cut = grain_cutoff(float(jnp.max(cb.radius[:, chute.n_base:])), skin)
     fns = grain_neighbor_fns(chute.lx, chute.lz, chute.n_base, r_cut, capacity_multiplier)
-    occ, cells, bcount = [], [], []
+    occ, cells, bcount, half = [], [], [], []
     for b in range(posb.shape[0]):
         nb_ = _jax_md(fns.allocate, posb[b])
         occ.append(nb_.max_occupancy)
         cells.append(nb_.cell_list_capacity)
         ch = jax.tree_util.tree_map(lambda a, b=b: a[b], cb)
         bcount.append(int(base_candidates(posb[b], ch, skin, 1)[2]))
+        half.append(int(_half_need_jit(ch, nb_.idx, posb[b], float(skin))))
     k = max(occ)
+    while half_width(k) < int(math.ceil(capacity_multiplier * max(half))):  # the half table's need
+        k += 1
     # the base table is small (a few pairs per base grain): size it for a dense first layer
     # from the start, so that a layer compacting onto the base never reallocates (recompiles)
     p = max(int(max(bcount) * capacity_multiplier) + 4, base_capacity(chute))
@@ -266,9 +359,9 @@ def allocate(pos, chute: Chute, skin: float, capacity_multiplier: float = 1.25, 
             old_idx = old_c.nbrs.idx if isinstance(old_c, Contacts) else old_c.idx
             shear = match_dense(old_idx, old_c.shear, nbrs.idx)
             bshear = match_sparse(old_c.bi, old_c.bk, old_c.bshear, bi, bk, ch.n)
-        r_sum, m_eff, r_j = slot_constants(ch, nbrs.idx)
         ovf = (nbrs.did_buffer_overflow != 0) | (cnt > p)
-        return Contacts(nbrs, shear, r_sum, m_eff, r_j, bi, bk, bshear, p_, ovf, cnt.astype(jnp.int32))
+        return _assemble(ch, nbrs, shear, p_, skin, bi, bk, bshear, ovf, cnt.astype(jnp.int32),
+                         jnp.zeros((), jnp.int32))
 
     # jitted (one compile per shape, not hundreds of eager op compiles); the template's
     # static fields (capacities, cell-list function) are closed over, cached by key
@@ -291,13 +384,18 @@ def allocate(pos, chute: Chute, skin: float, capacity_multiplier: float = 1.25, 
 def grown_capacities(contacts: Contacts) -> tuple[int, int, int]:
     """Capacities after an overflowed chunk (``contacts`` at its end): only the tables
     that overflowed grow, the grain table and cell list by 1.25x (jax-md's error code bits
-    say which), the base table to 1.25x the most pairs any rebuild needed."""
+    say which), the base table to 1.25x the most pairs any rebuild needed, K until the half
+    table's width (:func:`half_width`) holds 1.25x the most half slots a row needed."""
     k, p, c = capacities(contacts)
     code = np.asarray(jax.device_get(contacts.nbrs.error.code))
     need = int(np.max(np.asarray(jax.device_get(contacts.base_need))))
+    half = int(np.max(np.asarray(jax.device_get(contacts.half_need))))
     pec = _partition().PEC
     if np.any(code & pec.NEIGHBOR_LIST_OVERFLOW):
         k = int(math.ceil(1.25 * k)) + 1
+    if half > half_width(k):  # the half table: K until its width holds 1.25x the need
+        while half_width(k) < int(math.ceil(1.25 * half)):
+            k += 1
     if np.any(code & pec.CELL_LIST_OVERFLOW):
         c = int(math.ceil(1.25 * c)) + 1
     if need > p:
@@ -332,5 +430,5 @@ def capacities(contacts: Contacts) -> tuple[int, int, int]:
             int(contacts.nbrs.cell_list_capacity))
 
 
-__all__ = ["Contacts", "allocate", "rebuild", "match_dense", "match_sparse", "base_candidates",
+__all__ = ["Contacts", "allocate", "half_tables", "half_width", "rebuild", "match_dense", "match_sparse", "base_candidates",
            "displacement_periodic_x", "grain_neighbor_fns", "capacities", "grown_capacities", "dense_capacities"]
