@@ -79,6 +79,7 @@ RUNS = Table("runs.csv", (
 ), (
     Column("run", "run identifier (matches local.csv's run)", "str"),
     Column("mu_minus_tan", "bulk mu - tan(theta) of the run (momentum balance: 0 when steady)"),
+    Column("steady_momentum", "steady and |mu_minus_tan| < 0.005 (the momentum-balance test)", "bool"),
 ))
 LOCAL = Table("local.csv", (
     Column("run", "run identifier (matches runs.csv's run)", "str"),

@@ -51,7 +51,9 @@ def _packing_flags(p) -> None:
     _flag(p, "--seed", "seed", "random seed", type=int)
     _law_flags(p)
     _flag(p, "--pour-s", "pour_s", "pour for at most this [s]")
-    _flag(p, "--flow-s", "flow_s", "then flow at 24 deg [s]")
+    _flag(p, "--flow-s", "flow_s", "then flow at 24 deg until steady (see --steady-window), at most this [s]")
+    _flag(p, "--steady-window", "steady_window_s", "steadiness test before a ramp: drift of u_top between the "
+          "halves of this trailing window < --steady-tol [s]; 0: no test, flow for exactly --flow-s / --preflow")
     _flag(p, "--settle-s", "settle_s", "then settle at 8 deg for at most this [s]")
     p.add_argument("--float32", action="store_true", help="single precision (needs --stiffness-scale >= 100)")
 
@@ -65,6 +67,7 @@ def _campaign_flags(p) -> None:
           "flow at --theta-top)")
     _flag(p, "--first-factor", "first_factor", "the top angle runs this x duration")
     _flag(p, "--steady-tol", "steady_tol", "max relative drift of u_top")
+    _flag(p, "--preflow", "preflow_s", "stop ramps flow at --theta-top / the top angle until steady, at most this [s]")
     _flag(p, "--u-flow", "u_flow", "flowing if the late u_top exceeds this [m/s]")
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--out", required=True, help="output directory")
@@ -74,7 +77,8 @@ def _settings(args, **more) -> Settings:
     """The Settings of a command's flags (those it has), validated."""
     names = dict(lx="lx", seed="seed", stiffness_scale="stiffness_scale", dt="dt_over_tcol", pour_s="pour_s",
                  flow_s="flow_s", settle_s="settle_s", float32="float32", packings="packings",
-                 duration="duration_s", first_factor="first_factor", steady_tol="steady_tol", u_flow="u_flow")
+                 duration="duration_s", first_factor="first_factor", steady_tol="steady_tol", u_flow="u_flow",
+                 steady_window="steady_window_s", preflow="preflow_s")
     kw = {field: getattr(args, flag) for flag, field in names.items() if getattr(args, flag, None) is not None}
     return dataclasses.replace(DEFAULTS, **kw, **more).validate()
 
@@ -101,7 +105,8 @@ def cmd_prepare(args) -> int:
 
     mat, con = Material(), Contact()
     sim, info = prepare(args.h, st.lx, st.seed, st.law(mat, con), Units.of(mat), pour_s=st.pour_s, flow_s=st.flow_s,
-                        settle_s=st.settle_s, dtype=st.dtype, log=lambda m: print(m, file=sys.stderr))
+                        settle_s=st.settle_s, dtype=st.dtype, steady_window_s=st.steady_window_s,
+                        steady_tol=st.steady_tol, u_flow=st.u_flow, log=lambda m: print(m, file=sys.stderr))
     save_state(out, sim, packing_meta(info, mat, con, st.stiffness_scale, st.dt_over_tcol), kind="packing")
     print(f"wrote {out}: {info['n_mobile']} grains, h = {args.h:g} d, lx = {st.lx:g} d")
     return 0
@@ -137,6 +142,12 @@ def _validate_run(args) -> tuple[str, float, float]:
     check_positive("checkpoint-every", args.checkpoint_every, "s")
     check_positive("window", args.window, "s")
     check_nonnegative("preflow", args.preflow, "s")
+    check_nonnegative("steady-window", args.steady_window, "s")
+    check_nonnegative("preflow-min", args.preflow_min, "s")
+    check_positive("steady-tol", args.steady_tol)
+    if args.protocol == "stop" and args.steady_window > 0 and args.preflow < max(args.steady_window, args.preflow_min):
+        raise ValueError(f"preflow: the limit {args.preflow:g} s is shorter than --steady-window "
+                         f"({args.steady_window:g} s) / --preflow-min ({args.preflow_min:g} s)")
     if args.snapshot_every is not None:
         check_positive("snapshot-every", args.snapshot_every, "s")
     check_out(args.out)
@@ -156,7 +167,7 @@ def cmd_run(args) -> int:
 
     from .. import __version__
     from ..dem.io import load_checkpoint, load_sim, save_checkpoint, save_state, write_profiles, write_xyz
-    from ..dem.runs import BlowUpError, run_protocol, series_si
+    from ..dem.runs import BlowUpError, NotSteadyError, run_protocol, series_si
     from ..tables import write_result, write_timeseries
 
     dtype = jnp.float32 if args.float32 else jnp.float64
@@ -172,7 +183,9 @@ def cmd_run(args) -> int:
     if args.dt is not None:
         meta["dt_over_tcol"] = args.dt
     params = dict(protocol=args.protocol, rate_deg_s=args.rate, threshold_m_s=thr, angle_deg=angle,
-                  duration_s=args.duration, preflow_s=args.preflow, window_s=args.window, packing=args.packing,
+                  duration_s=args.duration, preflow_s=args.preflow, steady_window_s=args.steady_window,
+                  preflow_min_s=args.preflow_min, steady_tol=args.steady_tol, window_s=args.window,
+                  packing=args.packing,
                   stiffness_scale=meta["stiffness_scale"], dt_over_tcol=meta["dt_over_tcol"],
                   float32=bool(args.float32))
     prepare_out(args.out)
@@ -200,11 +213,16 @@ def cmd_run(args) -> int:
             last_ck[0] = time.time()
 
     try:
-        res = run_protocol(sim, protocol, args.duration, preflow_s=args.preflow, window_s=args.window, resume=resume,
-                           on_chunk=on_chunk)
+        res = run_protocol(sim, protocol, args.duration, preflow_s=args.preflow, steady_window_s=args.steady_window,
+                           preflow_min_s=args.preflow_min, steady_tol=args.steady_tol, window_s=args.window,
+                           resume=resume, on_chunk=on_chunk)
     except BlowUpError as e:
         checkpoint(sim)  # sim holds the last good chunk
         raise BlowUpError(f"{str(e).splitlines()[0]} (last good checkpoint: {ck})") from None
+    except NotSteadyError as e:  # the pre-flow hit --preflow: a user limit, exit 2 (resumable with a larger one)
+        checkpoint(sim)
+        raise ValueError(f"{str(e).splitlines()[0]} (checkpoint: {ck}; --resume with a larger --preflow "
+                         "continues it)") from None
     finally:
         pbar.close()
     result = dict(parameters=params, version=__version__,
@@ -315,7 +333,12 @@ def register(subparsers) -> None:
                    help=f"initial angle [deg] (default: start {START_THETA0_DEG:g}, stop and steady "
                    f"{STOP_THETA0_DEG:g})")
     _flag(r, "--duration", "run_s", "simulated time at most [s]")
-    _flag(r, "--preflow", "preflow_s", "stop runs: steady flow at the initial angle first [s]")
+    _flag(r, "--preflow", "preflow_s", "stop runs first flow at the initial angle until steady (the test of "
+          "--steady-window), at most this [s]: past it the run fails (exit 2) rather than ramp from an unsteady flow")
+    _flag(r, "--steady-window", "steady_window_s", "steadiness test of the pre-flow: drift of u_top between the "
+          "halves of this trailing window < --steady-tol [s]; 0: no test, flow for exactly --preflow")
+    _flag(r, "--preflow-min", "preflow_min_s", "the pre-flow flows at least this long [s]")
+    _flag(r, "--steady-tol", "steady_tol", "max relative drift of u_top (steadiness test)")
     _flag(r, "--window", "window_s", "u_top averaging window of the detection [s]")
     _law_flags(r, of_packing=True)
     _flag(r, "--checkpoint-every", None, "checkpoint every this many wall seconds", default=120.0)

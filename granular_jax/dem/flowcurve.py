@@ -22,6 +22,11 @@ Definitions (also in the tables; they live in :mod:`granular_jax.dem.measure`):
   (flowing: the mean u_top over the last quarter of the window exceeds ``u_flow``, 5e-3 m/s;
   steady: flowing and a half-window drift below ``steady_tol``, 5 %). A run that is still
   accelerating or decelerating is kept and flagged, never dropped;
+- ``mu_minus_tan``: the bulk mean mu minus tan(theta) (the momentum balance of a uniform
+  layer says 0 when steady: an accelerating layer has mu < tan theta); ``steady_momentum``:
+  steady and |mu_minus_tan| < ``momentum_tol`` (0.005), the momentum-balance test. It is a
+  separate flag: ``steady`` (which the calibration reads) stays the drift test, so tables
+  and tests made with the drift test keep their meaning;
 - bulk bins: :func:`~granular_jax.dem.measure.bulk` (above the base surface z = 1.5 d and
   below the free surface by at least ``margin``, 2 d, phi >= ``phi_min``, 0.3; the free
   surface is :func:`~granular_jax.dem.measure.surface_height`);
@@ -34,8 +39,11 @@ Tables written by :func:`flow_curve` (see :mod:`granular_jax.tables`): ``runs.cs
 ``local.csv`` (bulk bins of the flowing runs; ``steady`` says whether their run was steady) and
 ``flowcurve.nc`` (both, as netCDF: dims ``run`` and ``bin``).
 
-Start/stop angles (:func:`start_stop_angles`): start ramps from the settled packings and stop
-ramps from steady flow at the ladder's top angle, vmapped over packings x rates, written as
+Start/stop angles (:func:`start_stop_angles`): start ramps from the settled packings (whose
+flow stage ran until steady) and stop ramps from a *measured* steady flow at the ladder's top
+angle (flowed on until the steadiness test passes, ``Settings.steady_window_s``; at most
+``Settings.preflow_s``, else NotSteadyError; angles.csv records ``ramp_start_u_top_m_s``
+and ``preflow_s_used``), vmapped over packings x rates, written as
 ``angles.csv`` (:data:`granular_jax.tables.ANGLES`, checked: one row per packing and detected
 ramp; undetected ramps go to ``angles_all.csv`` only).
 
@@ -60,7 +68,8 @@ from ..tables import write_angles as write_angles_table
 from ..tables import LOCAL_COLUMNS, write_local, write_runs
 from .measure import Z_BASE, bulk
 from .prepare import check_geometry, prepare_packings
-from .runs import Sim, advance, batch_sims, chunks_for, member, ramp, restart, stack_members, steady_measure
+from .runs import (Sim, advance, batch_sims, chunks_for, flow_until_steady, member, ramp, restart, series_si,
+                   stack_members, steady_measure)
 from .settings import Settings
 
 
@@ -98,10 +107,13 @@ def ladder(batched: Sim, h_over_d: float, angles_deg, st: Settings, *, first_run
             pr = res["member_profiles"][i]
             bk = bulk(pr, st.margin, st.phi_min)
             steady, flowing = bool(res["steady"][i]), bool(res["flowing"][i])
+            mu_minus_tan = float(bk["mu"] - np.tan(np.deg2rad(a)))  # NaN without bulk bins
             runs.append(dict(run=run, angle_deg=float(a), h_over_d=float(h_over_d), d_m=units.length,
                              u_top_m_s=float(res["u_top_m_s"][i]), u_top_std_m_s=float(res["u_top_std_m_s"][i]),
                              phi=bk["phi"], steady=steady, flowing=flowing, drift=float(res["drift"][i]),
                              u_late_m_s=float(res["u_late_m_s"][i]), I_mean=bk["I"], mu_mean=bk["mu"],
+                             mu_minus_tan=mu_minus_tan,
+                             steady_momentum=bool(steady and abs(mu_minus_tan) < st.momentum_tol),
                              n_bulk_bins=bk["n_bins"], h_surface_over_d=bk["z_surface"] - Z_BASE,
                              packing=i, duration_s=dur,
                              window_s=float(res["window_s"][1][i] - res["window_s"][0][i]), lx_over_d=st.lx,
@@ -214,7 +226,7 @@ def start_stop_angles(kept: dict, rates, st: Settings = Settings(), *, start_the
                 protos = [Protocol.start(r, u_start, start_theta0) for r in rates for _ in settled]
                 span = 90.0 - start_theta0
             else:
-                singles = [member(top, i) for i in range(len(settled))]
+                singles, pre = _steady_top(top, theta_top, st, progress, f"pre-flow of the stop ramps, h = {h:g} d")
                 members = [s for _ in rates for s in singles]
                 protos = [Protocol.stop(r, u_stop, theta_top) for r in rates for _ in singles]
                 span = theta_top
@@ -226,13 +238,36 @@ def start_stop_angles(kept: dict, rates, st: Settings = Settings(), *, start_the
             pbar.close()
             for k, (r, th, ok) in enumerate(zip([r for r in rates for _ in settled], res["theta_detect_deg"],
                                                res["detected"])):
+                p_k = k % len(settled)
                 rows.append(dict(protocol=prot, h_over_d=float(h), d_m=d_m, rate_deg_s=r,
                                  u_t_m_s=u_start if prot == "start" else u_stop, theta_deg=float(th),
-                                 detected=bool(ok), packing=k % len(settled),
-                                 theta0_deg=start_theta0 if prot == "start" else float(theta_top)))
+                                 detected=bool(ok), packing=p_k,
+                                 theta0_deg=start_theta0 if prot == "start" else float(theta_top),
+                                 ramp_start_u_top_m_s=float(pre["u"][p_k]) if prot == "stop" else float("nan"),
+                                 preflow_s_used=float(pre["flowed_s"]) if prot == "stop" else float("nan")))
             if out is not None:
                 write_angles(out, rows)
     return rows
+
+
+def _steady_top(top: Sim, theta_top: float, st: Settings, progress=True, desc="pre-flow"):
+    """The members of ``top`` (a batch flowing at theta_top) flowed on at theta_top until
+    steady (:func:`granular_jax.dem.runs.flow_until_steady` over ``st.steady_window_s``, at
+    least ``st.preflow_min_s``, at most ``st.preflow_s``; NotSteadyError past it), as single
+    sims, and dict(u = per-member mean u_top of the trailing window [m/s], flowed_s).
+    ``st.steady_window_s = 0``: the members as they are (u over top's recorded series)."""
+    b = int(np.asarray(top.state.step).shape[0])
+    if not st.steady_window_s:
+        u = series_si(top)["u_top_m_s"] if top.series else np.full((1, b), np.nan)
+        return [member(top, i) for i in range(b)], dict(u=np.mean(u[len(u) // 2:], axis=0), flowed_s=0.0)
+    pre = dataclasses.replace(top, series={})
+    restart(pre, stack_members([Protocol.constant(theta_top)] * b))
+    pbar = _progress(None, desc, progress)
+    res = flow_until_steady(pre, st.preflow_s, window_s=st.steady_window_s, steady_tol=st.steady_tol,
+                            u_flow=st.u_flow, min_s=st.preflow_min_s, on_chunk=lambda s, ser: pbar.update(1),
+                            what=f"the {desc} (all members)")
+    pbar.close()
+    return [member(pre, i) for i in range(b)], dict(u=np.atleast_1d(res["u_top_m_s"]), flowed_s=res["flowed_s"])
 
 
 def write_angles(out: str, rows: list[dict]) -> dict:

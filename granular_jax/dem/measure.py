@@ -24,6 +24,7 @@ Z_BASE = 1.5  # d: the base surface (mean top of the base grains, see prepare.py
 PHI_MIN = 0.3  # a profile bin is dense (bulk, not the dilute top) if its phi is at least this
 U_FLOW = 5e-3  # m/s: a run flows if its late mean u_top exceeds this (7x the DEM stop threshold)
 STEADY_TOL = 0.05  # a run is steady if the means of the two halves of its window differ by less
+MOMENTUM_TOL = 0.005  # ... and by the momentum balance if its bulk |mu - tan theta| is below this
 SURFACE_BIN = 1.0  # d: width of the x bins for the local top
 SURFACE_DEPTH = 1.0  # d: a grain is at the surface if its top is within this of the local top
 

@@ -1,4 +1,4 @@
-"""Building a packing: rough base, random pour, flow at 24 deg, settle at 8 deg.
+"""Building a packing: rough base, random pour, flow at 24 deg (until steady), settle at 8 deg.
 
 Layer thickness h (a definition, used everywhere in the package): the thickness that the
 layer's mass would have at the continuum's solid fraction, h = M / (rho phi_ref d L_x) with
@@ -24,7 +24,8 @@ from .._checks import check_positive
 from ..params import Material
 from ..protocol import START_THETA0_DEG, STOP_THETA0_DEG, Protocol
 from .neighbors import dense_capacities
-from .runs import Sim, advance, new_sim, restart, series_si
+from .measure import STEADY_TOL, U_FLOW
+from .runs import Sim, advance, flow_until_steady, new_sim, restart, series_si
 from .settings import Settings
 from .system import Chute, Law, Units
 
@@ -139,17 +140,34 @@ def pour(h: float, lx: float, seed: int, law: Law, units: Units, *, pour_s=Setti
 
 def prepare(h: float, lx: float, seed: int, law: Law, units: Units, *, pour_s=Settings.pour_s,
             flow_s=Settings.flow_s, settle_s=Settings.settle_s, flow_deg=STOP_THETA0_DEG, rest_deg=START_THETA0_DEG,
-            rest_u=1e-4, polydispersity=0.2, dtype=jnp.float64, on_chunk=None, log=print):
-    """Pour (theta = 0, until at rest or pour_s), flow at ``flow_deg`` for flow_s, settle at
+            rest_u=1e-4, polydispersity=0.2, dtype=jnp.float64, steady_window_s=None, steady_tol=STEADY_TOL,
+            u_flow=U_FLOW, min_flow_s=0.0, on_chunk=None, log=print):
+    """Pour (theta = 0, until at rest or pour_s), flow at ``flow_deg``, settle at
     ``rest_deg`` until the rms and surface velocities are below rest_u [m/s] (or settle_s).
-    Every stage runs for its simulated time (not a chunk count). Returns (sim, info) with
-    the settled state in ``sim`` (its history kept)."""
+
+    The flow stage: with ``steady_window_s`` (> 0; ``dem prepare`` and the campaigns pass
+    :attr:`Settings.steady_window_s`) it flows until steady by the test of steady runs
+    (:func:`granular_jax.dem.runs.flow_until_steady`, at least ``min_flow_s``), at most
+    flow_s, and raises :class:`granular_jax.dem.runs.NotSteadyError` past that; without
+    (None or 0) it flows for exactly flow_s. Every stage runs for its simulated time (not a
+    chunk count). Returns (sim, info) with the settled state in ``sim`` (its history kept);
+    info: flow_s (flowed), flow_u_top_m_s (mean u_top of the trailing steadiness window, or
+    of the stage's second half), flow_drift (with the test)."""
     sim, info = pour(h, lx, seed, law, units, pour_s=pour_s, polydispersity=polydispersity, dtype=dtype,
                      on_chunk=on_chunk, log=log)
-    s = _run_stage(sim, flow_deg, flow_s, on_chunk=on_chunk)
-    info["flow_s"] = float(s["t_s"][-1])
-    info["flow_u_top_m_s"] = float(np.mean(s["u_top_m_s"][len(s["u_top_m_s"]) // 2:]))
-    log(f"flowed at {flow_deg:g} deg: {info['flow_s']:.3f} s, u_top = {info['flow_u_top_m_s']:.3f} m/s")
+    if steady_window_s:
+        restart(sim, Protocol.constant(flow_deg))
+        res = flow_until_steady(sim, flow_s, window_s=steady_window_s, steady_tol=steady_tol, u_flow=u_flow,
+                                min_s=min_flow_s, on_chunk=on_chunk, what="the flow stage of the packing")
+        info["flow_s"] = sim.time_s
+        info["flow_u_top_m_s"] = float(res["u_top_m_s"])
+        info["flow_drift"] = float(res["drift"])
+    else:
+        s = _run_stage(sim, flow_deg, flow_s, on_chunk=on_chunk)
+        info["flow_s"] = float(s["t_s"][-1])
+        info["flow_u_top_m_s"] = float(np.mean(s["u_top_m_s"][len(s["u_top_m_s"]) // 2:]))
+    log(f"flowed at {flow_deg:g} deg: {info['flow_s']:.3f} s, u_top = {info['flow_u_top_m_s']:.3f} m/s"
+        + (f" (steady: drift {info['flow_drift']:.3g})" if "flow_drift" in info else ""))
     s = _run_stage(sim, rest_deg, settle_s, until=at_rest(rest_u), on_chunk=on_chunk)
     info["settle_s"] = float(s["t_s"][-1])
     info["settled_u_top_m_s"] = float(s["u_top_m_s"][-1])
@@ -161,10 +179,13 @@ def prepare(h: float, lx: float, seed: int, law: Law, units: Units, *, pour_s=Se
 def prepare_packings(h_over_d: float, st: Settings = Settings(), material: Material | None = None,
                      log=None) -> list[Sim]:
     """``st.packings`` settled packings of thickness h (seeds st.seed, st.seed + 1000, ...;
-    :func:`prepare` with the settings' stages, law and dtype). They share the grain count
+    :func:`prepare` with the settings' stages, law and dtype; the flow stage until steady
+    over ``st.steady_window_s``, at most ``st.flow_s``). They share the grain count
     (it is fixed by h), so they batch (:func:`granular_jax.dem.runs.batch_sims`)."""
     material = material or Material()
     law, units = st.law(material), Units.of(material)
     log = log or (lambda m: None)
     return [prepare(h_over_d, st.lx, int(st.seed) + 1000 * k, law, units, pour_s=st.pour_s, flow_s=st.flow_s,
-                    settle_s=st.settle_s, dtype=st.dtype, log=log)[0] for k in range(int(st.packings))]
+                    settle_s=st.settle_s, dtype=st.dtype, steady_window_s=st.steady_window_s,
+                    steady_tol=st.steady_tol, u_flow=st.u_flow, min_flow_s=st.preflow_min_s, log=log)[0]
+            for k in range(int(st.packings))]

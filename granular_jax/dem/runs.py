@@ -55,6 +55,11 @@ class BlowUpError(RuntimeError):
     """The simulation produced NaN/inf or lost grains; the message names the likely cause."""
 
 
+class NotSteadyError(RuntimeError):
+    """A flow that must be steady (the preparation of a ramp) did not pass the steadiness
+    test within its time limit; the message names the limit and the last drift."""
+
+
 @dataclasses.dataclass
 class Sim:
     """Everything one (or a batch of) chute run needs; ``batched`` when leaves have a leading
@@ -314,6 +319,52 @@ def steady_measure(sim: Sim, duration_s: float, *, transient_fraction=0.5, windo
     return res
 
 
+def trailing_steady(sim: Sim, window_s: float, steady_tol=STEADY_TOL, u_flow=U_FLOW) -> dict:
+    """The steadiness test on the trailing ``window_s`` of the recorded series: the
+    statistics of :func:`granular_jax.dem.measure.steady_stats` over the blocks recorded in
+    the last window_s (per member for a batch), ``all_steady`` (every member steady and the
+    stage at least window_s long) and ``window_s`` = (start, end) [s]."""
+    s = series_si(sim)
+    t = s["t_s"] if s["t_s"].ndim == 1 else s["t_s"][:, 0]
+    if t.size == 0:
+        return dict(all_steady=False, drift=np.nan, u_top_m_s=np.nan, window_s=(0.0, 0.0))
+    i0 = int(np.searchsorted(t, t[-1] - float(window_s), side="left"))
+    res = steady_stats(s["u_top_m_s"][i0:], steady_tol, u_flow)
+    long_enough = t[-1] >= float(window_s) * (1 - 1e-9)
+    res["all_steady"] = bool(long_enough and np.all(res["steady"]))
+    res["window_s"] = (float(t[i0]), float(t[-1]))
+    return res
+
+
+def flow_until_steady(sim: Sim, max_s: float, *, window_s: float, steady_tol=STEADY_TOL, u_flow=U_FLOW,
+                      min_s: float = 0.0, on_chunk=None, what: str = "the flow") -> dict:
+    """Advance ``sim`` (at its protocol, from its current time) until the steadiness test of
+    :func:`trailing_steady` passes (the same test as a steady run's: flowing, and the means
+    of u_top over the two halves of the trailing ``window_s`` differ by less than
+    steady_tol) and at least ``min_s`` has run; at most until ``max_s`` of stage time.
+    Raises :class:`NotSteadyError` naming the limit and the last drift if it is not steady
+    by then (a ramp must never start from an unsteady flow). Returns the trailing-window
+    statistics plus ``u_top_m_s`` (its mean u_top, per member for a batch) and
+    ``flowed_s`` (the stage time flowed)."""
+    check = lambda s: s.time_s >= min_s * (1 - 1e-9) and trailing_steady(s, window_s, steady_tol, u_flow)["all_steady"]  # noqa: E731,E501
+    if not (sim.series and check(sim)):
+        remaining = float(max_s) - sim.time_s
+        if remaining > 0:
+            advance(sim, duration_s=remaining, on_chunk=on_chunk, stop_when=check)
+    res = trailing_steady(sim, window_s, steady_tol, u_flow)
+    if not (res["all_steady"] and sim.time_s >= min_s * (1 - 1e-9)):
+        drift = np.atleast_1d(res["drift"])
+        u = np.atleast_1d(res["u_top_m_s"])
+        raise NotSteadyError(
+            f"{what} at {sim.theta_deg():g} deg was not steady within its limit of {float(max_s):g} s: the drift "
+            f"of u_top between the halves of the last {float(window_s):g} s is "
+            f"{', '.join(f'{x:+.3g}' for x in drift)} (tolerance {steady_tol:g}), u_top "
+            f"{', '.join(f'{x:.3g}' for x in u)} m/s (flowing above {u_flow:g}); raise the limit "
+            f"(dem run --preflow, dem prepare --flow-s) or check that the layer flows at this angle")
+    res["flowed_s"] = sim.time_s
+    return res
+
+
 # ------------------------------------------------------------------ batches
 
 
@@ -426,12 +477,17 @@ def _at_start_angle(protocol: Protocol) -> Protocol:
 
 
 def run_protocol(sim: Sim, protocol: Protocol, duration_s: float, *, preflow_s: float = 0.0,
-                 window_s: float = DETECT_WINDOW_S, steady_tol=STEADY_TOL, u_flow=U_FLOW, resume: dict | None = None,
+                 steady_window_s: float = 0.0, preflow_min_s: float = 0.0, window_s: float = DETECT_WINDOW_S,
+                 steady_tol=STEADY_TOL, u_flow=U_FLOW, resume: dict | None = None,
                  on_chunk: Callable | None = None) -> dict:
     """Run one DEM protocol from a packing, stage by stage (:func:`_run_stages`); each stage
     starts at t = 0 and runs by simulated time.
 
-    - ``preflow`` (stop ramps): steady flow at the ramp's start angle for ``preflow_s``;
+    - ``preflow`` (stop ramps): flow at the ramp's start angle until it is steady
+      (:func:`flow_until_steady`: the steadiness test of steady runs on the trailing
+      ``steady_window_s``, and at least ``preflow_min_s``), at most ``preflow_s``: past that
+      it raises :class:`NotSteadyError` (never a ramp from an unsteady flow).
+      ``steady_window_s = 0``: no test, flow for exactly ``preflow_s`` (the old stage);
     - ``ramp`` (start / stop): at most ``duration_s``, until detected
       (:func:`granular_jax.protocol.first_detection` over ``window_s``) or past
       :data:`granular_jax.protocol.THETA_LIMIT_DEG`;
@@ -447,8 +503,10 @@ def run_protocol(sim: Sim, protocol: Protocol, duration_s: float, *, preflow_s: 
 
     Returns the result: the steady statistics and ``profiles`` (steady), or
     theta_start_deg / theta_stop_deg (None if not detected), ``detected`` and
-    ``t_detect_s`` (ramps); ``preflow_u_top_m_s`` (the mean u_top over the second half of
-    the preflow), ``simulated_s`` (of the last stage), ``n_reallocations``, ``stages``.
+    ``t_detect_s`` (ramps); after a preflow ``ramp_start_u_top_m_s`` (the mean u_top over
+    the trailing steadiness window the ramp started from; without the test: over the
+    preflow's second half), ``preflow_s_used`` (how long it flowed) and ``preflow_drift``;
+    ``simulated_s`` (of the last stage), ``n_reallocations``, ``stages``.
     ``sim`` holds the last stage's series (:func:`series_si`).
     """
     stages = _run_stages(protocol, preflow_s)
@@ -465,6 +523,12 @@ def run_protocol(sim: Sim, protocol: Protocol, duration_s: float, *, preflow_s: 
             restart(sim, stage_protocol)
         dur = preflow_s if name == "preflow" else duration_s
         remaining = max(0.0, dur - sim.time_s)
+        if name == "preflow" and steady_window_s > 0:
+            pre = flow_until_steady(sim, preflow_s, window_s=steady_window_s, steady_tol=steady_tol, u_flow=u_flow,
+                                    min_s=preflow_min_s, on_chunk=on_chunk, what="the pre-flow of the stop ramp")
+            out.update(ramp_start_u_top_m_s=float(np.atleast_1d(pre["u_top_m_s"])[0]), preflow_s_used=sim.time_s,
+                       preflow_drift=float(np.atleast_1d(pre["drift"])[0]), preflow_window_s=steady_window_s)
+            continue
         if name == "steady":
             res = steady_measure(sim, remaining, window_start_s=0.5 * dur, steady_tol=steady_tol, u_flow=u_flow,
                                  sums=resume.get("sums") if resumed else None, on_chunk=on_chunk)
@@ -472,9 +536,9 @@ def run_protocol(sim: Sim, protocol: Protocol, duration_s: float, *, preflow_s: 
         elif remaining > 0:
             advance(sim, duration_s=remaining, on_chunk=on_chunk,
                     stop_when=(lambda s: _ramp_done(s, window_s)) if name == "ramp" else None)
-        if name == "preflow":
+        if name == "preflow":  # fixed duration (steady_window_s = 0)
             u = series_si(sim)["u_top_m_s"]
-            out["preflow_u_top_m_s"] = float(np.mean(u[len(u) // 2:]))
+            out.update(ramp_start_u_top_m_s=float(np.mean(u[len(u) // 2:])), preflow_s_used=sim.time_s)
     ss = series_si(sim)
     if stages[-1] == "ramp":
         det, _, _ = _detection(sim, window_s)

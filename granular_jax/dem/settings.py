@@ -13,10 +13,10 @@ import dataclasses
 
 import jax.numpy as jnp
 
-from .._checks import check_positive, check_range
+from .._checks import check_nonnegative, check_positive, check_range
 from ..params import Contact, Material
 from ..protocol import DETECT_WINDOW_S
-from .measure import PHI_MIN, STEADY_TOL, U_FLOW
+from .measure import MOMENTUM_TOL, PHI_MIN, STEADY_TOL, U_FLOW
 from .system import Law, check_dt_ratio
 
 H_OVER_D = 20.0  # d: the thickness of one packing (dem prepare)
@@ -30,13 +30,21 @@ class Settings:
     """The numbers of a DEM packing, run and campaign besides its grid (SI / d units as named).
 
     Packings (:func:`granular_jax.dem.prepare.prepare`): pour (theta = 0, at most pour_s),
-    flow at 24 deg for flow_s, settle at 8 deg (at most settle_s). Steady runs: the last
+    flow at 24 deg until steady (at most flow_s), settle at 8 deg (at most settle_s).
+    Steady before a ramp (the flow stage of a packing, the pre-flow of a stop ramp of
+    ``dem run`` and of the campaigns): the steadiness test of steady runs (flowing, drift of
+    u_top between the halves of the trailing ``steady_window_s`` < steady_tol, see
+    :func:`granular_jax.dem.runs.flow_until_steady`), at least ``preflow_min_s``; past the
+    limit (flow_s, preflow_s) the run fails with a message. ``steady_window_s = 0``: no
+    test, the stage flows for exactly its limit (the old fixed durations). Steady runs: the last
     ``1 - transient_fraction`` of a run is its measurement window
     (:func:`granular_jax.dem.runs.steady_measure`). Campaigns: ``packings`` packings per
     thickness descend the angle ladder, ``duration_s`` per angle (``first_factor`` times
     that for the top angle, from rest); start ramps begin at rest at ``start_theta0_deg``,
     stop ramps from steady flow at ``theta_top_deg``. ``dem run``: at most ``run_s`` of
-    simulated time; stop runs first flow steadily for ``preflow_s``.
+    simulated time; stop runs first flow at their start angle until steady (at most
+    ``preflow_s``). runs.csv's ``steady_momentum``: steady, and the bulk
+    |mu - tan theta| < ``momentum_tol`` (the momentum balance of a steady layer).
     """
 
     # a packing
@@ -45,12 +53,13 @@ class Settings:
     stiffness_scale: float = 100.0  # k_n, k_t divided by this (gamma by its sqrt)
     dt_over_tcol: float = 0.1  # time step [t_col]
     pour_s: float = 0.4
-    flow_s: float = 1.0
+    flow_s: float = 10.0  # the flow stage at 24 deg runs until steady, at most this [s]
     settle_s: float = 1.0
     float32: bool = False
     # steady runs
     transient_fraction: float = 0.5
     steady_tol: float = STEADY_TOL
+    momentum_tol: float = MOMENTUM_TOL  # steady_momentum: |bulk mu - tan theta| below this
     u_flow: float = U_FLOW  # m/s
     dz: float = 1.0  # profile bin [d]
     margin: float = 2.0  # d: bulk bins this far from base and surface
@@ -65,7 +74,9 @@ class Settings:
     rate_deg_s: float = 1.0
     window_s: float = DETECT_WINDOW_S  # u_top averaging window of the detection [s]
     run_s: float = 5.0  # dem run: simulated time at most [s]
-    preflow_s: float = 0.5  # dem run: stop runs flow steadily at their start angle first [s]
+    preflow_s: float = 10.0  # stop ramps flow at their start angle until steady, at most this [s]
+    steady_window_s: float = 1.0  # trailing window of the steadiness test before a ramp [s] (0: none)
+    preflow_min_s: float = 0.0  # ... and flow at least this long [s]
 
     def validate(self) -> Settings:
         check_positive("lx", self.lx, "d")
@@ -76,8 +87,10 @@ class Settings:
         check_positive("stiffness-scale", self.stiffness_scale)
         check_dt_ratio(self.dt_over_tcol)
         for k in ("duration_s", "first_factor", "u_flow", "dz", "pour_s", "flow_s", "settle_s", "steady_tol",
-                  "window_s"):
+                  "window_s", "momentum_tol"):
             check_positive(k.replace("_", "-"), getattr(self, k))
+        for k in ("preflow_s", "steady_window_s", "preflow_min_s"):
+            check_nonnegative(k.replace("_", "-"), getattr(self, k))
         check_range("transient-fraction", self.transient_fraction, 0.0, 1.0)
         check_range("phi-min", self.phi_min, 0.0, 1.0)
         return self

@@ -37,7 +37,8 @@ def test_bad_input_exits_2_with_one_line_and_writes_nothing(argv, tmp_path, caps
 
 def test_run_bad_numbers_on_real_packing(small_packing, tmp_path, capsys):
     path, _ = small_packing
-    for extra in (["--protocol", "sideways"], ["--rate", "-1"], ["--dt", "2"], ["--duration", "0"]):
+    for extra in (["--protocol", "sideways"], ["--rate", "-1"], ["--dt", "2"], ["--duration", "0"],
+                  ["--protocol", "stop", "--preflow", "0.5", "--steady-window", "1"], ["--steady-window", "-1"]):
         rc = main(["dem", "run", path, "--out", str(tmp_path / "r")] + extra)
         err = capsys.readouterr().err.strip()
         assert rc == 2 and len(err.splitlines()) == 1, extra
@@ -119,3 +120,16 @@ def test_blowup_exits_3_naming_the_checkpoint(small_packing, tmp_path, capsys):
     assert "blew up" in err and str(out / "checkpoint.npz") in err
     assert sorted(os.listdir(out)) == ["checkpoint.npz"]
     load_checkpoint(str(out / "checkpoint.npz"))  # a consistent state to inspect or resume
+
+
+def test_stop_run_whose_preflow_never_steadies_exits_2_naming_the_limit(small_packing, tmp_path, capsys):
+    """The settled packing at 8 deg does not flow: the pre-flow of a stop ramp hits --preflow
+    and the run fails with one line naming the limit and the drift (no ramp, no result)."""
+    path, _ = small_packing
+    out = tmp_path / "r"
+    rc = main(["dem", "run", path, "--protocol", "stop", "--angle", "8", "--preflow", "0.05", "--steady-window",
+               "0.02", "--quiet", "--out", str(out)])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and len(err.splitlines()) == 1, err
+    assert "not steady within its limit of 0.05 s" in err and "drift" in err and "--preflow" in err
+    assert not (out / "result.json").exists() and (out / "checkpoint.npz").exists()

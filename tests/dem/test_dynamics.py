@@ -232,3 +232,53 @@ def test_steady_profile_at_24_deg_is_bagnold():
     f = bagnold_fit(pr["z"], pr["u"], pr["phi"], 1.5)
     assert abs(f["p"] - 1.5) < BAGNOLD_TOL, f
     assert f["r2"] > 0.99
+
+
+def test_preflow_that_does_not_steady_fails_naming_the_limit_and_drift(small_packing):
+    """A ramp never starts from an unsteady flow: the settled packing at 8 deg does not flow,
+    so the pre-flow hits its limit and raises NotSteadyError naming it and the drift."""
+    from granular_jax.dem.runs import NotSteadyError, run_protocol
+    path, _ = small_packing
+    sim, _, _ = load_sim(path)
+    msg = r"not steady within its limit of 0\.05 s: the drift .*\(tolerance 0\.05\)"
+    with pytest.raises(NotSteadyError, match=msg):
+        run_protocol(sim, Protocol.stop(10.0, 7e-4, 8.0), 1.0, preflow_s=0.05, steady_window_s=0.02)
+
+
+STOP_CASE = dict(h=8.0, lx=8.0, stiffness=1e4, seed=0, theta0=25.0, rate=10.0, window_s=1.0, extra_s=0.6)
+STOP_TOL_DEG = 3.5  # |theta_stop(steady pre-flow) - theta_stop(pre-flow forced longer)|
+START_U_RTOL = 0.15  # the ramps start from the same measured steady u_top
+
+
+def test_stop_angle_does_not_depend_on_the_preflow_once_steady():
+    """``dem run --protocol stop`` flows at its start angle until the steadiness test passes
+    (drift of u_top between the halves of the trailing 1 s < 5 %, the default window), then ramps. Two runs
+    from one poured packing (h = 8 d, L_x = 8 d, stiffness / 1e4, float64), 25 deg, -10
+    deg/s: A stops its pre-flow when steady (after T), B is forced to flow T + 0.6 s. Both
+    ramps start from the measured steady u_top (within 15 %) and their stop angles agree
+    within 3.5 deg.
+
+    The tolerance is the packing-to-packing scatter, MEASURED on this case (2026-12-16,
+    /tmp explore run, seeds 0-3, steady pre-flows of 0.6-1.1 s): theta_stop = 15.5, 18.1,
+    16.3, 16.1 deg, standard deviation 1.1 deg, so two independent stops differ by 1.6 deg
+    (rms): 3.5 deg is 2.2 of that (a thin 8 d layer stops intermittently; one realisation
+    per run). Steady u_top at the ramp start: 0.19-0.24 m/s over packings. With a 0.5 s
+    window this packing passed the test at 0.75 s while still accelerating (0.205 m/s, then
+    0.241 m/s at 1.5 s: 18 % apart, the test failed here): the window is 1 s, as the default."""
+    import dataclasses
+    from granular_jax.dem.prepare import pour
+    from granular_jax.dem.runs import run_protocol
+    c = STOP_CASE
+    law = Law.from_si(Contact(), MAT, 0.1, c["stiffness"])
+    base, _ = pour(c["h"], c["lx"], c["seed"], law, U, pour_s=0.3, log=lambda m: None)
+    prot = Protocol.stop(c["rate"], 7e-4, c["theta0"])
+    kw = dict(preflow_s=5.0, steady_window_s=c["window_s"])
+    a = run_protocol(dataclasses.replace(base, series={}), prot, 4.0, **kw)
+    b = run_protocol(dataclasses.replace(base, series={}), prot, 4.0, preflow_min_s=a["preflow_s_used"] + c["extra_s"],
+                     **kw)
+    assert a["stages"] == b["stages"] == ["preflow", "ramp"]
+    assert c["window_s"] <= a["preflow_s_used"] < b["preflow_s_used"] - c["extra_s"] + 1e-3
+    assert a["preflow_drift"] < 0.05 and b["preflow_drift"] < 0.05
+    assert abs(b["ramp_start_u_top_m_s"] / a["ramp_start_u_top_m_s"] - 1) < START_U_RTOL, (a, b)
+    assert a["detected"] and b["detected"]
+    assert abs(a["theta_stop_deg"] - b["theta_stop_deg"]) < STOP_TOL_DEG, (a, b)

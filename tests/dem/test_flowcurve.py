@@ -6,6 +6,7 @@ uses the small table shipped in tests/data/flowcurve_small (made by the package,
 README there), which is long enough to carry it.
 """
 
+import dataclasses
 import json
 import os
 import pathlib
@@ -21,7 +22,7 @@ from granular_jax.tables import LOCAL_COLUMNS, RUNS_COLUMNS, read_local, read_ru
 
 DATA = pathlib.Path(__file__).resolve().parents[1] / "data" / "flowcurve_small"
 SETTINGS = Settings(lx=6.0, packings=2, stiffness_scale=3e4, duration_s=0.06, first_factor=1.0, steady_tol=1.0,
-                    pour_s=0.05, flow_s=0.03, settle_s=0.03)
+                    pour_s=0.05, flow_s=0.03, settle_s=0.03, steady_window_s=0.0)  # stages of fixed length
 
 
 @pytest.fixture(scope="module")
@@ -50,6 +51,22 @@ def test_tables_structure(campaign):
     np.testing.assert_allclose(ds["u_top_m_s"].values, cols["u_top_m_s"], rtol=1e-6)
     ds.close()
     assert json.load(open(os.path.join(out, "settings.json")))["lx"] == 6.0
+
+
+def test_momentum_balance_column(campaign):
+    """runs.csv's mu_minus_tan is the bulk mean mu - tan(theta); steady_momentum adds the
+    momentum test |mu - tan theta| < momentum_tol to the drift test (``steady`` stays the
+    drift test); an arrested run has no steady_momentum."""
+    out, runs, _, _ = campaign
+    for r in runs:
+        if r["n_bulk_bins"] > 0:
+            assert r["mu_minus_tan"] == pytest.approx(r["mu_mean"] - np.tan(np.deg2rad(r["angle_deg"])), abs=1e-12)
+        assert r["steady_momentum"] == (r["steady"] and abs(r["mu_minus_tan"]) < SETTINGS.momentum_tol)
+    assert not any(r["steady_momentum"] for r in runs if r["angle_deg"] == 4.0)
+    tab = read_runs(os.path.join(out, "runs.csv"))
+    np.testing.assert_allclose(tab["mu_minus_tan"], [r["mu_minus_tan"] for r in runs], rtol=1e-8, equal_nan=True)
+    cols = read_csv(os.path.join(out, "runs.csv"))
+    assert "steady_momentum" in cols
 
 
 def test_flags(campaign):
@@ -113,8 +130,16 @@ def test_roundtrip_and_calibrate(campaign, tmp_path):
 
 def test_start_stop_angles(campaign, tmp_path):
     _, _, _, kept = campaign
-    rows = start_stop_angles(kept, [60.0], SETTINGS, start_theta0=20.0, max_duration_s=0.3, out=str(tmp_path),
+    # stop ramps from a measured steady flow at the top angle (30 deg; steady_tol = 1 here, so
+    # the trailing 0.02 s window passes at once once it flows)
+    st = dataclasses.replace(SETTINGS, steady_window_s=0.02, preflow_s=0.3)
+    rows = start_stop_angles(kept, [60.0], st, start_theta0=20.0, max_duration_s=0.3, out=str(tmp_path),
                              progress=False)
+    for r in rows:
+        if r["protocol"] == "stop":
+            assert r["ramp_start_u_top_m_s"] > st.u_flow and 0.02 <= r["preflow_s_used"] <= 0.3
+        else:
+            assert np.isnan(r["ramp_start_u_top_m_s"])
     assert [r["protocol"] for r in rows] == ["start", "start", "stop", "stop"]
     assert all(r["rate_deg_s"] == 60.0 and r["h_over_d"] == 6.0 for r in rows)
     det = [r for r in rows if r["detected"]]
