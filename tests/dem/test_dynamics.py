@@ -259,10 +259,10 @@ def test_stop_angle_does_not_depend_on_the_preflow_once_steady():
     within 3.5 deg.
 
     The tolerance is the packing-to-packing scatter, MEASURED on this case (2026-12-16,
-    /tmp explore run, seeds 0-3, steady pre-flows of 0.6-1.1 s): theta_stop = 15.5, 18.1,
-    16.3, 16.1 deg, standard deviation 1.1 deg, so two independent stops differ by 1.6 deg
-    (rms): 3.5 deg is 2.2 of that (a thin 8 d layer stops intermittently; one realisation
-    per run). Steady u_top at the ramp start: 0.19-0.24 m/s over packings. With a 0.5 s
+    run_protocol as here, poured seeds 0-3): with the 1 s window (steady after 1.0-1.8 s)
+    theta_stop = 19.0, 17.1, 16.4, 17.4 deg, with a 0.5 s window 15.5, 18.1, 16.3, 16.1 deg:
+    standard deviation 1.1 deg both ways, so two independent stops differ by 1.6 deg (rms):
+    3.5 deg is 2.2 of that (a thin 8 d layer stops intermittently; one realisation per run). Steady u_top at the ramp start: 0.19-0.24 m/s over packings. With a 0.5 s
     window this packing passed the test at 0.75 s while still accelerating (0.205 m/s, then
     0.241 m/s at 1.5 s: 18 % apart, the test failed here): the window is 1 s, as the default."""
     import dataclasses
