@@ -102,12 +102,10 @@ def forces(pos, vel, omega, contacts: Contacts, chute: Chute, law: Law, gvec):
     """Total force (N, 2), torque (N,), new history (W, N) (half table), (P,) and number of
     sliding contacts."""
     rad = chute.radius
-    # materialise the inputs once: fused into the gathers, the half-step updates producing
-    # them would be recomputed for every slot of every field
-    pos, vel, omega = lax.optimization_barrier((pos, vel, omega))
     fxs, fzs, fts, shear, slide = grain_forces(pos, vel, omega, contacts, chute, law)
-    # grain-base pairs (sparse, scatter-add onto the mobile grain)
     bx, bz, bt, bshear, bslide = base_forces(pos, vel, omega, contacts, chute, law)
+    # grain-base pairs, scatter-added onto the mobile grain (measured against a per-grain
+    # reverse table gathered like the grain pairs: the scatter is 20 us a step faster at N = 4000)
     bi = contacts.bi
     fxs = fxs.at[bi].add(bx, mode="drop")
     fzs = fzs.at[bi].add(bz, mode="drop")
@@ -147,6 +145,9 @@ def verlet_step(state: State, chute: Chute, law: Law, protocol, time_unit) -> St
     pos = jnp.stack([jnp.mod(p[:, 0], chute.lx), p[:, 1]], axis=1)
     step = state.step + 1
     g = gravity_vector(_theta(protocol, step, law, time_unit), pos.dtype)
+    # materialised once: fused into the force kernel's gathers, the half-step updates would be
+    # recomputed for every slot of every field (measured: +120 us a step at N = 4000)
+    pos, vh, wh = lax.optimization_barrier((pos, vh, wh))
     f, t, shear, bshear, ns = forces(pos, vh, wh, state.contacts, chute, law, g)
     vel = vh + 0.5 * dt * f * im
     omega = wh + 0.5 * dt * t * chute.inv_inertia

@@ -117,7 +117,7 @@ class History(eqx.Module):
 def half_width(k: int) -> int:
     """Slots W of the half table and of the reverse table for a jax-md table of K slots (a
     function of K, so that the capacities (K, P, cell) saved with a checkpoint fix every shape)."""
-    return max(2, int(math.ceil(0.5 * k)) + 1)
+    return max(2, int(math.ceil(0.5 * k)))
 
 
 class Contacts(eqx.Module):
@@ -129,10 +129,10 @@ class Contacts(eqx.Module):
     its slot constants; rev: (W, N) flat half slots (q N + i) where the grain is the partner,
     pad W N; full_slot: (N, K) flat half slot of each full slot (pad W N), so that
     ``shear`` (N, K) is the history in the full layout;
-    bi, bk: (P,) base pairs (mobile i, base k), pad N; bshear: (P,); ref_pos: (N, 2) positions
-    at the last rebuild; overflow: sticky flag; base_need: the most base pairs any rebuild
-    found (int32, running max), half_need: the most half or reverse slots any row needed
-    (running max), so that an overflow grows only what is needed (jax-md's error code says
+    bi, bk: (P,) base pairs (mobile i, base k), pad N; bshear: (P,); ref_pos: (N, 2)
+    positions at the last rebuild; overflow: sticky flag; base_need: the most base pairs any
+    rebuild found (int32, running max), half_need: the smallest K whose half width holds the
+    most half or reverse slots any row needed (running max), so that an overflow grows only what is needed (jax-md's error code says
     which of its buffers overflowed: see :func:`grown_capacities`).
     """
 
@@ -205,8 +205,9 @@ def half_tables(chute: Chute, idx, pos, skin: float, width: int):
 
 
 @functools.partial(jax.jit, static_argnames=("skin",))
-def _half_need_jit(chute, idx, pos, skin):
-    return half_tables(chute, idx, pos, skin, 1)[3]
+def _k_need_jit(chute, idx, pos, skin):
+    """The smallest K whose half width holds what ``pos`` needs."""
+    return _k_for(half_tables(chute, idx, pos, skin, 1)[3], half_width)
 
 
 def _assemble(chute: Chute, nbrs, full_shear, pos, skin, bi, bk, bshear, overflow, base_need, half_need):
@@ -217,11 +218,20 @@ def _assemble(chute: Chute, nbrs, full_shear, pos, skin, bi, bk, bshear, overflo
     hshear = match_dense(nbrs.idx, full_shear, hidx.T).T
     r_sum, m_eff, r_j = slot_constants(chute, nbrs.idx)
     hr_sum, hm_eff, hr_j = (a.T for a in slot_constants(chute, hidx.T))
-    need = jnp.maximum(half_need, need)
-    overflow = overflow | (need > width)
+    k_need = _k_for(need, half_width)
+    overflow = overflow | (k_need > nbrs.idx.shape[-1])
     del n
     return Contacts(nbrs, r_sum, m_eff, r_j, hidx, hshear, hr_sum, hm_eff, hr_j, rev, full_slot, bi, bk, bshear,
-                    pos, overflow, base_need, need)
+                    pos, overflow, base_need, jnp.maximum(half_need, k_need))
+
+
+_K_MAX = 256
+
+
+def _k_for(need, width_fn):
+    """The smallest K (traced) whose width_fn(K) >= need."""
+    table = jnp.asarray([width_fn(k) for k in range(_K_MAX)], jnp.int32)
+    return jnp.searchsorted(table, need.astype(jnp.int32), side="left").astype(jnp.int32)
 
 
 def match_dense(old_idx, old_shear, new_idx):
@@ -329,10 +339,9 @@ def allocate(pos, chute: Chute, skin: float, capacity_multiplier: float = 1.25, 
         cells.append(nb_.cell_list_capacity)
         ch = jax.tree_util.tree_map(lambda a, b=b: a[b], cb)
         bcount.append(int(base_candidates(posb[b], ch, skin, 1)[2]))
-        half.append(int(_half_need_jit(ch, nb_.idx, posb[b], float(skin))))
+        half.append(int(_k_need_jit(ch, nb_.idx, posb[b], float(skin))))
     k = max(occ)
-    while half_width(k) < int(math.ceil(capacity_multiplier * max(half))):  # the half table's need
-        k += 1
+    k = max(k, int(math.ceil(capacity_multiplier * max(half))))  # the half table's need
     # the base table is small (a few pairs per base grain): size it for a dense first layer
     # from the start, so that a layer compacting onto the base never reallocates (recompiles)
     p = max(int(max(bcount) * capacity_multiplier) + 4, base_capacity(chute))
@@ -389,13 +398,12 @@ def grown_capacities(contacts: Contacts) -> tuple[int, int, int]:
     k, p, c = capacities(contacts)
     code = np.asarray(jax.device_get(contacts.nbrs.error.code))
     need = int(np.max(np.asarray(jax.device_get(contacts.base_need))))
-    half = int(np.max(np.asarray(jax.device_get(contacts.half_need))))
+    k_need = int(np.max(np.asarray(jax.device_get(contacts.half_need))))
     pec = _partition().PEC
     if np.any(code & pec.NEIGHBOR_LIST_OVERFLOW):
         k = int(math.ceil(1.25 * k)) + 1
-    if half > half_width(k):  # the half table: K until its width holds 1.25x the need
-        while half_width(k) < int(math.ceil(1.25 * half)):
-            k += 1
+    if k_need > k:  # the half or reverse table: a K whose width holds 1.25x
+        k = max(k, int(math.ceil(1.25 * k_need)))
     if np.any(code & pec.CELL_LIST_OVERFLOW):
         c = int(math.ceil(1.25 * c)) + 1
     if need > p:

@@ -91,7 +91,7 @@ def test_half_tables_hold_each_near_pair_once(sheared):
     n = ch.n
     h, rev = np.asarray(c.hidx), np.asarray(c.rev)
     w = half_width(c.nbrs.idx.shape[1])
-    assert h.shape == rev.shape == (w, n) and int(c.half_need) <= w
+    assert h.shape == rev.shape == (w, n) and int(c.half_need) <= c.nbrs.idx.shape[1]  # K needed <= K
     owners = np.broadcast_to(np.arange(n), h.shape)
     pairs = [(min(i, j), max(i, j)) for i, j in zip(owners[h < n], h[h < n])]
     assert len(pairs) == len(set(pairs))  # once
