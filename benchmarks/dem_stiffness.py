@@ -29,6 +29,7 @@ wall and CPU time of the stages that made it); a rerun skips the rows already th
 first missing stage. Prints ``key: value`` lines; tqdm progress per stage on stderr.
 """
 
+# ruff: noqa: B023  (the stage closures are called within their own loop iteration)
 from __future__ import annotations
 
 import argparse
@@ -103,8 +104,8 @@ def table(path) -> str:
         ks = [k for k in keys if k[1] == dt]
         stiff = min(k[0] for k in ks)
         lines.append("")
-        lines.append(f"{dt}: difference from the stiffest measured (/ {stiff:g}); velocities and fit "
-                     "parameters relative [%], angles in deg")
+        lines.append(f"{dt}: difference from the stiffest measured (/ {stiff:g}), relative [%] "
+                     "(angles also in deg)")
         lines.append("| quantity | " + " | ".join(f"/ {s:g}" for s, _ in ks) + " |")
         lines.append("|" + "---|" * (len(ks) + 1))
         for q in QUANTITIES:
@@ -115,7 +116,8 @@ def table(path) -> str:
                 if r is None or ref is None:
                     cells.append("-")
                 elif q.startswith("theta"):
-                    cells.append(f"{float(r['value']) - float(ref['value']):+.2f} deg")
+                    dv = float(r["value"]) - float(ref["value"])
+                    cells.append(f"{dv:+.2f} deg ({100 * dv / float(ref['value']):+.1f} %)")
                 else:
                     cells.append(f"{100 * (float(r['value']) / float(ref['value']) - 1):+.1f} %")
             lines.append(f"| {q} | " + " | ".join(cells) + " |")
@@ -285,7 +287,7 @@ def main(argv=None):
             return dict(wall_s=sum(i["wall_s"] for i in infos), cpu_s=sum(i["cpu_s"] for i in infos),
                         simulated_s=sum(i["simulated_s"] for i in infos))
 
-        for q, st_name, theta in (("u_top_24_m_s", "s24", 24.0), ("u_top_22_m_s", "s22", 22.0)):
+        for q, st_name in (("u_top_24_m_s", "s24"), ("u_top_22_m_s", "s22")):
             if (scale, dtype_name, q) in done:
                 continue
             _, info = stage(st_name, *PARENTS[st_name])
