@@ -3,7 +3,9 @@ read their defaults from its fields, and so do :func:`granular_jax.dem.prepare` 
 campaigns of :mod:`granular_jax.dem.flowcurve`), plus the default grids of the campaigns.
 
 Stiffness: Table I divided by ``stiffness_scale`` (gamma by its square root), 100 by
-default (float32 needs >= 100, see :mod:`granular_jax.dem.system`); the calibration of
+default (float32 needs >= 100, see :mod:`granular_jax.dem.system`): the stiffest of the
+table of ``docs/dem_stiffness`` (benchmarks/dem_stiffness.py; / 1e3 is 7 % faster at 24 deg
+and starts 2.6 deg later, / 10 is not measured yet); the calibration of
 ``docs/dem_calibration`` ran at 1e4 and passes it explicitly.
 """
 
