@@ -145,9 +145,11 @@ def _validate_run(args) -> tuple[str, float, float]:
     check_nonnegative("steady-window", args.steady_window, "s")
     check_nonnegative("preflow-min", args.preflow_min, "s")
     check_positive("steady-tol", args.steady_tol)
-    if args.protocol == "stop" and args.steady_window > 0 and args.preflow < max(args.steady_window, args.preflow_min):
-        raise ValueError(f"preflow: the limit {args.preflow:g} s is shorter than --steady-window "
-                         f"({args.steady_window:g} s) / --preflow-min ({args.preflow_min:g} s)")
+    if args.protocol == "stop" and args.steady_window > 0 and args.preflow < max(2 * args.steady_window,
+                                                                                 args.preflow_min):
+        raise ValueError(f"preflow: the limit {args.preflow:g} s is shorter than 2 x --steady-window "
+                         f"({args.steady_window:g} s, the test needs two windows) / --preflow-min "
+                         f"({args.preflow_min:g} s)")
     if args.snapshot_every is not None:
         check_positive("snapshot-every", args.snapshot_every, "s")
     check_out(args.out)

@@ -322,15 +322,25 @@ def steady_measure(sim: Sim, duration_s: float, *, transient_fraction=0.5, windo
 def trailing_steady(sim: Sim, window_s: float, steady_tol=STEADY_TOL, u_flow=U_FLOW) -> dict:
     """The steadiness test on the trailing ``window_s`` of the recorded series: the
     statistics of :func:`granular_jax.dem.measure.steady_stats` over the blocks recorded in
-    the last window_s (per member for a batch), ``all_steady`` (every member steady and the
-    stage at least window_s long) and ``window_s`` = (start, end) [s]."""
+    the last window_s (per member for a batch: flowing, drift between its halves <
+    steady_tol), and ``drift_prev``, the relative difference of its mean u_top from the
+    mean over the window before it, also < steady_tol for ``steady``; ``all_steady``
+    (every member steady and the stage at least 2 window_s long) and ``window_s`` = (start,
+    end) [s]."""
     s = series_si(sim)
     t = s["t_s"] if s["t_s"].ndim == 1 else s["t_s"][:, 0]
     if t.size == 0:
         return dict(all_steady=False, drift=np.nan, u_top_m_s=np.nan, window_s=(0.0, 0.0))
     i0 = int(np.searchsorted(t, t[-1] - float(window_s), side="left"))
-    res = steady_stats(s["u_top_m_s"][i0:], steady_tol, u_flow)
-    long_enough = t[-1] >= float(window_s) * (1 - 1e-9)
+    ip = int(np.searchsorted(t, t[-1] - 2 * float(window_s), side="left"))
+    u = s["u_top_m_s"]
+    res = steady_stats(u[i0:], steady_tol, u_flow)
+    # and the window before: a slow rise under fluctuations can pass one window's half test
+    # by chance (measured: a thin layer passed at 0.16 m/s on its way to 0.25 m/s)
+    prev = np.mean(u[ip:i0], axis=0) if i0 > ip else np.full_like(np.asarray(res["u_top_m_s"]), np.nan)
+    res["drift_prev"] = np.abs(res["u_top_m_s"] - prev) / np.maximum(np.abs(res["u_top_m_s"]), 1e-12)
+    res["steady"] = res["steady"] & (res["drift_prev"] < steady_tol)
+    long_enough = t[-1] >= 2 * float(window_s) * (1 - 1e-9)
     res["all_steady"] = bool(long_enough and np.all(res["steady"]))
     res["window_s"] = (float(t[i0]), float(t[-1]))
     return res
@@ -339,14 +349,17 @@ def trailing_steady(sim: Sim, window_s: float, steady_tol=STEADY_TOL, u_flow=U_F
 def flow_until_steady(sim: Sim, max_s: float, *, window_s: float, steady_tol=STEADY_TOL, u_flow=U_FLOW,
                       min_s: float = 0.0, on_chunk=None, what: str = "the flow") -> dict:
     """Advance ``sim`` (at its protocol, from its current time) until the steadiness test of
-    :func:`trailing_steady` passes (the same test as a steady run's: flowing, and the means
-    of u_top over the two halves of the trailing ``window_s`` differ by less than
-    steady_tol) and at least ``min_s`` has run; at most until ``max_s`` of stage time.
+    :func:`trailing_steady` passes (the test of a steady run: flowing, and the means of
+    u_top over the two halves of the trailing ``window_s`` differ by less than steady_tol;
+    and the same for the means of the last two windows) and at least ``min_s`` has run; at
+    most until ``max_s`` of stage time.
     Raises :class:`NotSteadyError` naming the limit and the last drift if it is not steady
     by then (a ramp must never start from an unsteady flow). Returns the trailing-window
     statistics plus ``u_top_m_s`` (its mean u_top, per member for a batch) and
     ``flowed_s`` (the stage time flowed)."""
-    check = lambda s: s.time_s >= min_s * (1 - 1e-9) and trailing_steady(s, window_s, steady_tol, u_flow)["all_steady"]  # noqa: E731,E501
+    def check(s):
+        return s.time_s >= min_s * (1 - 1e-9) and trailing_steady(s, window_s, steady_tol, u_flow)["all_steady"]
+
     if not (sim.series and check(sim)):
         remaining = float(max_s) - sim.time_s
         if remaining > 0:
