@@ -263,7 +263,8 @@ def test_stop_angle_does_not_depend_on_the_preflow_once_steady():
     theta_stop = 19.0, 17.1, 16.4, 17.4 deg, with a 0.5 s window 15.5, 18.1, 16.3, 16.1 deg:
     standard deviation 1.1 deg both ways, so two independent stops differ by 1.6 deg (rms):
     3.5 deg is 2.2 of that (a thin 8 d layer stops intermittently; one realisation per run).
-    Steady u_top at the ramp start: 0.19-0.24 m/s over packings. With a 0.5 s window this packing passed the test at 0.75 s while still accelerating (0.205 m/s, then
+    Steady u_top at the ramp start: 0.19-0.24 m/s over packings. With a 0.5 s window this
+    packing passed the test at 0.75 s while still accelerating (0.205 m/s, then
     0.241 m/s at 1.5 s: 18 % apart, the test failed here); with the 1 s window and the new
     kernel (ddc2bb1) it passed at 1.05 s at 0.158 m/s while B went on to 0.251 m/s: the
     steadiness test now also compares the last two windows' means (trailing_steady), and
