@@ -59,7 +59,8 @@ def main(argv=None):
     flow = os.path.join(a.out, "flow")
     os.makedirs(flow, exist_ok=True)
     st = Settings(lx=a.lx, packings=a.packings, stiffness_scale=a.stiffness_scale, duration_s=a.duration, pour_s=0.3,
-                  flow_s=a.flow_s, settle_s=a.settle_s, float32=a.float32)
+                  flow_s=a.flow_s, settle_s=a.settle_s, float32=a.float32,
+                  steady_window_s=0)  # a fixed --flow-s flow stage, as when the tables were made
     h_list, angles = parse_numbers("h", a.h), parse_numbers("angle", a.angle)
     rates = parse_numbers("rates", a.rates)
     print(f"lx_over_d: {a.lx:g}\nh_over_d: {a.h}\nangles_deg: {a.angle}\npackings: {a.packings}\n"
