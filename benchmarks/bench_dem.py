@@ -188,7 +188,8 @@ def step_split(sim, n_mobile, label, reps=400):
         c, pos, acc = carry
         f, t, shear, bshear, ns = ig.forces(pos, st.vel, st.omega, c, ch, law, jnp.zeros(2, pos.dtype))
         acc = acc + t + ns
-        return eqx.tree_at(lambda q: (getattr(q, hist), q.bshear), c, (shear, bshear)), nudge(pos, f[:, 0], f[:, 1]), acc
+        c = eqx.tree_at(lambda q: (getattr(q, hist), q.bshear), c, (shear, bshear))
+        return c, nudge(pos, f[:, 0], f[:, 1]), acc
 
     def k_step(s):
         return ig.verlet_step(s, ch, law, sim.protocol, tu)

@@ -132,8 +132,9 @@ class Contacts(eqx.Module):
     bi, bk: (P,) base pairs (mobile i, base k), pad N; bshear: (P,); ref_pos: (N, 2)
     positions at the last rebuild; overflow: sticky flag; base_need: the most base pairs any
     rebuild found (int32, running max), half_need: the smallest K whose half width holds the
-    most half or reverse slots any row needed (running max), so that an overflow grows only what is needed (jax-md's error code says
-    which of its buffers overflowed: see :func:`grown_capacities`).
+    most half or reverse slots any row needed (running max), so that an overflow grows only
+    what is needed (jax-md's error code says which of its buffers overflowed: see
+    :func:`grown_capacities`).
     """
 
     nbrs: partition.NeighborList
@@ -438,5 +439,6 @@ def capacities(contacts: Contacts) -> tuple[int, int, int]:
             int(contacts.nbrs.cell_list_capacity))
 
 
-__all__ = ["Contacts", "allocate", "half_tables", "half_width", "rebuild", "match_dense", "match_sparse", "base_candidates",
-           "displacement_periodic_x", "grain_neighbor_fns", "capacities", "grown_capacities", "dense_capacities"]
+__all__ = ["Contacts", "allocate", "half_tables", "half_width", "rebuild", "match_dense", "match_sparse",
+           "base_candidates", "displacement_periodic_x", "grain_neighbor_fns", "capacities", "grown_capacities",
+           "dense_capacities"]
