@@ -26,6 +26,7 @@ Table columns (angles.csv, sweep.csv, result.json): ``protocol`` (start/stop/ste
 from __future__ import annotations
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -137,6 +138,13 @@ class Protocol(eqx.Module):
         return dict(protocol=kind, rate_deg_s=rate, u_t_m_s=u if np.isfinite(u) else None,
                     theta0_deg=float(np.rad2deg(float(np.asarray(self.theta0).reshape(-1)[0]))))
 
+    def at_start(self) -> Protocol:
+        """The constant angle at this protocol's initial angle (the very same theta0 leaf):
+        the steady pre-flow of a stop ramp."""
+        return eqx.tree_at(lambda p: (p.theta_dot, p.u_threshold, p.is_stop, p.hold), self,
+                           (jnp.zeros_like(self.theta_dot), jnp.full_like(self.u_threshold, jnp.inf),
+                            jnp.zeros_like(self.is_stop), jnp.zeros_like(self.hold)))
+
     def in_time_unit(self, time_unit) -> Protocol:
         """The same protocol with time measured in ``time_unit`` seconds (solver units)."""
         return eqx.tree_at(lambda p: p.theta_dot, self, self.theta_dot * time_unit)
@@ -214,8 +222,6 @@ def first_detection(protocol: Protocol, t, u_top, window_s=DETECT_WINDOW_S):
     ((B,) int, -1 where never), and the windowed u_top (same shape as u_top).
     """
     u = running_mean(u_top, t, window_s)
-    import jax
-
     p = jax.tree_util.tree_map(lambda a: np.asarray(a, dtype=np.float64)[None, :] if u.ndim == 2
                                else np.asarray(a, dtype=np.float64), protocol)
     hit = np.asarray(p.detected(u))

@@ -66,3 +66,9 @@ def test_first_detection_on_sampled_series():
     prot = Protocol.from_columns(["start", "stop"], [1.0, 1.0], [0.5, 1e-3], [8.0, 24.0])
     first, _ = first_detection(prot, t, np.stack([u, 0.3 - 0.3 * t], 1), window_s=0.0)
     assert first.tolist() == [-1, 100]
+
+
+def test_at_start_holds_the_initial_angle():
+    p = Protocol.stop(5.0, 7e-4, 25.0).at_start()
+    np.testing.assert_allclose(np.rad2deg(np.asarray(p.theta(np.array([0.0, 3.0])))), [25.0, 25.0], rtol=1e-12)
+    assert p.columns()["protocol"] == "steady" and not bool(p.detected(-1.0))

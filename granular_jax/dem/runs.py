@@ -482,13 +482,6 @@ def _run_stages(protocol: Protocol, preflow_s: float = 0.0) -> list[str]:
     return (["preflow"] if kind == "stop" and preflow_s > 0 else []) + ["ramp"]
 
 
-def _at_start_angle(protocol: Protocol) -> Protocol:
-    """The constant-angle protocol at ``protocol``'s initial angle (the very same theta0)."""
-    return eqx.tree_at(lambda p: (p.theta_dot, p.u_threshold, p.is_stop, p.hold), protocol,
-                       (jnp.zeros_like(protocol.theta_dot), jnp.full_like(protocol.u_threshold, jnp.inf),
-                        jnp.zeros_like(protocol.is_stop), jnp.zeros_like(protocol.hold)))
-
-
 def run_protocol(sim: Sim, protocol: Protocol, duration_s: float, *, preflow_s: float = 0.0,
                  steady_window_s: float = 0.0, preflow_min_s: float = 0.0, window_s: float = DETECT_WINDOW_S,
                  steady_tol=STEADY_TOL, u_flow=U_FLOW, resume: dict | None = None,
@@ -527,7 +520,7 @@ def run_protocol(sim: Sim, protocol: Protocol, duration_s: float, *, preflow_s: 
     out = {}
     for i in range(first, len(stages)):
         name = stages[i]
-        stage_protocol = _at_start_angle(protocol) if name == "preflow" else protocol
+        stage_protocol = protocol.at_start() if name == "preflow" else protocol
         resumed = resume is not None and i == first
         sim.stage = i
         if resumed:
