@@ -24,7 +24,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from ._checks import check_choice, check_nonnegative, check_positive, check_range
 from .continuum.ramps import SolverOptions, threshold_angle
 from .params import Material, Rheology
-from .protocol import START_THETA0_DEG, STOP_THETA0_DEG, Protocol
+from .protocol import FIELDS, START_THETA0_DEG, STOP_THETA0_DEG, Protocol
 from .rheology import critical_thickness, critical_thickness_deg_reading, theta_start_qs, theta_stop_qs
 
 BATCH_FIELDS = ("h", "theta0", "theta_dot", "u_threshold", "is_stop", "mu_s", "beta")
@@ -32,7 +32,7 @@ BATCH_FIELDS = ("h", "theta0", "theta_dot", "u_threshold", "is_stop", "mu_s", "b
 
 def protocol_columns(protocol: Protocol) -> dict:
     """A batched protocol's leaves as solve_batch columns (numpy, SI)."""
-    return {k: np.asarray(getattr(protocol, k), dtype=float) for k in ("theta0", "theta_dot", "u_threshold", "is_stop")}
+    return {k: np.asarray(getattr(protocol, k), dtype=float) for k in FIELDS if k in BATCH_FIELDS}
 
 
 def _solve_local(cols, material: Material, options: SolverOptions, method: str):
