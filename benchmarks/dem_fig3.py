@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import itertools
 import math
 import os
 import sys
@@ -158,7 +159,7 @@ def main(argv=None):
         campaigns[h] = Stages(os.path.join(a.out, "state"), tag, tree, kv, a.quiet, total)
 
     def write_table():
-        """angles.csv from every ramp stage done so far (all thicknesses, rates)."""
+        """angles.csv from every ramp stage done so far; rows of other (h, rate) pairs already there are kept."""
         rows = []
         for h, sg in campaigns.items():
             for r in rates:
@@ -179,6 +180,11 @@ def main(argv=None):
                                          preflow_s_used=pre["flowed_s"] if kind == "stop" else math.nan,
                                          lx_over_d=a.lx, stiffness_scale=st.stiffness_scale,
                                          cpu_s=info["cpu_s"] + (sg["settle"][1]["cpu_s"] if kind == "start" else 0)))
+        if os.path.isfile(csv_path):  # keep the rows of thicknesses and rates this call does not run
+            ran = set(itertools.product(hs, rates))
+            with open(csv_path) as f:
+                kept = [r for r in csv.DictReader(f) if (float(r["h_over_d"]), float(r["rate_deg_s"])) not in ran]
+            rows = kept + rows
         if rows:
             write_angles(csv_path, rows)
 

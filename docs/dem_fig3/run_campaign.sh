@@ -3,13 +3,14 @@
 # pickled in docs/dem_fig3/state/ and committed, so a later session goes on where this one stopped).
 # Pinned to core ${CORE:-1} with one XLA thread. FROZEN=dir: import granular_jax (and run the
 # benchmark scripts) from there, a `git archive` of one commit, so that every stage is made by
-# the same code while the working tree changes.
+# the same code while the working tree changes (FROZEN/COMMIT names it).
 set -e
 cd "$(dirname "$0")/../.."
 SRC=.
 [ -n "$FROZEN" ] && export PYTHONPATH="$FROZEN" && SRC="$FROZEN"
-for job in "--rates 10 --h 10,20,30,40"; do
-  echo "== $job  $(date -u +%FT%TZ)"
+# Jobs in order (done: "--rates 10 --h 10,20"); each job's rows join angles.csv beside the others.
+for job in "--rates 1 --h 10" "--rates 10 --h 30" "--rates 10 --h 40" "--rates 1 --h 20"; do
+  echo "== $job  $(date -u +%FT%TZ)  code: $(cat "$SRC/COMMIT" 2>/dev/null || git rev-parse --short HEAD)"
   taskset -c "${CORE:-1}" env XLA_FLAGS="--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1" \
     python "$SRC/benchmarks/dem_fig3.py" --out docs/dem_fig3 --packings 4 --lx 40 --float32 $job
 done
