@@ -10,6 +10,16 @@ Three losses, each a vector of residuals r (the loss is 0.5 sum r^2), combinable
    solution of eqs 1-5 saved at the same times, differentiated through the solve with
    ``diffrax.RecursiveCheckpointAdjoint``.
 
+``model="nonlocal"`` (:func:`calibrate`) fits the nonlocal granular fluidity rheology
+(:class:`granular_jax.rheology.Nonlocal`: mu_s, beta and, unless fixed, the amplitude A; t0 and
+g_min fixed) with the same losses: transient, the NGF (u, g) solve of the same ramp; steady, u_top
+of the discrete steady NGF flow (:func:`granular_jax.continuum.model.nonlocal_steady_state`, on the
+``options.n_cells`` grid: it departs from eq 6 near h_stop(theta) and is 0 below it); local, the
+same mu_s + beta I (the homogeneous steady state of the fluidity equation: it does not involve A,
+so A needs steady or transient data). Every fit carries chi^2 = sum r^2 and an information
+criterion (:attr:`FitResult.aic`, :attr:`FitResult.bic`), so a local and a nonlocal fit of the
+same data say whether A is needed (the lower one wins).
+
 The fitting core (:func:`least_squares`) works on log-parameters z = log p (so p > 0), takes
 one jitted step per iteration (residuals and Jacobian by autodiff, direction, optax update),
 and reports standard errors from the Gauss-Newton covariance at the optimum,
@@ -18,6 +28,12 @@ The default direction is Levenberg-Marquardt, delta = (J^T J + lam diag J^T J)^{
 applied through an optax chain (step clipping + sgd(1)), so a fit takes a handful of
 evaluations; ``optimizer=optax.adam(...)`` gives plain gradient descent on J^T r instead.
 The same core fits the start/stop angles of :mod:`granular_jax.debias`.
+
+Information criteria (Gaussian residuals, constants common to every model on the same data
+dropped, so only differences mean anything): with ``absolute_sigma`` (the sigma_i are the true
+errors) AIC = chi^2 + 2 k, BIC = chi^2 + k ln m; otherwise (the default: the sigma_i are weights
+and the error scale is estimated from the residuals, as the standard errors are)
+AIC = m ln(chi^2 / m) + 2 k, BIC = m ln(chi^2 / m) + k ln m (k fitted parameters, m residuals).
 
 Forward mode (jacfwd, ``diffrax.ForwardMode``) was measured here: through
 ``threshold_angle`` it gave d theta_start / d mu_s of 60-80 deg for h = 80-120 d where central
@@ -39,13 +55,15 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from .continuum.model import NonlocalArgs, nonlocal_steady_state
 from .continuum.ramps import SolverOptions, surface_velocity
 from .params import Material, Rheology
 from .protocol import Protocol
-from .rheology import _steady_surface_velocity
+from .rheology import Nonlocal, _steady_surface_velocity
 
-PARAM_NAMES = ("mu_s", "beta", "phi")
+PARAM_NAMES = ("mu_s", "beta", "phi", "A")
 LOSSES = ("local", "steady", "transient")
+MODELS = ("local", "nonlocal")
 
 
 # ----------------------------------------------------------------------------- fitting core
@@ -88,9 +106,12 @@ class FitResult:
     warnings: list
     history: np.ndarray
     fixed: dict = dataclasses.field(default_factory=dict)
+    absolute_sigma: bool = False
+    model: str = "local"
+    nonlocal_rheology: Nonlocal | None = None  # the NGF t0, g_min (and A where not fitted)
 
     def __getattr__(self, name):
-        if name in ("mu_s", "beta", "phi"):
+        if name in PARAM_NAMES:
             d = self.__dict__
             if name in d.get("values", {}):
                 return d["values"][name]
@@ -102,7 +123,33 @@ class FitResult:
 
     @property
     def rheology(self) -> Rheology:
+        """The fitted rheology: :class:`Rheology`, or :class:`Nonlocal` for ``model="nonlocal"``."""
+        if self.model == "nonlocal":
+            ngf = self.nonlocal_rheology or Nonlocal()
+            A = self.values.get("A", self.fixed.get("A", float(ngf.A)))
+            return Nonlocal(mu_s=self.mu_s, beta=self.beta, A=A, t0=ngf.t0, g_min=ngf.g_min)
         return Rheology(mu_s=self.mu_s, beta=self.beta)
+
+    @property
+    def chi2(self) -> float:
+        """sum r_i^2 of the weighted residuals at the optimum (= 2 loss)."""
+        return float(np.sum(np.asarray(self.residuals) ** 2))
+
+    def _ic(self, penalty: float) -> float:
+        m = int(self.n_points)
+        if self.absolute_sigma:
+            return self.chi2 + penalty
+        return m * math.log(max(self.chi2, 1e-300) / m) + penalty
+
+    @property
+    def aic(self) -> float:
+        """AIC: chi^2 + 2 k with ``absolute_sigma``, else m ln(chi^2 / m) + 2 k (module docstring)."""
+        return self._ic(2.0 * len(self.names))
+
+    @property
+    def bic(self) -> float:
+        """BIC: chi^2 + k ln m with ``absolute_sigma``, else m ln(chi^2 / m) + k ln m."""
+        return self._ic(len(self.names) * math.log(self.n_points))
 
     def summary(self) -> dict:
         out = {}
@@ -110,7 +157,12 @@ class FitResult:
             out[k] = self.values[k]
             out[f"{k}_stderr"] = self.stderr[k]
         out.update(loss=self.loss, iterations=self.iterations, converged=self.converged, n_points=self.n_points,
-                   warnings=list(self.warnings))
+                   warnings=list(self.warnings), model=self.model, chi2=self.chi2, aic=self.aic, bic=self.bic,
+                   information_criterion="chi2 + penalty (absolute sigma)" if self.absolute_sigma else
+                   "m ln(chi2 / m) + penalty (error scale estimated)")
+        if self.model == "nonlocal":
+            r = self.rheology
+            out.update(A=float(r.A), t0=float(r.t0), g_min=float(r.g_min), A_fitted="A" in self.names)
         return out
 
 
@@ -251,7 +303,9 @@ def least_squares(
             prev = loss
     if not lm:  # the last trial point is the current iterate: evaluate it once more
         state, _, _ = _make_step(state._replace(loss=inf), terms, names, fixed, opt, True)
-    return _finish(state, names, fixed, m, it, converged, np.asarray(history), absolute_sigma)
+    res = _finish(state, names, fixed, m, it, converged, np.asarray(history), absolute_sigma)
+    res.absolute_sigma = bool(absolute_sigma)
+    return res
 
 
 def evaluate(terms, params: dict, fit=("mu_s", "beta")):
@@ -354,10 +408,13 @@ def _steady_fn(params, data):
     return (u - data["u"]) / data["sigma"]
 
 
-def steady_term(angle_deg, h_m, u_top_m_s, d_m, phi, sigma=None, g=9.81) -> Term:
+def steady_term(angle_deg, h_m, u_top_m_s, d_m, phi, sigma=None, g=9.81, ngf: Nonlocal | None = None,
+                n_cells: int = 32) -> Term:
     """Steady loss: r_i = (u_6(theta_i, h_i; d_i, phi_i) - u_top_i) / sigma_i.
 
     sigma_i [m/s]: the given spread where finite and > 0, else |u_top_i| (relative residual).
+    ngf: the NGF rheology (its t0, g_min; A where not fitted): u_6 is then the steady NGF u_top on
+    ``n_cells`` cells (:func:`nonlocal_steady_model`); None: eq 6.
     """
     u = jnp.asarray(u_top_m_s, dtype=float)
     if sigma is None:
@@ -370,7 +427,39 @@ def steady_term(angle_deg, h_m, u_top_m_s, d_m, phi, sigma=None, g=9.81) -> Term
                 d=jnp.broadcast_to(jnp.asarray(d_m, dtype=float), shape),
                 phi=jnp.broadcast_to(jnp.asarray(phi, dtype=float), shape), u=u, sigma=sig,
                 g=jnp.broadcast_to(jnp.asarray(g, dtype=float), shape))
+    if ngf is not None:
+        return Term(_SteadyNonlocalFn(int(n_cells), ngf), data, False, "steady")
     return Term(_steady_fn, data, False, "steady")
+
+
+class _SteadyNonlocalFn(eqx.Module):
+    """Steady loss of the NGF model: u_top of the discrete steady NGF flow at each row (vmapped)."""
+
+    n_cells: int = eqx.field(static=True)
+    ngf: Nonlocal = eqx.field(static=True)
+
+    def __call__(self, params, data):
+        u = nonlocal_steady_model(params, data["theta"], data["h"], data["d"], data["phi"], data["g"], self.ngf,
+                                  self.n_cells)
+        return (u - data["u"]) / data["sigma"]
+
+
+def nonlocal_steady_model(params, theta, h, d, phi, g=9.81, ngf: Nonlocal = Nonlocal(), n_cells: int = 32):
+    """u_top [m/s] of the steady NGF flow (:func:`~granular_jax.continuum.model.nonlocal_steady_state`)
+    for arrays theta [rad], h [m], d [m], phi (per row); 0 where h <= h_stop(theta). params: mu_s,
+    beta and optionally A, phi (else ``ngf.A`` and the rows' phi). Unchecked, as :func:`steady_model`."""
+
+    def one(th, h_, d_, phi_, g_):
+        ts = jnp.sqrt(d_ / g_)
+        zero = jnp.zeros((), dtype=float)
+        prot = Protocol(theta0=zero, theta_dot=zero, u_threshold=zero + jnp.inf, is_stop=zero, hold=zero)
+        args = NonlocalArgs(H=h_ / d_, mu_s=params["mu_s"], beta=params["beta"], phi=params.get("phi", phi_),
+                            protocol=prot, A=params.get("A", jnp.asarray(ngf.A, dtype=float)),
+                            T0=jnp.asarray(ngf.t0, dtype=float) / ts, g_min=jnp.asarray(ngf.g_min, dtype=float) * ts)
+        u, _, _ = nonlocal_steady_state(th, args, n_cells)
+        return u[-1] * jnp.sqrt(g_ * d_)
+
+    return jax.vmap(one)(theta, h, d, phi, g)
 
 
 def steady_guess(angle_deg, h_m, u_top_m_s, d_m, phi, g=9.81) -> dict:
@@ -389,23 +478,33 @@ def steady_guess(angle_deg, h_m, u_top_m_s, d_m, phi, g=9.81) -> dict:
 # ----------------------------------------------------------------------------- transient loss
 
 
-def _transient_fn(params, row, options):
+def model_rheology(params, ngf: Nonlocal | None = None) -> Rheology:
+    """The rheology of a fit's parameters: :class:`Rheology` (ngf None) or :class:`Nonlocal` with
+    ngf's t0, g_min and its A unless A is fitted."""
+    if ngf is None:
+        return Rheology(mu_s=params["mu_s"], beta=params["beta"])
+    return Nonlocal(mu_s=params["mu_s"], beta=params["beta"], A=params.get("A", ngf.A), t0=ngf.t0, g_min=ngf.g_min)
+
+
+def _transient_fn(params, row, options, ngf=None):
     prot = Protocol.of(row)  # no threshold: the whole u_top(t) is compared
     mat = Material(rho=row["rho"], d=row["d"], phi=params.get("phi", row["phi"]), g=row["g"])
-    u = surface_velocity(row["t"], row["h"], prot, Rheology(mu_s=params["mu_s"], beta=params["beta"]), mat, options)
+    u = surface_velocity(row["t"], row["h"], prot, model_rheology(params, ngf), mat, options)
     return (u - row["u"]) / row["sigma"]
 
 
 class _TransientFn(eqx.Module):
     options: SolverOptions = eqx.field(static=True)
+    ngf: Nonlocal | None = eqx.field(static=True, default=None)
 
     def __call__(self, params, row):
-        return _transient_fn(params, row, self.options)
+        return _transient_fn(params, row, self.options, self.ngf)
 
 
 def transient_term(series, material: Material = Material(), options: SolverOptions = SolverOptions(),
-                   max_points: int = 64) -> Term:
-    """Transient loss over ramps: r = (u_PDE(t_k) - u_top(t_k)) / sigma.
+                   max_points: int = 64, ngf: Nonlocal | None = None) -> Term:
+    """Transient loss over ramps: r = (u_PDE(t_k) - u_top(t_k)) / sigma (ngf: the NGF rheology's
+    (u, g) solve, its t0 and g_min kept; None: mu(I)).
 
     series: list of dicts with ``t_s`` (K,) [s] since the ramp began, ``u_top_m_s`` (K,),
     ``h_m``, ``protocol`` ("start"/"stop"), ``rate_deg_s`` (> 0), optional ``theta0_deg``,
@@ -434,7 +533,7 @@ def transient_term(series, material: Material = Material(), options: SolverOptio
                          phi=float(s.get("phi", material.phi)), rho=float(material.rho), g=float(material.g),
                          sigma=sig))
     data = {k: jnp.asarray(np.stack([r[k] for r in rows])) for k in rows[0]}
-    return Term(_TransientFn(options), data, True, "transient")
+    return Term(_TransientFn(options, ngf), data, True, "transient")
 
 
 # ----------------------------------------------------------------------------- one call
@@ -445,37 +544,65 @@ def calibrate(
     local: dict | None = None,
     steady: dict | None = None,
     transient: list | None = None,
-    fit=("mu_s", "beta"),
+    fit=None,
     x0: dict | None = None,
     material: Material = Material(),
     options: SolverOptions = SolverOptions(),
+    model: str = "local",
+    nonlocal_rheology: Nonlocal = Nonlocal(),
     **kwargs,
 ) -> FitResult:
-    """Fit mu_s, beta (and phi if in ``fit``) to any combination of the three losses.
+    """Fit mu_s, beta (and phi, A if in ``fit``) to any combination of the three losses.
 
     local: dict(I=, mu=[, sigma=]); steady: dict(angle_deg=, h_m=, u_top_m_s=, d_m=, phi=
     [, sigma=]); transient: list of series for :func:`transient_term`. x0 default: linear
     least squares on the local points, else on the steady points, else the paper's values.
+
+    model: "local" (mu(I); fit default mu_s, beta) or "nonlocal" (NGF, :class:`Nonlocal`; fit
+    default mu_s, beta, A, A started from ``nonlocal_rheology.A``; ``fit=("mu_s", "beta")`` keeps
+    A fixed there; t0 and g_min are always kept). The steady NGF loss is solved on
+    ``options.n_cells`` cells. The result's ``aic`` / ``bic`` compare models on the same data.
+    kwargs go to :func:`least_squares` (``absolute_sigma=True`` when the sigmas are true errors).
     """
+    from ._checks import check_choice
+
+    check_choice("model", model, MODELS)
+    ngf = nonlocal_rheology.validate() if model == "nonlocal" else None
+    if fit is None:
+        fit = ("mu_s", "beta", "A") if ngf is not None else ("mu_s", "beta")
+    fit = tuple(fit)
+    if ngf is not None and "A" not in fit and x0 and "A" in x0:  # A fixed at the given value
+        ngf = dataclasses.replace(ngf, A=float(x0["A"])).validate()
     terms, guess = [], None
     for k in fit:
         if k not in PARAM_NAMES:
             raise ValueError(f"fit: unknown parameter {k!r} (one of {', '.join(PARAM_NAMES)})")
+    if "A" in fit and ngf is None:
+        raise ValueError("fit: A (the nonlocal amplitude) needs model='nonlocal'")
+    if "A" in fit and steady is None and not transient:
+        raise ValueError("fit: A is not constrained by the local loss (mu_s + beta I does not involve it): "
+                         "add steady or transient data, or fix A (fit=('mu_s', 'beta'))")
     if local is not None:
         terms.append(local_term(local["I"], local["mu"], local.get("sigma")))
         guess = local_guess(local["I"], local["mu"])
     if steady is not None:
         terms.append(steady_term(steady["angle_deg"], steady["h_m"], steady["u_top_m_s"], steady["d_m"],
-                                 steady["phi"], steady.get("sigma"), float(material.g)))
+                                 steady["phi"], steady.get("sigma"), float(material.g), ngf, options.n_cells))
         if guess is None:
             guess = steady_guess(steady["angle_deg"], steady["h_m"], steady["u_top_m_s"], steady["d_m"],
                                  steady["phi"], float(material.g))
     if transient:
-        terms.append(transient_term(transient, material, options))
+        terms.append(transient_term(transient, material, options, ngf=ngf))
     if not terms:
         raise ValueError("no loss: give local, steady and/or transient data")
     start = dict(mu_s=0.274, beta=0.93, phi=float(material.phi))
+    if ngf is not None:
+        start["A"] = float(ngf.A)
     start.update(guess or {})
     start.update(x0 or {})
     fixed = dict(phi=float(material.phi)) if "phi" in fit else {}
-    return least_squares(terms, start, fit, fixed, **kwargs)
+    res = least_squares(terms, start, fit, fixed, **kwargs)
+    if ngf is not None:
+        res.model = "nonlocal"
+        res.nonlocal_rheology = ngf
+    return res

@@ -148,3 +148,58 @@ def test_debias_bad_input(tmp_path, capsys, edit, message):
     err = capsys.readouterr().err.strip()
     assert message in err and len(err.splitlines()) == 1
     assert not (tmp_path / "deb").exists()
+
+
+def _ngf_runs(tmp_path):
+    """runs.csv of steady flows from the NGF model itself (A = 0.48; 8-20 d, 21-26 deg) with 2 % noise."""
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    from granular_jax.calibrate import nonlocal_steady_model
+    from granular_jax.rheology import Nonlocal
+
+    ang = np.repeat(np.arange(21.0, 27.0), 3)
+    hd = np.tile([8.0, 12.0, 20.0], 6)
+    m = ang.size
+    model = jax.jit(nonlocal_steady_model, static_argnums=(6, 7))
+    u = np.asarray(model(dict(mu_s=0.274, beta=0.93, A=0.48), np.deg2rad(ang), hd * 7.5e-4, np.full(m, 7.5e-4),
+                         np.full(m, 0.52), np.full(m, 9.81), Nonlocal(), 32))
+    u = u * (1 + 0.02 * np.random.default_rng(7).normal(size=m))
+    p = tmp_path / "runs_ngf.csv"
+    lines = ["run,angle_deg,h_over_d,d_m,u_top_m_s,u_top_std_m_s,phi,steady"]
+    lines += [f"{i},{a:g},{h:g},0.00075,{v:.10g},{0.02 * v:.10g},0.52,true"
+              for i, (a, h, v) in enumerate(zip(ang, hd, u))]
+    p.write_text("\n".join(lines) + "\n")
+    return str(p)
+
+
+def test_calibrate_rheology_both_reports_ic_and_prefers_ngf(tmp_path, capsys):
+    out = tmp_path / "cal"
+    rc = main(["calibrate", "--runs", _ngf_runs(tmp_path), "--loss", "steady", "--rheology", "both", "--A", "0.3",
+               "--out", str(out)])
+    assert rc == 0
+    cal = json.loads((out / "calibration.json").read_text())
+    assert cal["model"] == "local" and cal["preferred_by_bic"] == "nonlocal"  # the top level stays mu(I)
+    ngf, loc = cal["models"]["nonlocal"], cal["models"]["local"]
+    assert loc["mu_s"] == cal["mu_s"] and ngf["model"] == "nonlocal" and ngf["A_fitted"]
+    for k, v in (("mu_s", 0.274), ("beta", 0.93), ("A", 0.48)):
+        assert abs(ngf[k] - v) < 2.5 * ngf[f"{k}_stderr"], (k, ngf[k], ngf[f"{k}_stderr"])
+    assert loc["bic"] - ngf["bic"] > 10 and ngf["aic"] < loc["aic"]
+    assert (out / "calibration.png").exists()
+    text = capsys.readouterr().out
+    assert "nonlocal: mu_s = " in text and "A = 0.4" in text and "lower BIC: nonlocal" in text
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--rheology", "nonlocal", "--loss", "local", "--local", f"{DATA}/local.csv"], "loss local alone does not "
+     "constrain A"),
+    (["--rheology", "nonlocal", "--A", "0"], "A must be > 0 as the start of the fit"),
+    (["--rheology", "nonlocal", "--A", "-1", "--fix-A"], "A must be >= 0"),
+    (["--rheology", "nonlocal", "--t0", "-1"], "t0 must be >= 0"),
+    (["--rheology", "ngf"], "invalid choice"),
+])
+def test_calibrate_nonlocal_bad_input(tmp_path, capsys, extra, message):
+    assert main(["calibrate", "--runs", f"{DATA}/runs.csv", "--out", str(tmp_path / "cal"), *extra]) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1, err
+    assert not (tmp_path / "cal").exists()
