@@ -130,6 +130,120 @@ def _num(x) -> str:
     return repr(float(x))
 
 
+def _header(sim, pair: str = "hooke", skin: float | None = None, read: str | None = None) -> list[str]:
+    """The system part of a script: units, box and grains (``read_data`` of :data:`DATA`, or
+    ``read_restart`` of ``read``: positions, velocities and the contact springs, which LAMMPS
+    keeps in restart files), groups, neighbour lists, contact law, integrator, and the
+    computes of u_top (our surface definition), kinetic energies and contacts."""
+    check_choice("pair", pair, PAIR_STYLES)
+    law, ch = sim.law, sim.chute
+    dt = float(np.asarray(law.dt))
+    nb = max(1, int(round(ch.lx / SURFACE_BIN)))
+    skin = float(sim.skin if skin is None else skin)
+    kn, kt, gn, mu = (float(np.asarray(getattr(law, k))) for k in ("k_n", "k_t", "gamma_n", "mu_p"))
+    if float(np.asarray(law.gamma_t)) != 0.0:
+        raise ValueError("lammps export: gamma_t must be 0 (Appendix A); got "
+                         f"{float(np.asarray(law.gamma_t)):g}")
+    if pair == "granular":
+        pair_lines = ["pair_style granular",
+                      f"pair_coeff * * hooke {_num(kn)} {_num(gn)} tangential linear_history {_num(kt)} 0.0 "
+                      f"{_num(mu)} damping mass_velocity"]
+    else:
+        pair_lines = [f"pair_style gran/hooke/history {_num(kn)} {_num(kt)} {_num(gn)} 0.0 {_num(mu)} 0",
+                      "pair_coeff * *"]
+    if read is not None:  # the restart holds the box, grains, springs, pair style and groups
+        start = ["processors * 1 1", f"read_restart {read}"]
+        pair_lines = []
+    else:  # MPI: slabs along the flow (x); a split in z would cut the layer
+        start = ["atom_style sphere", "boundary p m p", "processors * 1 1", f"read_data {DATA}"]
+    return ["units lj", "dimension 2", *start[:-1], "comm_modify vel yes", *start[-1:],
+            "group mobile type 1", "group base type 2",
+            f"neighbor {_num(skin)} bin", "neigh_modify delay 0 every 1 check yes exclude type 2 2", *pair_lines,
+            f"timestep {_num(dt)}",
+            "fix freeze base freeze", "fix integrate mobile nve/sphere", "fix twod all enforce2d",
+            # theta(t) of the current stage: t = step dt (the step counter restarts at each stage)
+            f"variable t equal step*{_num(dt)}",
+            "compute ke mobile ke", "compute erot mobile erotate/sphere", "compute zmax mobile reduce max y",
+            "compute nc all contact/atom", "compute ncsum all reduce sum c_nc",
+            "variable ncontacts equal c_ncsum/2",
+            # u_top: x bins, the local top, surface grains, mean over occupied bins
+            "variable top atom y+radius",
+            f"compute xbin mobile chunk/atom bin/1d x 0.0 {_num(ch.lx / nb)} units box pbc yes nchunk once "
+            f"bound x 0.0 {_num(ch.lx)}",
+            "compute topc mobile reduce/chunk xbin max v_top",
+            "compute topa mobile chunk/spread/atom xbin c_topc",
+            f"variable surf atom v_top>=(c_topa-{_num(SURFACE_DEPTH)})",
+            "variable svx atom v_surf*vx",
+            "compute bnum mobile reduce/chunk xbin sum v_svx", "compute bcnt mobile reduce/chunk xbin sum v_surf",
+            # (this LAMMPS cannot nest vector-style variables: an empty bin has num = 0, so ubin = 0 there)
+            "variable ubin vector c_bnum/(c_bcnt+(c_bcnt==0))", "variable occ vector c_bcnt>0",
+            "variable usum equal sum(v_ubin)", "variable nocc equal sum(v_occ)",
+            "variable utop equal v_usum/(v_nocc+(v_nocc==0))"]
+
+
+def _stage(name: str, theta0: float, theta_dot: float, steps: int, *, dt: float, sample_every: int, m_window: int,
+           detect: tuple | None = None, steady: dict | None = None, trace_every: int = 0,
+           snapshot: tuple | None = None, restart_every: int = 0, after=()) -> list[str]:
+    """One stage: theta = theta0 + theta_dot t [rad, rad per internal time unit] for at most
+    ``steps`` steps, u_top sampled every ``sample_every`` steps into ``series_<name>.txt``
+    with its trailing mean over ``m_window`` samples. ``detect`` = (u_threshold [internal],
+    is_stop): ``fix halt`` at the detection or past THETA_LIMIT_DEG. ``steady``: halt when
+    the steadiness test of :func:`granular_jax.dem.runs.trailing_steady` passes, evaluated
+    inside LAMMPS every ``check`` steps from trailing means (dict m = window samples, tol,
+    u_flow [internal], t_min [internal time], check [steps]). ``snapshot`` = (every, first,
+    atoms file stem, contacts file stem); ``restart_every``: ``restart_<name>.*`` files."""
+    out = [f"# ---- stage {name}", "reset_timestep 0",
+           f"variable theta equal {_num(theta0)}+{_num(theta_dot)}*v_t",
+           "variable gx equal sin(v_theta)", "variable gy equal -cos(v_theta)",
+           "fix grav mobile gravity 1.0 vector v_gx v_gy 0.0",
+           "thermo_style custom step v_t v_theta v_utop c_ke", "thermo_modify norm no flush yes",
+           f"thermo {max(sample_every, 1000)}",
+           f"fix uwin all ave/time {sample_every} 1 {sample_every} v_utop ave window {m_window}",
+           f"fix series all ave/time {sample_every} 1 {sample_every} v_t v_theta v_utop f_uwin c_ke c_erot "
+           f"c_zmax v_ncontacts file {SERIES.format(stage=name)} format \" %.17g\""]
+    fixes = ["grav", "uwin", "series"]
+    dumps = []
+    if restart_every > 0:
+        out.append(f"restart {int(restart_every)} restart_{name}.*")
+    if detect is not None:
+        thr, is_stop = detect
+        cond = f"f_uwin<={_num(thr)}" if is_stop else f"f_uwin>={_num(thr)}"
+        out += [f"variable done equal ({cond})||(abs(v_theta)>{_num(math.radians(THETA_LIMIT_DEG))})",
+                f"fix halt all halt {sample_every} v_done > 0.5 error continue"]
+        fixes.append("halt")
+    if steady is not None:
+        m = max(2, int(steady["m"]))
+        h, q = m // 2, max(1, m // 4)
+        se = sample_every
+        out += [f"fix sw{k} all ave/time {se} 1 {se} v_utop ave window {w}"
+                for k, w in (("w", m), ("h", h), ("q", q), ("p", 2 * m))]
+        out += [f"variable sfirst equal ({m}*f_sww-{h}*f_swh)/{m - h}",  # mean of the first half of the window
+                "variable sprev equal 2*f_swp-f_sww",  # mean of the window before it
+                "variable sden equal ternary(abs(f_sww)>1e-12,abs(f_sww),1e-12)",
+                f"variable sok equal (abs(f_swh-v_sfirst)/v_sden<{_num(steady['tol'])})&&"
+                f"(abs(f_sww-v_sprev)/v_sden<{_num(steady['tol'])})&&(f_swq>{_num(steady['u_flow'])})&&"
+                f"(v_t>={_num(steady['t_min'])})",
+                f"fix shalt all halt {int(steady['check'])} v_sok > 0.5 error continue"]
+        fixes += ["sww", "swh", "swq", "swp", "shalt"]
+    if trace_every > 0:
+        out += _dumps("trace", "contacts", trace_every, 0)
+        dumps += ["trace", "contacts"]
+    if snapshot is not None:
+        every, first, a, c = snapshot
+        out += _dumps(a, c, every, first)
+        dumps += [a, c]
+    out += [f"run {int(steps)}"]
+    out += [f"unfix {f}" for f in fixes] + [f"undump {x}" for x in dumps]
+    if restart_every > 0:
+        out.append("restart 0")
+    return out + list(after)
+
+
+def _window_samples(window_s: float, sample_every: int, dt_s: float) -> int:
+    """The samples within (t - window_s, t], as protocol.running_mean averages."""
+    return max(1, int(math.ceil(float(window_s) / (sample_every * dt_s) - 1e-9)))
+
+
 def input_script(sim, protocol: Protocol, duration_s: float, *, preflow_s: float = 0.0,
                  window_s: float = DETECT_WINDOW_S, sample_every: int = 100, pair: str = "hooke",
                  restart_every: int = 0, trace_every: int = 0, snapshot_every: int = 0, snapshot_from_s: float = 0.0,
@@ -144,10 +258,12 @@ def input_script(sim, protocol: Protocol, duration_s: float, *, preflow_s: float
     per-atom (x, y, v, omega, f) and per-contact dumps (``trace.dump``, ``contacts.dump``)
     every that many steps (trajectory checks); ``snapshot_every``: the same dumps for the
     profiles of a steady run from ``snapshot_from_s`` on (``snap.dump``, ``snapc.dump``).
+    ``restart_every``: restart files ``restart_<stage>.<step>`` (positions, velocities and
+    springs) every that many steps of a stage, and ``final.restart`` at the end.
     """
     _single(sim)
     check_choice("pair", pair, PAIR_STYLES)
-    law, ch, units = sim.law, sim.chute, sim.units
+    law, units = sim.law, sim.units
     p = {k: float(np.asarray(getattr(protocol, k)).reshape(-1)[0]) for k in ("theta0", "theta_dot", "u_threshold",
                                                                          "is_stop")}
     dt = float(np.asarray(law.dt))
@@ -155,82 +271,21 @@ def input_script(sim, protocol: Protocol, duration_s: float, *, preflow_s: float
     n_run = int(math.ceil(float(duration_s) / (dt * units.time) - 1e-9))
     n_pre = int(math.ceil(float(preflow_s) / (dt * units.time) - 1e-9)) if kind == "stop" else 0
     sample_every = max(1, int(sample_every))
-    # the samples within (t - window_s, t], as protocol.running_mean averages
-    m_window = max(1, int(math.ceil(float(window_s) / (sample_every * dt * units.time) - 1e-9)))
-    nb = max(1, int(round(ch.lx / SURFACE_BIN)))
-    skin = float(sim.skin if skin is None else skin)
-    kn, kt, gn, mu = (float(np.asarray(getattr(law, k))) for k in ("k_n", "k_t", "gamma_n", "mu_p"))
-    if float(np.asarray(law.gamma_t)) != 0.0:
-        raise ValueError("lammps export: gamma_t must be 0 (Appendix A); got "
-                         f"{float(np.asarray(law.gamma_t)):g}")
-    if pair == "granular":
-        pair_lines = ["pair_style granular",
-                      f"pair_coeff * * hooke {_num(kn)} {_num(gn)} tangential linear_history {_num(kt)} 0.0 "
-                      f"{_num(mu)} damping mass_velocity"]
-    else:
-        pair_lines = [f"pair_style gran/hooke/history {_num(kn)} {_num(kt)} {_num(gn)} 0.0 {_num(mu)} 0",
-                      "pair_coeff * *"]
+    m_window = _window_samples(window_s, sample_every, dt * units.time)
     tu = units.time
-    uvel = units.velocity
     L = [f"# granular_jax -> LAMMPS: {kind} run, theta0 = {math.degrees(p['theta0']):.6g} deg, "
          f"rate = {math.degrees(abs(p['theta_dot'])):.6g} deg/s, {n_pre} pre-flow + at most {n_run} steps",
-         "units lj", "dimension 2", "atom_style sphere", "boundary p m p", "comm_modify vel yes",
-         "processors * 1 1",  # MPI: slabs along the flow (x); a split in z would cut the layer
-         f"read_data {DATA}", "group mobile type 1", "group base type 2",
-         f"neighbor {_num(skin)} bin", "neigh_modify delay 0 every 1 check yes exclude type 2 2", *pair_lines,
-         f"timestep {_num(dt)}",
-         "fix freeze base freeze", "fix integrate mobile nve/sphere", "fix twod all enforce2d",
-         # theta(t) of the current stage: t = step dt (the step counter restarts at each stage)
-         f"variable t equal step*{_num(dt)}",
-         "compute ke mobile ke", "compute erot mobile erotate/sphere", "compute zmax mobile reduce max y",
-         "compute nc all contact/atom", "compute ncsum all reduce sum c_nc",
-         "variable ncontacts equal c_ncsum/2",
-         # u_top: x bins, the local top, surface grains, mean over occupied bins
-         "variable top atom y+radius",
-         f"compute xbin mobile chunk/atom bin/1d x 0.0 {_num(ch.lx / nb)} units box pbc yes nchunk once "
-         f"bound x 0.0 {_num(ch.lx)}",
-         "compute topc mobile reduce/chunk xbin max v_top",
-         "compute topa mobile chunk/spread/atom xbin c_topc",
-         f"variable surf atom v_top>=(c_topa-{_num(SURFACE_DEPTH)})",
-         "variable svx atom v_surf*vx",
-         "compute bnum mobile reduce/chunk xbin sum v_svx", "compute bcnt mobile reduce/chunk xbin sum v_surf",
-         # (this LAMMPS cannot nest vector-style variables: an empty bin has num = 0, so ubin = 0 there)
-         "variable ubin vector c_bnum/(c_bcnt+(c_bcnt==0))", "variable occ vector c_bcnt>0",
-         "variable usum equal sum(v_ubin)", "variable nocc equal sum(v_occ)",
-         "variable utop equal v_usum/(v_nocc+(v_nocc==0))"]
-    if restart_every > 0:
-        L.append(f"restart {int(restart_every)} restart.*")
-
-    def stage(name, theta_dot, steps, detect):
-        out = [f"# ---- stage {name}", "reset_timestep 0",
-               f"variable theta equal {_num(p['theta0'])}+{_num(theta_dot * tu)}*v_t",
-               "variable gx equal sin(v_theta)", "variable gy equal -cos(v_theta)",
-               "fix grav mobile gravity 1.0 vector v_gx v_gy 0.0",
-               "thermo_style custom step v_t v_theta v_utop c_ke", "thermo_modify norm no flush yes",
-               f"thermo {max(sample_every, 1000)}",
-               f"fix uwin all ave/time {sample_every} 1 {sample_every} v_utop ave window {m_window}",
-               f"fix series all ave/time {sample_every} 1 {sample_every} v_t v_theta v_utop f_uwin c_ke c_erot "
-               f"c_zmax v_ncontacts file {SERIES.format(stage=name)} format \" %.17g\""]
-        if detect:
-            thr = _num(p["u_threshold"] / uvel)
-            cond = f"f_uwin<={thr}" if p["is_stop"] > 0.5 else f"f_uwin>={thr}"
-            out += [f"variable done equal ({cond})||(abs(v_theta)>{_num(math.radians(THETA_LIMIT_DEG))})",
-                    f"fix halt all halt {sample_every} v_done > 0.5 error continue"]
-        if trace_every > 0 and name == "run":
-            out += _dumps("trace", "contacts", trace_every, 0)
-        if snapshot_every > 0 and name == "run":
-            out += _dumps("snap", "snapc", snapshot_every,
-                          int(math.ceil(float(snapshot_from_s) / (dt * tu) / snapshot_every)) * snapshot_every)
-        out += [f"run {steps}"]
-        out += ["unfix grav", "unfix uwin", "unfix series"] + (["unfix halt"] if detect else [])
-        if (trace_every > 0 or snapshot_every > 0) and name == "run":
-            out += [f"undump {x}" for x in (("trace", "contacts") if trace_every > 0 else ())
-                    + (("snap", "snapc") if snapshot_every > 0 else ())]
-        return out
-
+         *_header(sim, pair, skin)]
+    kw = dict(dt=dt, sample_every=sample_every, m_window=m_window, restart_every=restart_every)
     if n_pre > 0:
-        L += stage("preflow", 0.0, n_pre, False)
-    L += stage("run", p["theta_dot"], n_run, kind != "steady")
+        L += _stage("preflow", p["theta0"], 0.0, n_pre, **kw)
+    snap = None
+    if snapshot_every > 0:
+        first = int(math.ceil(float(snapshot_from_s) / (dt * tu) / snapshot_every)) * snapshot_every
+        snap = (snapshot_every, first, "snap", "snapc")
+    detect = (p["u_threshold"] / units.velocity, p["is_stop"] > 0.5) if kind != "steady" else None
+    L += _stage("run", p["theta0"], p["theta_dot"] * tu, n_run, detect=detect, trace_every=trace_every,
+                snapshot=snap, **kw)
     L += ["write_restart final.restart", 'print "granular_jax: done at step $(step)"']
     return "\n".join(L) + "\n"
 
@@ -299,19 +354,28 @@ def export(sim_or_path, out: str, protocol: Protocol, duration_s: float, *, pref
         with open(tmp, "w") as f:
             f.write(script)
     atomic_write(os.path.join(out, INPUT), w)
+    desc = _describe(sim, protocol, duration_s, preflow_s=preflow_s if kind == "stop" else 0.0, window_s=window_s,
+                     sample_every=sample_every, pair=pair, steps_run=n_run, trace_every=trace_every,
+                     snapshot_every=snap_every, meta=meta)
+    write_json(os.path.join(out, EXPORT), desc)
+    return desc
+
+
+def _describe(sim, protocol: Protocol, duration_s: float, *, preflow_s: float, window_s: float, sample_every: int,
+              pair: str, steps_run: int, trace_every: int = 0, snapshot_every: int = 0, meta: dict | None = None,
+              **more) -> dict:
+    """The export description (export.json): what ``run`` and ``import_run`` read."""
     law = {k: float(np.asarray(getattr(sim.law, k))) for k in ("k_n", "k_t", "gamma_n", "gamma_t", "mu_p", "dt")}
-    desc = dict(format="granular_jax.lammps/1", protocol=protocol.columns(),
+    return dict(format="granular_jax.lammps/1", protocol=protocol.columns(),
                 protocol_leaves={k: float(np.asarray(getattr(protocol, k)).reshape(-1)[0])
                                  for k in ("theta0", "theta_dot", "u_threshold", "is_stop", "hold")},
-                duration_s=float(duration_s), preflow_s=float(preflow_s) if kind == "stop" else 0.0,
+                duration_s=float(duration_s), preflow_s=float(preflow_s),
                 window_s=float(window_s), sample_every=int(sample_every), pair=pair, law=law,
                 units=dict(length=sim.units.length, time=sim.units.time, mass=sim.units.mass),
                 n=sim.chute.n, n_base=sim.chute.n_base, lx=sim.chute.lx, lz=sim.chute.lz,
                 diameter=[float(x) for x in 2 * np.asarray(sim.chute.radius)],
-                steps_run=n_run, trace_every=int(trace_every), snapshot_every=snap_every,
-                fresh_springs=True, packing_meta=meta)
-    write_json(os.path.join(out, EXPORT), desc)
-    return desc
+                steps_run=int(steps_run), trace_every=int(trace_every), snapshot_every=int(snapshot_every),
+                fresh_springs=True, packing_meta=dict(meta or {}), **more)
 
 
 # ---------------------------------------------------------------------------------- run
@@ -320,7 +384,8 @@ def export(sim_or_path, out: str, protocol: Protocol, duration_s: float, *, pref
 _STEP = re.compile(r"^\s*(\d+)\s+[-+0-9.eE]+")
 
 
-def run(directory: str, np_: int = 1, *, progress: bool = True, omp_threads: int = 1, extra_args=()) -> str:
+def run(directory: str, np_: int = 1, *, progress: bool = True, omp_threads: int = 1, extra_args=(),
+        input: str = INPUT) -> str:
     """Run ``lmp -in in.lmp`` in ``directory`` (``mpiexec -n np_`` for np_ > 1), with a tqdm
     bar over the exported steps read from the thermo lines; returns the log path. Raises
     :class:`LammpsError` with LAMMPS's ERROR line if it fails."""
@@ -331,7 +396,8 @@ def run(directory: str, np_: int = 1, *, progress: bool = True, omp_threads: int
     if int(np_) < 1:
         raise ValueError(f"np must be >= 1, got {np_}")
     lmp = executable("lmp", "lammps")
-    cmd = [lmp, "-in", INPUT, "-log", "log.lammps", "-nocite"] + list(extra_args)
+    log = "log.lammps" if input == INPUT else f"log.{os.path.splitext(input)[0]}.lammps"
+    cmd = [lmp, "-in", input, "-log", log, "-nocite"] + list(extra_args)
     if int(np_) > 1:
         cmd = [executable("mpiexec", "mpich"), "-n", str(int(np_))] + cmd
     env = dict(os.environ, OMP_NUM_THREADS=str(int(omp_threads)))
@@ -355,7 +421,7 @@ def run(directory: str, np_: int = 1, *, progress: bool = True, omp_threads: int
     if rc != 0 or not any("granular_jax: done" in t for t in tail):
         err = next((t for t in tail if t.startswith("ERROR")), tail[-1] if tail else f"exit status {rc}")
         raise LammpsError(f"LAMMPS failed in {directory!r}: {err}")
-    return os.path.join(directory, "log.lammps")
+    return os.path.join(directory, log)
 
 
 # ---------------------------------------------------------------------------------- import
@@ -426,10 +492,13 @@ def frames_to_state(desc: dict, atoms: dict, contacts: dict | None):
     return pos, vel, omega, (i, j, ft)
 
 
-def sim_from_frame(desc: dict, atoms: dict, contacts: dict, protocol: Protocol | None = None, min_capacity=None):
+def sim_from_frame(desc: dict, atoms: dict, contacts: dict, protocol: Protocol | None = None, min_capacity=None,
+                   pad: tuple[int, int] | None = None):
     """A single-system Sim (float64) at a LAMMPS dump frame, its springs set from LAMMPS's
     tangential forces (s = f_t / k_t), so that :mod:`granular_jax.dem.measure` evaluates
-    LAMMPS's state with the same contact law (the measurement of ``dem run``)."""
+    LAMMPS's state with the same contact law (the measurement of ``dem run``). ``pad`` =
+    (slots per grain, base pairs): the stored history padded to these shapes (pad index N),
+    so that frames of one run share one compilation of the table build."""
     import jax.numpy as jnp
 
     from .neighbors import History
@@ -450,6 +519,8 @@ def sim_from_frame(desc: dict, atoms: dict, contacts: dict, protocol: Protocol |
     jj = np.concatenate([j[gg], i[gg]])
     ss = np.concatenate([s[gg], s[gg]])
     k = max(1, int(np.max(np.bincount(ii, minlength=n))) if ii.size else 1)
+    if pad is not None:
+        k = max(k, int(pad[0]))
     idx = np.full((n, k), n, np.int32)
     sh = np.zeros((n, k))
     fill = np.zeros(n, int)
@@ -462,6 +533,10 @@ def sim_from_frame(desc: dict, atoms: dict, contacts: dict, protocol: Protocol |
     mob = np.where(i[gb] >= nb, i[gb], j[gb])
     base = np.where(i[gb] >= nb, j[gb], i[gb])
     sb = s[gb]  # f_t is symmetric under i <-> j (F and tau both change sign)
+    if pad is not None and mob.size < int(pad[1]):
+        extra = int(pad[1]) - mob.size
+        mob, base = np.concatenate([mob, np.full(extra, n)]), np.concatenate([base, np.full(extra, n)])
+        sb = np.concatenate([sb, np.zeros(extra)])
     hist = History(jnp.asarray(idx), jnp.asarray(sh), jnp.asarray(mob, jnp.int32), jnp.asarray(base, jnp.int32),
                    jnp.asarray(sb))
     protocol = Protocol.constant(math.degrees(desc["protocol_leaves"]["theta0"])) if protocol is None else protocol
@@ -469,28 +544,41 @@ def sim_from_frame(desc: dict, atoms: dict, contacts: dict, protocol: Protocol |
                    min_capacity=min_capacity)
 
 
-def _profiles(directory: str, desc: dict, theta: float):
+def _profiles(directory: str, desc: dict, theta: float, atoms_file: str = "snap.dump",
+              contacts_file: str = "snapc.dump", dz: float = 1.0):
     """Profiles of a steady LAMMPS run from its snapshots, by :mod:`granular_jax.dem.measure`."""
     import jax
     import jax.numpy as jnp
 
     from .measure import add_sums, profile_sums_jit, profiles
-    atoms = read_dump(os.path.join(directory, "snap.dump"))
-    cons = dict(read_dump(os.path.join(directory, "snapc.dump")))
-    sums, dz = None, 1.0
+    atoms = read_dump(os.path.join(directory, atoms_file))
+    cons = dict(read_dump(os.path.join(directory, contacts_file)))
+    sums = None
     nbin = int(math.ceil((desc["lz"] - 3.0) / dz))
-    edges = jnp.asarray(np.arange(nbin + 1) * dz, jnp.float64)
+    edges = jnp.asarray(np.arange(nbin + 1) * dz, jnp.float64)  # the bins of runs.steady_measure
     from .neighbors import capacities
 
-    caps = None  # one set of table shapes for every snapshot (one compilation)
-    for step, a in atoms:
-        if step not in cons:
-            continue
-        sim = sim_from_frame(desc, a, cons[step], min_capacity=caps)
+    # one set of table shapes for every snapshot (one compilation): the stored history padded
+    # to the most slots / base pairs of any frame, the tables to twice the first frame's
+    frames = [(step, a) for step, a in atoms if step in cons]
+    nb, n = desc["n_base"], desc["n"]
+    kmax, pmax = 1, 1
+    for step, _ in frames:
+        c = cons[step]
+        keys = list(c)
+        i, j = c[keys[0]].astype(int) - 1, c[keys[1]].astype(int) - 1
+        gg = (i >= nb) & (j >= nb)
+        cnt = np.bincount(np.concatenate([i[gg], j[gg]]), minlength=n)
+        kmax = max(kmax, int(cnt.max()) if cnt.size else 1)
+        pmax = max(pmax, int(np.sum((i >= nb) ^ (j >= nb))))
+    pad = (kmax, pmax)
+    caps = None
+    for step, a in frames:
+        sim = sim_from_frame(desc, a, cons[step], min_capacity=caps, pad=pad)
         if caps is None:
             k, p, c = capacities(sim.state.contacts)
-            caps = (2 * k, p + 8, 2 * c)
-            sim = sim_from_frame(desc, a, cons[step], min_capacity=caps)
+            caps = (2 * k, max(p + 8, pmax), 2 * c)
+            sim = sim_from_frame(desc, a, cons[step], min_capacity=caps, pad=pad)
         sums = add_sums(sums, profile_sums_jit(sim.state, sim.chute, sim.law, edges))
     if sums is None:
         return None
@@ -587,3 +675,337 @@ def check_masses(directory: str) -> None:
     want = np.pi / 6 * (2 * a["radius"]) ** 3
     if not np.allclose(a["mass"], want, rtol=1e-14, atol=0):
         raise LammpsError("LAMMPS masses are not the 3D sphere masses (pi/6) d^3 of our DEM")
+
+
+# ---------------------------------------------------------------------------------- campaigns
+#
+# ``granular-jax dem flow-curve / dem angles --engine lammps``: the campaigns of
+# :mod:`granular_jax.dem.flowcurve` with the same packings (prepared by our engine,
+# :func:`granular_jax.dem.prepare.prepare_packings`), angles, durations, windows, steadiness
+# test and tables, the flows themselves on LAMMPS. Per packing, the ladder is one LAMMPS run
+# (one stage per angle, highest first, each from the state of the one above, so the contact
+# springs carry over between angles; only the first stage starts with fresh springs); stop
+# ramps start from a restart file (state and springs) of a flow at the top angle that ran
+# until the steadiness test passed inside LAMMPS; start ramps are ``export`` runs of the
+# settled packings.
+
+
+def _steps(sim, seconds: float) -> int:
+    return int(math.ceil(float(seconds) / (float(np.asarray(sim.law.dt)) * sim.units.time) - 1e-9))
+
+
+def _write_run_dir(directory: str, sim, lines: list[str], desc: dict, data: bool = True) -> None:
+    from ..io import atomic_write, write_json
+
+    os.makedirs(directory, exist_ok=True)
+    if data:
+        write_data(os.path.join(directory, DATA), sim)
+
+    def w(tmp):
+        with open(tmp, "w") as f:
+            f.write("\n".join(lines + ['print "granular_jax: done at step $(step)"']) + "\n")
+    atomic_write(os.path.join(directory, INPUT), w)
+    write_json(os.path.join(directory, EXPORT), desc)
+
+
+def trailing_steady_series(t, u, window_s: float, steady_tol=STEADY_TOL, u_flow=U_FLOW) -> dict:
+    """:func:`granular_jax.dem.runs.trailing_steady` on a recorded series (t [s], u_top
+    [m/s]): steady_stats over the trailing window, drift_prev against the window before it,
+    ``all_steady`` (steady and at least 2 windows recorded)."""
+    t, u = np.asarray(t, float), np.asarray(u, float)
+    i0 = int(np.searchsorted(t, t[-1] - float(window_s), side="left"))
+    ip = int(np.searchsorted(t, t[-1] - 2 * float(window_s), side="left"))
+    res = steady_stats(u[i0:], steady_tol, u_flow)
+    prev = float(np.mean(u[ip:i0])) if i0 > ip else np.nan
+    res["drift_prev"] = abs(float(res["u_top_m_s"]) - prev) / max(abs(float(res["u_top_m_s"])), 1e-12)
+    res["steady"] = bool(res["steady"] and res["drift_prev"] < steady_tol)
+    res["all_steady"] = bool(t[-1] >= 2 * float(window_s) * (1 - 1e-9) and res["steady"])
+    return res
+
+
+def ladder_run(sim, directory: str, angles_deg, st, *, keep_top: bool = False, sample_every: int = 100,
+               profile_snapshots: int = 50, pair: str = "hooke", np_: int = 1, progress: bool = False) -> list[dict]:
+    """One packing's descending angle ladder as one LAMMPS run in ``directory`` (stages
+    ``a0``, ``a1``, ... from the highest angle; the first ``st.first_factor`` x
+    ``st.duration_s``, the others ``st.duration_s``). Per stage, as
+    :func:`granular_jax.dem.runs.steady_measure`: the samples after ``st.transient_fraction``
+    of its time are the window (u_top statistics of
+    :func:`granular_jax.dem.measure.steady_stats`), ``profile_snapshots`` snapshots over the
+    window give the profiles (bins of ``st.dz``). ``keep_top``: ``top.restart`` after the
+    first stage (for stop ramps). Returns per angle (descending) a dict of the statistics,
+    ``profiles``, ``duration_s``, ``window_s`` and ``wall_s`` (the run's wall time / stages)."""
+    import time
+
+    from ..tables import read_json
+    angles = sorted((float(a) for a in angles_deg), reverse=True)
+    sample_every = max(1, int(sample_every))
+    dt_s = float(np.asarray(sim.law.dt)) * sim.units.time
+    m_window = _window_samples(st.window_s, sample_every, dt_s)
+    lines = [f"# granular_jax -> LAMMPS: angle ladder {', '.join(f'{a:g}' for a in angles)} deg",
+             *_header(sim, pair)]
+    stages, total = [], 0
+    for j, a in enumerate(angles):
+        dur = st.duration_s * (st.first_factor if j == 0 else 1.0)
+        n = _steps(sim, dur)
+        first = int(math.ceil(st.transient_fraction * n))
+        every = max(1, (n - first) // max(1, int(profile_snapshots))) if profile_snapshots > 0 else 0
+        snap = (every, int(math.ceil(max(first, 1) / every)) * every, f"snap_a{j}", f"snapc_a{j}") if every else None
+        after = ["write_restart top.restart"] if (j == 0 and keep_top) else []
+        lines += _stage(f"a{j}", math.radians(a), 0.0, n, dt=float(np.asarray(sim.law.dt)), sample_every=sample_every,
+                        m_window=m_window, snapshot=snap, after=after)
+        stages.append(dict(name=f"a{j}", angle_deg=a, duration_s=dur, steps=n, snapshots=snap is not None))
+        total += n
+    desc = _describe(sim, Protocol.constant(angles[0]), sum(x["duration_s"] for x in stages), preflow_s=0.0,
+                     window_s=st.window_s, sample_every=sample_every, pair=pair, steps_run=total,
+                     kind="ladder", stages=stages)
+    _write_run_dir(directory, sim, lines, desc)
+    t0 = time.perf_counter()
+    run(directory, np_, progress=progress)
+    wall = time.perf_counter() - t0
+    desc = read_json(os.path.join(directory, EXPORT), what="lammps ladder")
+    out = []
+    for x in stages:
+        ts = series_si(desc, read_series(os.path.join(directory, SERIES.format(stage=x["name"]))))
+        t = ts["t_s"]
+        t_window = st.transient_fraction * x["duration_s"]
+        i0 = int(np.searchsorted(t, t_window * (1 + 1e-12), side="left"))
+        res = {k: (bool(v) if isinstance(v, (bool, np.bool_)) else float(v))
+               for k, v in steady_stats(ts["u_top_m_s"][i0:], st.steady_tol, st.u_flow).items()}
+        res.update(angle_deg=x["angle_deg"], duration_s=x["duration_s"], window_s=(float(t[i0]), float(t[-1])),
+                   wall_s=wall / len(stages), profiles=None)
+        if x["snapshots"]:
+            res["profiles"] = _profiles(directory, desc, math.radians(x["angle_deg"]), f"snap_{x['name']}.dump",
+                                        f"snapc_{x['name']}.dump", dz=st.dz)
+        out.append(res)
+    return out
+
+
+def flow_curve(h_list, angles, st=None, out: str | None = None, *, work: str | None = None, np_: int = 1,
+               progress: bool = True, log=None, keep: bool = False, packings: dict | None = None,
+               sample_every: int = 100, profile_snapshots: int = 50, pair: str = "hooke"):
+    """:func:`granular_jax.dem.flowcurve.flow_curve` on LAMMPS: the same packings (ours,
+    prepared per h, or ``packings`` = {h: [single Sims]}), ladder, windows, rows and tables
+    (runs.csv, local.csv, flowcurve.nc, settings.json in ``out``; the rows add ``engine`` =
+    lammps and ``lammps_dir``). LAMMPS runs go to ``work`` (default ``out/lammps``), one
+    directory per packing. Returns (runs, local[, kept]); ``kept`` = {h: (settled sims,
+    top.restart paths, top angle)} for :func:`start_stop_angles`."""
+    import dataclasses
+    import tempfile
+
+    from ..params import Material
+    from .flowcurve import check_grid, write_tables
+    from .measure import Z_BASE, bulk
+    from .prepare import check_geometry, prepare_packings
+    from .settings import Settings
+
+    st = (st or Settings()).validate()
+    h_list, angles = check_grid(h_list, angles)
+    for h in h_list:
+        check_geometry(h, st.lx)
+    executable("lmp", "lammps")
+    work = work or (os.path.join(out, "lammps") if out else tempfile.mkdtemp(prefix="gj_lammps_"))
+    runs, local, kept = [], [], {}
+    for h in h_list:
+        sims = list(packings[h]) if packings and h in packings else prepare_packings(h, st, Material(), log=log)
+        settled = [dataclasses.replace(s, series={}) for s in sims]
+        per = []
+        for i, sim in enumerate(settled):
+            d = os.path.join(work, f"h{h:g}_p{i}", "ladder")
+            per.append((d, ladder_run(sim, d, angles, st, keep_top=keep, sample_every=sample_every,
+                                      profile_snapshots=profile_snapshots, pair=pair, np_=np_, progress=progress)))
+        units = settled[0].units
+        for j in range(len(angles)):
+            for i, (d, res_list) in enumerate(per):
+                res = res_list[j]
+                a = res["angle_deg"]
+                run_id = len(runs)
+                pr = res["profiles"]
+                bk = bulk(pr, st.margin, st.phi_min) if pr is not None else dict(
+                    phi=np.nan, I=np.nan, mu=np.nan, n_bins=0, z_surface=np.nan, mask=np.zeros(0, bool))
+                mu_minus_tan = float(bk["mu"] - np.tan(np.deg2rad(a)))
+                runs.append(dict(run=run_id, angle_deg=a, h_over_d=float(h), d_m=units.length,
+                                 u_top_m_s=res["u_top_m_s"], u_top_std_m_s=res["u_top_std_m_s"], phi=bk["phi"],
+                                 steady=res["steady"], flowing=res["flowing"], drift=res["drift"],
+                                 u_late_m_s=res["u_late_m_s"], I_mean=bk["I"], mu_mean=bk["mu"],
+                                 mu_minus_tan=mu_minus_tan,
+                                 steady_momentum=bool(res["steady"] and abs(mu_minus_tan) < st.momentum_tol),
+                                 n_bulk_bins=bk["n_bins"], h_surface_over_d=bk["z_surface"] - Z_BASE, packing=i,
+                                 duration_s=res["duration_s"], window_s=res["window_s"][1] - res["window_s"][0],
+                                 lx_over_d=st.lx, stiffness_scale=st.stiffness_scale, wall_s=res["wall_s"],
+                                 engine="lammps", lammps_dir=d))
+                if res["flowing"] and pr is not None:
+                    for k in np.flatnonzero(bk["mask"]):
+                        local.append(dict(run=run_id, z_over_d=float(pr["z"][k] - Z_BASE), I=float(pr["I"][k]),
+                                          mu=float(pr["mu"][k]), phi=float(pr["phi"][k]),
+                                          shear_rate_1_s=float(pr["shear_rate"][k] / units.time),
+                                          sigma_zz_pa=float(pr["sigma_zz"][k] * units.stress),
+                                          u_m_s=float(pr["u"][k] * units.velocity), steady=res["steady"]))
+        if keep:
+            kept[h] = (settled, [os.path.join(d, "top.restart") for d, _ in per], max(angles))
+        if out is not None:
+            write_tables(out, runs, local, st)
+    return (runs, local, kept) if keep else (runs, local)
+
+
+def packings_for_angles(h_list, st=None, theta_top: float | None = None, log=None, packings: dict | None = None):
+    """:func:`granular_jax.dem.flowcurve.packings_for_angles` for LAMMPS: the settled packings
+    per h (ours); the flow at theta_top (``st.duration_s``, then until steady) runs in LAMMPS
+    within :func:`start_stop_angles` (restart paths None)."""
+    import dataclasses
+
+    from ..params import Material
+    from .prepare import check_geometry, prepare_packings
+    from .settings import Settings
+
+    st = (st or Settings()).validate()
+    theta_top = st.theta_top_deg if theta_top is None else float(theta_top)
+    kept = {}
+    for h in h_list:
+        check_geometry(h, st.lx)
+        sims = list(packings[h]) if packings and h in packings else prepare_packings(h, st, Material(), log=log)
+        kept[h] = ([dataclasses.replace(s, series={}) for s in sims], [None] * len(sims), theta_top)
+    return kept
+
+
+def steady_top(sim, directory: str, theta_top: float, st, *, top_restart: str | None = None,
+               sample_every: int = 100, pair: str = "hooke", np_: int = 1, progress: bool = False) -> dict:
+    """The pre-flow of the stop ramps on LAMMPS, in ``directory``: from ``top_restart`` (the
+    ladder's top angle) or from the settled packing flowed ``st.duration_s`` at theta_top
+    (stage ``top``, as :func:`granular_jax.dem.flowcurve.packings_for_angles`), then stage
+    ``preflow`` at theta_top until the steadiness test of
+    :func:`granular_jax.dem.runs.flow_until_steady` passes (evaluated inside LAMMPS every
+    1000 steps from trailing means over ``st.steady_window_s``; at least
+    ``st.preflow_min_s``, at most ``st.preflow_s``), ``steady.restart`` at its end.
+    ``st.steady_window_s = 0``: no pre-flow (u is the mean of the top stage's second half).
+    Returns dict(restart, u [m/s], flowed_s, drift, drift_prev); raises
+    :class:`granular_jax.dem.runs.NotSteadyError` as ours does."""
+    from .runs import NotSteadyError
+    sample_every = max(1, int(sample_every))
+    dt = float(np.asarray(sim.law.dt))
+    dt_s = dt * sim.units.time
+    tu = sim.units.time
+    kw = dict(dt=dt, sample_every=sample_every, m_window=_window_samples(st.window_s, sample_every, dt_s))
+    lines = [f"# granular_jax -> LAMMPS: steady flow at {theta_top:g} deg before the stop ramps",
+             *_header(sim, pair, read=None if top_restart is None else os.path.relpath(top_restart, directory))]
+    total = 0
+    if top_restart is None:
+        n_top = _steps(sim, st.duration_s)
+        lines += _stage("top", math.radians(theta_top), 0.0, n_top, **kw)
+        total += n_top
+    n_pre = _steps(sim, st.preflow_s) if st.steady_window_s else 0
+    if n_pre:
+        m = _window_samples(st.steady_window_s, sample_every, dt_s)
+        check = max(1, int(round(1000 / sample_every))) * sample_every
+        steady = dict(m=m, tol=st.steady_tol, u_flow=st.u_flow / sim.units.velocity,
+                      t_min=max(2 * st.steady_window_s, st.preflow_min_s) / tu * (1 - 1e-9), check=check)
+        lines += _stage("preflow", math.radians(theta_top), 0.0, n_pre, steady=steady, **kw)
+        total += n_pre
+    lines += ["write_restart steady.restart"]
+    desc = _describe(sim, Protocol.constant(theta_top), total * dt_s, preflow_s=0.0, window_s=st.window_s,
+                     sample_every=sample_every, pair=pair, steps_run=total, kind="preflow")
+    _write_run_dir(directory, sim, lines, desc, data=top_restart is None)
+    run(directory, np_, progress=progress)
+    restart = os.path.join(directory, "steady.restart")
+    if not n_pre:
+        name = "top" if top_restart is None else None
+        u = np.nan
+        if name:
+            ts = series_si(desc, read_series(os.path.join(directory, SERIES.format(stage=name))))
+            u = float(np.mean(ts["u_top_m_s"][len(ts["u_top_m_s"]) // 2:]))
+        return dict(restart=restart, u=u, flowed_s=0.0, drift=np.nan, drift_prev=np.nan)
+    ts = series_si(desc, read_series(os.path.join(directory, SERIES.format(stage="preflow"))))
+    res = trailing_steady_series(ts["t_s"], ts["u_top_m_s"], st.steady_window_s, st.steady_tol, st.u_flow)
+    halted = ts["t_s"][-1] < st.preflow_s * (1 - 1e-9) - sample_every * dt_s
+    if not (halted or res["all_steady"]):
+        raise NotSteadyError(
+            f"the LAMMPS pre-flow in {directory} at {theta_top:g} deg was not steady within its limit of "
+            f"{st.preflow_s:g} s: the drift of u_top between the halves of the last {st.steady_window_s:g} s is "
+            f"{float(res['drift']):+.3g} (tolerance {st.steady_tol:g}), u_top {float(res['u_top_m_s']):.3g} m/s "
+            f"(flowing above {st.u_flow:g}); raise the limit (--preflow) or check that the layer flows at this angle")
+    return dict(restart=restart, u=float(res["u_top_m_s"]), flowed_s=float(ts["t_s"][-1]), drift=float(res["drift"]),
+                drift_prev=float(res["drift_prev"]))
+
+
+def ramp_from_restart(sim, directory: str, restart: str, protocol: Protocol, duration_s: float, *,
+                      window_s: float = DETECT_WINDOW_S, sample_every: int = 100, pair: str = "hooke",
+                      np_: int = 1, progress: bool = False) -> dict:
+    """A ramp (``protocol``) from a LAMMPS restart file (state and springs), in ``directory``
+    (an export directory: ``import_run`` reads it); returns import_run's result."""
+    sample_every = max(1, int(sample_every))
+    dt = float(np.asarray(sim.law.dt))
+    dt_s = dt * sim.units.time
+    p = {k: float(np.asarray(getattr(protocol, k)).reshape(-1)[0]) for k in ("theta0", "theta_dot", "u_threshold",
+                                                                         "is_stop")}
+    n = _steps(sim, duration_s)
+    lines = [f"# granular_jax -> LAMMPS: {protocol.columns()['protocol']} ramp from {os.path.basename(restart)}",
+             *_header(sim, pair, read=os.path.relpath(restart, directory)),
+             *_stage("run", p["theta0"], p["theta_dot"] * sim.units.time, n, dt=dt, sample_every=sample_every,
+                     m_window=_window_samples(window_s, sample_every, dt_s),
+                     detect=(p["u_threshold"] / sim.units.velocity, p["is_stop"] > 0.5))]
+    desc = _describe(sim, protocol, duration_s, preflow_s=0.0, window_s=window_s, sample_every=sample_every,
+                     pair=pair, steps_run=n, restart=os.path.abspath(restart))
+    _write_run_dir(directory, sim, lines, desc, data=False)
+    run(directory, np_, progress=progress)
+    return import_run(directory, os.path.join(directory, "run"))
+
+
+def start_stop_angles(kept: dict, rates, st=None, *, start_theta0=None, u_start=None, u_stop=None,
+                      max_duration_s=None, out=None, work: str | None = None, np_: int = 1, progress: bool = True,
+                      sample_every: int = 100, pair: str = "hooke"):
+    """:func:`granular_jax.dem.flowcurve.start_stop_angles` on LAMMPS: the same packings,
+    rates, thresholds, windows, durations and rows (plus ``engine``, ``lammps_dir``), written
+    as angles.csv / angles_all.csv to ``out``. ``kept``: from :func:`flow_curve` (``keep``)
+    or :func:`packings_for_angles`. Start ramps: ``export`` runs of the settled packings at
+    rest at start_theta0; stop ramps: :func:`steady_top` then one :func:`ramp_from_restart`
+    per rate from the same steady state."""
+    import tempfile
+
+    from ..protocol import START_U_T, STOP_U_DEM
+    from .flowcurve import write_angles
+    from .settings import Settings
+
+    st = (st or Settings()).validate()
+    rates = [float(r) for r in rates]
+    check_positive("rate", rates, "deg/s")
+    u_start = START_U_T if u_start is None else float(u_start)
+    u_stop = STOP_U_DEM if u_stop is None else float(u_stop)
+    start_theta0 = st.start_theta0_deg if start_theta0 is None else float(start_theta0)
+    executable("lmp", "lammps")
+    work = work or (os.path.join(out, "lammps") if out else tempfile.mkdtemp(prefix="gj_lammps_"))
+    kw = dict(window_s=st.window_s, sample_every=sample_every, pair=pair, np_=np_, progress=progress)
+    rows = []
+    for h, (settled, tops, theta_top) in kept.items():
+        d_m = settled[0].units.length
+        for prot in ("start", "stop"):
+            span = 90.0 - start_theta0 if prot == "start" else theta_top
+            dur = max_duration_s or min(60.0, span / min(rates))
+            pre = {}
+            if prot == "stop":
+                for i, sim in enumerate(settled):
+                    pre[i] = steady_top(sim, os.path.join(work, f"h{h:g}_p{i}", "preflow"), theta_top, st,
+                                        top_restart=tops[i], sample_every=sample_every, pair=pair, np_=np_,
+                                        progress=progress)
+            for r in rates:
+                for i, sim in enumerate(settled):
+                    d = os.path.join(work, f"h{h:g}_p{i}", f"{prot}_r{r:g}")
+                    if prot == "start":
+                        protocol = Protocol.start(r, u_start, start_theta0)
+                        export(sim, d, protocol, dur, profile_snapshots=0, window_s=st.window_s,
+                               sample_every=sample_every, pair=pair)
+                        run(d, np_, progress=progress)
+                        res = import_run(d, os.path.join(d, "run"))
+                    else:
+                        res = ramp_from_restart(sim, d, pre[i]["restart"], Protocol.stop(r, u_stop, theta_top), dur,
+                                                **kw)
+                    th = res.get(f"theta_{prot}_deg")
+                    rows.append(dict(protocol=prot, h_over_d=float(h), d_m=d_m, rate_deg_s=r,
+                                     u_t_m_s=u_start if prot == "start" else u_stop,
+                                     theta_deg=float("nan") if th is None else float(th),
+                                     detected=bool(res["detected"]), packing=i,
+                                     theta0_deg=start_theta0 if prot == "start" else float(theta_top),
+                                     ramp_start_u_top_m_s=pre[i]["u"] if prot == "stop" else float("nan"),
+                                     preflow_s_used=pre[i]["flowed_s"] if prot == "stop" else float("nan"),
+                                     engine="lammps", lammps_dir=d))
+            if out is not None:
+                write_angles(out, rows)
+    return rows

@@ -237,6 +237,8 @@ def test_import_writes_the_files_of_dem_run(trajectories, tmp_path):
     np.testing.assert_allclose(ts["u_top_m_s"], t["series"]["u_top"] * u["length"] / u["time"], rtol=1e-9)
     assert r["parameters"]["engine"] == "lammps" and r["stages"] == ["steady"] and res["u_top_m_s"] > 0
     assert ts["t_s"].size == STEPS + 1
+    # n_sliding is not measured inside LAMMPS: an empty optional column (docs/lammps/README.md)
+    assert "n_sliding" not in ts or np.all(np.isnan(ts["n_sliding"]))
 
 
 def test_start_ramp_halts_inside_lammps_at_the_detection_of_dem_run(small_packing, tmp_path):
@@ -306,3 +308,63 @@ def test_same_protocol():
     """A start ramp at 10 deg/s from rest at 8 deg on one packing: both engines detect within 0.5 deg."""
     kv = _bench("--case", "start", "--packings", "1")
     assert float(kv["theta_start_max_abs_diff_deg"]) < 0.5, kv
+
+
+CAMPAIGN = dict(lx=8.0, packings=1, stiffness_scale=1000.0, duration_s=0.02, first_factor=1.0, steady_tol=1.0,
+                steady_window_s=0.005, preflow_s=0.05, window_s=0.002)
+
+
+def test_campaign_on_lammps_writes_the_tables_of_ours(small_packing, tmp_path):
+    """``dem flow-curve / dem angles --engine lammps``: one packing, a ladder 30 -> 4 deg and a
+    200 deg/s start and stop ramp on LAMMPS. runs.csv / local.csv / angles.csv validate with
+    the readers ``calibrate`` and ``compare`` use; rows come in our campaign's order; each
+    row's u_top is the mean of LAMMPS's own samples after half the stage (recomputed here from
+    the series file); the start angle is theta0 + rate t at the halt; the pre-flow halted
+    inside LAMMPS exactly when the steadiness test of ``runs.trailing_steady``, evaluated
+    here on its series, first passes (at its 1000-step checks)."""
+    import dataclasses
+
+    from granular_jax.dem.settings import Settings
+    from granular_jax.tables import read_angles, read_local, read_runs
+    sim = load_sim(small_packing[0])[0]
+    st = Settings(**CAMPAIGN)
+    out = str(tmp_path / "flow")
+    runs, local, kept = L.flow_curve([8.0], [4.0, 30.0], st, out=out, keep=True, packings={8.0: [sim]},
+                                     progress=False, profile_snapshots=2)
+    tab = read_runs(os.path.join(out, "runs.csv"))
+    np.testing.assert_array_equal(tab["angle_deg"], [30.0, 4.0])  # descending, as ours
+    assert [r["packing"] for r in runs] == [0, 0] and all(r["engine"] == "lammps" for r in runs)
+    lad = os.path.join(out, "lammps", "h8_p0", "ladder")
+    desc = json.load(open(os.path.join(lad, "export.json")))
+    for j in range(len(runs)):
+        ts = L.series_si(desc, L.read_series(os.path.join(lad, f"series_a{j}.txt")))
+        w = ts["t_s"] > 0.5 * st.duration_s * (1 + 1e-12)
+        sample_s = desc["sample_every"] * desc["law"]["dt"] * desc["units"]["time"]
+        assert st.duration_s - sample_s < ts["t_s"][-1] <= st.duration_s  # the whole stage ran
+        np.testing.assert_allclose(tab["u_top_m_s"][j], ts["u_top_m_s"][w].mean(), rtol=1e-9)
+    assert runs[0]["flowing"] and runs[0]["u_top_m_s"] > 0.01
+    if local:
+        lc = read_local(os.path.join(out, "local.csv"))
+        assert set(lc["run"].astype(int)) <= {r["run"] for r in runs if r["flowing"]}
+    # angles: the stop ramps' pre-flow with a passable test (tolerance 0.3 over 5 ms windows)
+    st2 = dataclasses.replace(st, steady_tol=0.3)
+    rows = L.start_stop_angles(kept, [200.0], st2, start_theta0=20.0, u_start=0.02, out=out, progress=False)
+    assert [r["protocol"] for r in rows] == ["start", "stop"]
+    start = rows[0]
+    assert start["detected"] and 20.0 < start["theta_deg"] < 80.0
+    res = json.load(open(os.path.join(start["lammps_dir"], "run", "result.json")))
+    assert start["theta_deg"] == pytest.approx(20.0 + 200.0 * res["t_detect_s"], rel=1e-12)
+    if os.path.isfile(os.path.join(out, "angles.csv")):
+        read_angles(os.path.join(out, "angles.csv"))
+    pre = os.path.join(out, "lammps", "h8_p0", "preflow")
+    pdesc = json.load(open(os.path.join(pre, "export.json")))
+    ts = L.series_si(pdesc, L.read_series(os.path.join(pre, "series_preflow.txt")))
+    t, u = ts["t_s"], ts["u_top_m_s"]
+    assert t[-1] < st2.preflow_s - 1e-6, "the pre-flow should halt before its limit"
+    assert L.trailing_steady_series(t, u, st2.steady_window_s, st2.steady_tol, st2.u_flow)["all_steady"]
+    dt_s = pdesc["law"]["dt"] * pdesc["units"]["time"]
+    earlier = t <= t[-1] - 1000 * dt_s * (1 - 1e-9)
+    if t[earlier][-1] >= 2 * st2.steady_window_s:  # the check before the halt: not yet steady
+        assert not L.trailing_steady_series(t[earlier], u[earlier], st2.steady_window_s, st2.steady_tol,
+                                            st2.u_flow)["all_steady"]
+    assert rows[1]["preflow_s_used"] == pytest.approx(t[-1]) and rows[1]["ramp_start_u_top_m_s"] > 0
