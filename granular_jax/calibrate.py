@@ -290,8 +290,14 @@ def least_squares(
             if not math.isfinite(best):
                 raise ValueError("the model is not finite at the initial parameters; give another initial guess")
             # solve-based losses have a noise floor (adaptive steps): stop when the accepted
-            # loss has not improved by a relative rtol_loss on two evaluations in a row
-            stalled = stalled + 1 if prev - best <= rtol_loss * best else 0
+            # loss has not improved by a relative rtol_loss on two evaluations in a row. A rejected
+            # trial counts only after such a stall (at the floor trials are rejected); elsewhere it
+            # just raises the damping (it once ended a fit at its starting point: two rejections
+            # right after the first evaluation).
+            if accept:
+                stalled = stalled + 1 if prev - best <= rtol_loss * best else 0
+            else:
+                stalled = stalled + 1 if stalled > 0 else 0
             prev = best
             if float(state.delta) < xtol or float(state.lam) > 1e10 or best == 0.0 or stalled >= 2:
                 converged = True
