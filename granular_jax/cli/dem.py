@@ -69,6 +69,10 @@ def _campaign_flags(p) -> None:
     _flag(p, "--steady-tol", "steady_tol", "max relative drift of u_top")
     _flag(p, "--preflow", "preflow_s", "stop ramps flow at --theta-top / the top angle until steady, at most this [s]")
     _flag(p, "--u-flow", "u_flow", "flowing if the late u_top exceeds this [m/s]")
+    p.add_argument("--engine", default="ours", help="ours (this package's DEM) or lammps: the same packings "
+                   "(prepared by ours), angles, durations, steadiness test and tables, the flows run on LAMMPS "
+                   "(extra [lammps]; its run directories under OUT/lammps) (default ours)")
+    p.add_argument("--np", type=int, default=1, help="--engine lammps: MPI ranks per LAMMPS run (default 1)")
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--out", required=True, help="output directory")
 
@@ -273,9 +277,28 @@ def _log(args):
     return (lambda m: print(m, file=sys.stderr)) if not args.quiet else None
 
 
-def cmd_flow_curve(args) -> int:
-    from ..dem.flowcurve import check_grid, flow_curve, start_stop_angles
+def _engine(args):
+    """(flow_curve, start_stop_angles, packings_for_angles, extra keywords) of --engine:
+    ours (:mod:`granular_jax.dem.flowcurve`) or lammps (:mod:`granular_jax.dem.lammps`, the
+    same campaign run through LAMMPS, ``--np`` MPI ranks; exit 2 naming the extra if LAMMPS
+    is missing)."""
+    check_choice("engine", args.engine, ("ours", "lammps"))
+    if args.engine == "ours":
+        from ..dem import flowcurve as m
+        return m.flow_curve, m.start_stop_angles, m.packings_for_angles, {}
+    if args.np < 1:
+        raise ValueError(f"np must be >= 1, got {args.np}")
+    from ..dem import lammps as m
+    m.executable("lmp", "lammps")
+    if args.np > 1:
+        m.executable("mpiexec", "mpich")
+    return m.flow_curve, m.start_stop_angles, m.packings_for_angles, dict(np_=args.np)
 
+
+def cmd_flow_curve(args) -> int:
+    from ..dem.flowcurve import check_grid
+
+    flow_curve, start_stop_angles, _, kw = _engine(args)
     st, h_list = _campaign(args)
     _, angles = check_grid(h_list, args.angle)
     rates = args.rates or []
@@ -283,26 +306,25 @@ def cmd_flow_curve(args) -> int:
         check_positive("rates", rates, "deg/s")
     t0 = time.perf_counter()
     runs, local, kept = flow_curve(h_list, angles, st, out=args.out, progress=not args.quiet, log=_log(args),
-                                   keep=True)
+                                   keep=True, **kw)
     n_st = sum(r["steady"] for r in runs)
     n_fl = sum(r["flowing"] for r in runs)
     print(f"wrote {args.out}/runs.csv, local.csv, flowcurve.nc: {len(runs)} runs, {n_fl} flowing, {n_st} steady, "
           f"{len(local)} bulk bins ({time.perf_counter() - t0:.0f} s)")
     if rates:
-        rows = start_stop_angles(kept, rates, st, out=args.out, progress=not args.quiet)
+        rows = start_stop_angles(kept, rates, st, out=args.out, progress=not args.quiet, **kw)
         print(f"wrote {args.out}/angles.csv: {sum(r['detected'] for r in rows)} of {len(rows)} ramps detected")
     return 0
 
 
 def cmd_angles(args) -> int:
-    from ..dem.flowcurve import packings_for_angles, start_stop_angles
-
+    _, start_stop_angles, packings_for_angles, kw = _engine(args)
     check_positive("rates", args.rates, "deg/s")
     check_range("theta-top", args.theta_top, 0.0, 90.0, "deg")
     check_range("theta0", args.theta0, 0.0, 90.0, "deg")
     st, h_list = _campaign(args, theta_top_deg=args.theta_top, start_theta0_deg=args.theta0)
     kept = packings_for_angles(h_list, st, log=_log(args))
-    rows = start_stop_angles(kept, args.rates, st, out=args.out, progress=not args.quiet)
+    rows = start_stop_angles(kept, args.rates, st, out=args.out, progress=not args.quiet, **kw)
     print(f"wrote {args.out}/angles.csv: {sum(r['detected'] for r in rows)} of {len(rows)} ramps detected")
     return 0
 
