@@ -1,7 +1,8 @@
 """Our DEM against LAMMPS (issue 12): speed, steady statistics, a start ramp, MPI. Prints
 ``key: value`` lines.
 
-    python benchmarks/bench_lammps.py [--case speed,steady,start,mpi] [--duration 2] [--steps 4000]
+    python benchmarks/bench_lammps.py [--case speed,steady,start,stop,mpi] [--duration 2] [--steps 4000]
+    python benchmarks/bench_lammps.py --steady [--transient 0.5 --window 3 --block-s 0.1 --packings 2]
 
 - ``speed``: particle-steps/s (mobile grains x steps / wall time) of both engines on the
   same system, one process each, float64: the 24 deg Bagnold-sheared lattice of
@@ -17,6 +18,9 @@
 - ``mpi``: a LAMMPS steady run of packing 0 (--mpi-duration, 0.03 s) with ``--np 2`` (slabs
   along x) against ``--np 1``: u_top sample by sample (the decomposition changes only the
   order of sums: round-off growth) and over the window.
+- ``stop``: a stop ramp at 10 deg/s from the steady flow at 24 deg (state 100_float32_s24),
+  u_stop = 7e-4 m/s, windowed u_top (protocol.DETECT_WINDOW_S), both engines, --packings.
+- ``--steady``: the same-statistics check over several seconds (see :func:`steady_long`).
 - ``start``: a start ramp at 10 deg/s from the packings at rest at 8 deg of docs/dem_stiffness
   (state/100_float32_settle.pkl), u_t = 0.1 m/s, both engines.
 """
@@ -34,6 +38,9 @@ import time
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 STATE = os.path.join(HERE, "..", "docs", "dem_stiffness", "state")
+
+
+_LAST_DIR = [None]
 
 
 def out(key, value):
@@ -88,6 +95,7 @@ def block_se(u, blocks=10):
 def lammps_run(sim, protocol, duration, np_=1, **kw):
     from granular_jax.dem import lammps as L
     d = tempfile.mkdtemp(prefix="bench_lammps_")
+    _LAST_DIR[:] = [d]
     L.export(sim, d, protocol, duration, profile_snapshots=0, **kw)
     t0 = time.perf_counter()
     L.run(d, np_, progress=False)
@@ -236,6 +244,118 @@ def case_start(a):
     out("theta_start_max_abs_diff_deg", f"{np.max(np.abs(diffs)):.3f}")
 
 
+def _blocks(t, u, block_s):
+    """Block means of u over consecutive blocks of ``block_s`` seconds of the window (samples
+    by time: the engines sample at different intervals); the mean of the blocks and its
+    standard error std(block means, ddof=1) / sqrt(n_blocks)."""
+    import numpy as np
+    t, u = np.asarray(t, float), np.asarray(u, float)
+    k = np.floor((t - t[0]) / block_s).astype(int)
+    n = int((t[-1] - t[0]) // block_s)  # whole blocks only
+    means = np.array([u[k == b].mean() for b in range(n) if np.any(k == b)])
+    if len(means) < 2:
+        return float("nan"), float("nan"), len(means)
+    return float(means.mean()), float(means.std(ddof=1) / np.sqrt(len(means))), len(means)
+
+
+def steady_long(a):
+    """``--steady``: the "same statistics" check over several seconds. Both packings of
+    docs/dem_stiffness flowing at 24 deg (steady already: the end of its 2 s stage at 24 deg),
+    --transient s discarded, then --window s measured; u_top standard errors from block
+    averages over --block-s blocks (also printed for other block lengths: the plateau shows the
+    blocks are longer than the correlation time). Series saved to --save (npz) when given."""
+    import numpy as np
+
+    sims = f64_members("100_float32_s24")[: a.packings]
+    total = a.transient + a.window
+    out("steady_transient_s", a.transient)
+    out("steady_window_s", a.window)
+    series = {}
+    lmp = []
+    for i, sim in enumerate(sims):  # LAMMPS first: ours advances the sims in place
+        _, wall, _ = _lammps_steady(sim, total)
+        d = _LAST_DIR[0]
+        import json
+
+        from granular_jax.dem import lammps as L
+        with open(os.path.join(d, "export.json")) as f:
+            desc = json.load(f)
+        ts = L.series_si(desc, L.read_series(os.path.join(d, "series_run.txt")))
+        series[f"lammps_{i}_t"], series[f"lammps_{i}_u"] = ts["t_s"], ts["u_top_m_s"]
+        out(f"steady_lammps_{i}_wall_s", f"{wall:.1f}")
+        lmp.append((ts["t_s"], ts["u_top_m_s"]))
+    from granular_jax.dem.runs import advance, batch_sims, series_si
+    from granular_jax.protocol import Protocol
+    batch = batch_sims(sims, Protocol.constant(24.0)) if len(sims) > 1 else sims[0]
+    if len(sims) == 1:
+        batch.protocol = Protocol.constant(24.0)
+    t0 = time.perf_counter()
+    advance(batch, duration_s=total)
+    out("steady_ours_wall_s", f"{time.perf_counter() - t0:.1f}")
+    s = series_si(batch)
+    t_o = s["t_s"] if s["t_s"].ndim == 1 else s["t_s"][:, 0]
+    u_o = s["u_top_m_s"] if s["u_top_m_s"].ndim == 2 else s["u_top_m_s"][:, None]
+    ours = [(t_o, u_o[:, i]) for i in range(len(sims))]
+    for i in range(len(sims)):
+        series[f"ours_{i}_t"], series[f"ours_{i}_u"] = ours[i]
+    if a.save:
+        np.savez_compressed(a.save, **series)
+    res = {}
+    for name, runs in (("ours", ours), ("lammps", lmp)):
+        for i, (t, u) in enumerate(runs):
+            w = t > a.transient * (1 + 1e-12)
+            for b in sorted({a.block_s, 0.05, 0.1, 0.2, 0.3, 0.5}):
+                m, se, n = _blocks(t[w], u[w], b)
+                out(f"u_top_24_{name}_{i}_block_{b:g}s_m_s", f"{m:.4f} +- {se:.4f} ({n} blocks)")
+            res[name, i] = _blocks(t[w], u[w], a.block_s)[:2]
+            out(f"u_top_24_{name}_{i}_m_s", f"{res[name, i][0]:.4f} +- {res[name, i][1]:.4f}")
+    for i in range(len(sims)):
+        _compare(f"steady_long_{i}_ours_vs_lammps", res["ours", i], res["lammps", i])
+    mo = [np.mean([res["ours", i][0] for i in range(len(sims))]),
+          np.sqrt(np.sum([res["ours", i][1] ** 2 for i in range(len(sims))])) / len(sims)]
+    ml = [np.mean([res["lammps", i][0] for i in range(len(sims))]),
+          np.sqrt(np.sum([res["lammps", i][1] ** 2 for i in range(len(sims))])) / len(sims)]
+    out("u_top_24_ours_mean_m_s", f"{mo[0]:.4f} +- {mo[1]:.4f}")
+    out("u_top_24_lammps_mean_m_s", f"{ml[0]:.4f} +- {ml[1]:.4f}")
+    _compare("steady_long_ours_vs_lammps", mo, ml)
+
+
+def case_stop(a):
+    """A stop ramp at 10 deg/s from the steady flow at 24 deg (the docs/dem_stiffness state
+    100_float32_s24: steady at 24 deg already, so no pre-flow), u_stop = 7e-4 m/s, detection on
+    the trailing DETECT_WINDOW_S mean of u_top (protocol.first_detection), both engines on the
+    same state (ours with its springs, LAMMPS with fresh ones)."""
+    import numpy as np
+
+    from granular_jax.dem import lammps as L
+    from granular_jax.dem.runs import batch_sims, ramp
+    from granular_jax.protocol import STOP_U_DEM, Protocol
+
+    sims = f64_members("100_float32_s24")[: a.packings]
+    prot = Protocol.stop(10.0, STOP_U_DEM, 24.0)
+    out("stop_u_stop_m_s", STOP_U_DEM)
+    lmp = []
+    for i, sim in enumerate(sims):  # first: our ramp below advances the sims in place
+        d, wall, _ = lammps_run(sim, prot, 2.4, preflow_s=0.0)
+        lmp.append(L.import_run(d, os.path.join(d, "imported"))["theta_stop_deg"])
+        out(f"stop_lammps_{i}_wall_s", f"{wall:.1f}")
+    batch = batch_sims(sims, prot) if len(sims) > 1 else sims[0]
+    if len(sims) == 1:
+        batch.protocol = prot
+    t0 = time.perf_counter()
+    r = ramp(batch, max_duration_s=2.4)
+    out("stop_ours_wall_s", f"{time.perf_counter() - t0:.1f}")
+    diffs = []
+    for i in range(len(sims)):
+        th_o = float(np.asarray(r["theta_detect_deg"]).reshape(-1)[i])
+        th_l = float("nan") if lmp[i] is None else lmp[i]
+        out(f"theta_stop_ours_{i}_deg", f"{th_o:.3f}")
+        out(f"theta_stop_lammps_{i}_deg", f"{th_l:.3f}")
+        out(f"theta_stop_diff_{i}_deg", f"{th_l - th_o:+.3f}")
+        diffs.append(th_l - th_o)
+    out("theta_stop_max_abs_diff_deg", f"{np.max(np.abs(diffs)):.3f}")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--case", default="speed,steady,fresh,mpi,start")
@@ -243,9 +363,17 @@ def main(argv=None):
     ap.add_argument("--mpi-duration", type=float, default=0.03, help="mpi: steady runs [s]")
     ap.add_argument("--packings", type=int, default=2, help="start: packings (1 or 2)")
     ap.add_argument("--steps", type=int, default=4000, help="speed: steps at N400 (N4000: a quarter)")
+    ap.add_argument("--steady", action="store_true",
+                    help="the long same-statistics check only (--transient, --window, --block-s, --save)")
+    ap.add_argument("--transient", type=float, default=0.5, help="--steady: discarded first [s]")
+    ap.add_argument("--window", type=float, default=3.0, help="--steady: measured window [s]")
+    ap.add_argument("--block-s", type=float, default=0.1, help="--steady: block length of the standard errors [s]")
+    ap.add_argument("--save", default=None, help="--steady: save the u_top series here (.npz)")
     a = ap.parse_args(argv)
     import jax
     jax.config.update("jax_enable_x64", True)
+    if a.steady:
+        return steady_long(a)
     cases = a.case.split(",")
     if "speed" in cases:
         case_speed(a)
@@ -255,6 +383,8 @@ def main(argv=None):
         case_mpi(a)
     if "start" in cases:
         case_start(a)
+    if "stop" in cases:
+        case_stop(a)
 
 
 if __name__ == "__main__":
