@@ -31,7 +31,7 @@ def snapshot(sim) -> dict:
                 history=get(History(c.nbrs.idx, c.shear, c.bi, c.bk, c.bshear)),
                 capacities=capacities(c), skin=sim.skin, block_steps=sim.block_steps,
                 blocks_per_chunk=sim.blocks_per_chunk, max_block_steps=sim.max_block_steps,
-                schedule=sim.schedule)
+                schedule=sim.schedule, open_end=sim.open_end)
 
 
 def restore(d: dict):
@@ -42,11 +42,13 @@ def restore(d: dict):
     from granular_jax.dem.runs import new_sim
 
     j = lambda x: jax.tree_util.tree_map(jnp.asarray, x)  # noqa: E731
-    return new_sim(jnp.asarray(d["pos"]), jnp.asarray(d["vel"]), jnp.asarray(d["omega"]), j(d["chute"]),
-                   j(d["law"]), j(d["protocol"]), d["units"], skin=d["skin"], block_steps=d["block_steps"],
-                   blocks_per_chunk=d["blocks_per_chunk"], schedule=d["schedule"], history=j(d["history"]),
-                   step=d["step"], max_block_steps=d["max_block_steps"], min_capacity=d["capacities"],
-                   force=d["force"], torque=d["torque"], n_sliding=d["n_sliding"])
+    sim = new_sim(jnp.asarray(d["pos"]), jnp.asarray(d["vel"]), jnp.asarray(d["omega"]), j(d["chute"]),
+                  j(d["law"]), j(d["protocol"]), d["units"], skin=d["skin"], block_steps=d["block_steps"],
+                  blocks_per_chunk=d["blocks_per_chunk"], schedule=d["schedule"], history=j(d["history"]),
+                  step=d["step"], max_block_steps=d["max_block_steps"], min_capacity=d["capacities"],
+                  force=d["force"], torque=d["torque"], n_sliding=d["n_sliding"])
+    sim.open_end = d.get("open_end")
+    return sim
 
 
 class Stages:

@@ -34,6 +34,7 @@ from ._checks import check_choice, check_nonnegative, check_positive, check_rang
 
 START_THETA0_DEG = 8.0  # deg: start ramps begin at rest here
 STOP_THETA0_DEG = 24.0  # deg: stop ramps begin from steady flow here (and the DEM prepares at it)
+LAB_THETA0_DEG = 14.3  # deg: the laboratory chute is filled at rest at this angle (Section III.A)
 START_U_T = 0.1  # m/s, paper Fig. 3
 STOP_U_CONTINUUM = 0.0  # m/s, the continuum arrests exactly
 STOP_U_DEM = 7e-4  # m/s, grains rattle (paper section II.D.2)

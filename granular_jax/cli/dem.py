@@ -18,7 +18,16 @@ import time
 
 from .._checks import check_choice, check_nonnegative, check_positive, check_range
 from ..dem.settings import CAMPAIGN_ANGLES, CAMPAIGN_H, CAMPAIGN_RATES, H_OVER_D, Settings
-from ..protocol import KINDS, START_THETA0_DEG, START_U_T, STOP_THETA0_DEG, STOP_U_DEM, Protocol, default_threshold
+from ..protocol import (
+    KINDS,
+    LAB_THETA0_DEG,
+    START_THETA0_DEG,
+    START_U_T,
+    STOP_THETA0_DEG,
+    STOP_U_DEM,
+    Protocol,
+    default_threshold,
+)
 from .common import check_out, enable_x64, numbers, prepare_out
 
 DEFAULTS = Settings()
@@ -101,6 +110,9 @@ def cmd_prepare(args) -> int:
         raise ValueError(f"out: directory {parent!r} does not exist")
     if os.path.isdir(out):
         raise ValueError(f"out: {out!r} is a directory")
+    if args.open:
+        from .dem_open import cmd_prepare_open
+        return cmd_prepare_open(args, st, out)
     enable_x64(not st.float32)
     from ..dem.io import packing_meta, save_state
     from ..dem.prepare import prepare
@@ -165,6 +177,9 @@ def _validate_run(args) -> tuple[str, float, float]:
 
 
 def cmd_run(args) -> int:
+    if args.protocol == "erosion":
+        from .dem_open import cmd_run_erosion
+        return cmd_run_erosion(args)
     kind, angle, thr = _validate_run(args)
     enable_x64(not args.float32)
     protocol = Protocol.make(kind, args.rate, thr, angle, dem=True)
@@ -338,15 +353,22 @@ def register(subparsers) -> None:
     sub = dem.add_subparsers(dest="dem_command", parser_class=type(dem))
     sub.required = True
 
-    p = sub.add_parser("prepare", help="pour, flow at 24 deg, settle at 8 deg; write a packing .npz")
+    p = sub.add_parser("prepare", help="pour, flow at 24 deg, settle at 8 deg; write a packing .npz "
+                       "(--open: the laboratory's open chute, filled at 14.3 deg)")
     _flag(p, "--h", None, "layer thickness [d]", default=H_OVER_D)
     _packing_flags(p)
+    p.add_argument("--open", action="store_true", help="an open chute of length --lx [d] (closed rough upper wall, "
+                   "open lower end, gate closed while filling): pour, then settle at --fill-angle; for "
+                   "dem run --protocol erosion")
+    p.add_argument("--fill-angle", type=float, default=LAB_THETA0_DEG,
+                   help=f"--open: the layer settles at this angle [deg] (default {LAB_THETA0_DEG:g}, the paper's)")
     p.add_argument("--out", required=True, help="packing file (.npz)")
     p.set_defaults(func=cmd_prepare)
 
     r = sub.add_parser("run", help="start, stop or steady run from a packing (exit 3 if it blows up)")
     r.add_argument("packing")
-    _flag(r, "--protocol", None, "start, stop or steady", type=str, default="steady")
+    _flag(r, "--protocol", None, "start, stop, steady, or erosion (an open chute's laboratory protocol: tilt "
+          "from --angle, hold at detection, run until the camera's u_top < --u-stop)", type=str, default="steady")
     _flag(r, "--rate", "rate_deg_s", "|theta_dot| [deg/s]")
     r.add_argument("--ut", type=float, default=None,
                    help=f"threshold [m/s] (default: start {START_U_T:g}, stop {STOP_U_DEM:g})")
@@ -361,6 +383,12 @@ def register(subparsers) -> None:
     _flag(r, "--preflow-min", "preflow_min_s", "the pre-flow flows at least this long [s]")
     _flag(r, "--steady-tol", "steady_tol", "max relative drift of u_top (steadiness test)")
     _flag(r, "--window", "window_s", "u_top averaging window of the detection [s]")
+    r.add_argument("--u-stop", type=float, default=0.005,
+                   help="erosion: the run ends when the camera's u_top falls to this [m/s] (default 0.005)")
+    r.add_argument("--camera", type=float, default=None,
+                   help="erosion: camera window centre from the upper wall [d] (default: the packing's, L/2)")
+    r.add_argument("--camera-width", type=float, default=None,
+                   help="erosion: camera window width [d] (default: the packing's, L/5)")
     _law_flags(r, of_packing=True)
     _flag(r, "--checkpoint-every", None, "checkpoint every this many wall seconds", default=120.0)
     r.add_argument("--snapshot-every", type=float, default=None, help="simulated seconds (extended XYZ)")

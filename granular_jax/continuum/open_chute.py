@@ -57,10 +57,9 @@ import optimistix as optx
 
 from .._checks import check_choice, check_positive, check_range
 from ..params import Material, Rheology
-from ..protocol import THETA_LIMIT_DEG, Protocol
+from ..protocol import LAB_THETA0_DEG, THETA_LIMIT_DEG, Protocol
 from .solver import AbstractFirstOrderStep
 
-LAB_THETA0_DEG = 14.3  # deg: the paper's chute is filled at this angle (Section III.A)
 SURFACE_FACTOR = 5.0 / 3.0  # u_s / u of the Bagnold profile (eq 6)
 H_DRY = 1e-9  # d: a cell thinner than this is dry (velocity 0)
 OUTLETS = ("free", "lip")

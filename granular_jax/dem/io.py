@@ -49,6 +49,11 @@ def save_state(path: str, sim: Sim, meta: dict, kind: str = "packing", extra: di
                   n_sliding=st.n_sliding, diameter=2 * sim.chute.radius, idx=c.nbrs.idx, shear=c.shear,
                   bi=c.bi, bk=c.bk, bshear=c.bshear)
     arrays = {kk: np.asarray(v) for kk, v in arrays.items()}
+    held = (np.asarray(sim.chute.inv_mass) == 0) & (np.arange(sim.chute.n) >= sim.chute.n_base)
+    if held.any():  # an open chute's walls and removed grains
+        arrays["fixed"] = held
+    if sim.open_end is not None:
+        meta["open_end"] = sim.open_end.to_meta()
     for kk, v in (extra or {}).items():
         arrays["x_" + kk] = np.asarray(v)
     if getattr(sim, "profile_sums", None) is not None:
@@ -115,7 +120,7 @@ def load_sim(path: str, *, dtype=jnp.float64, protocol=None, stiffness_scale=Non
     a, meta = read_npz(path)
     units = Units.of(Material(**meta["material"]))
     law = _law_from_meta(meta, stiffness_scale, dt_over_tcol).astype(dtype)
-    chute = Chute.build(a["diameter"], meta["n_base"], meta["lx"], meta["lz"], dtype)
+    chute = Chute.build(a["diameter"], meta["n_base"], meta["lx"], meta["lz"], dtype, fixed=a.get("fixed"))
     hist = History(jnp.asarray(a["idx"]), jnp.asarray(a["shear"], dtype), jnp.asarray(a["bi"]),
                    jnp.asarray(a["bk"]), jnp.asarray(a["bshear"], dtype))
     protocol = Protocol.constant(meta.get("rest_deg", START_THETA0_DEG)) if protocol is None else protocol
@@ -128,6 +133,9 @@ def load_sim(path: str, *, dtype=jnp.float64, protocol=None, stiffness_scale=Non
                   chute, law, protocol, units, **kw)
     if exact:
         sim.chunk = int(meta.get("chunk", 0))
+    if "open_end" in meta:
+        from .open_chute import OpenEnd
+        sim.open_end = OpenEnd.from_meta(meta["open_end"])
     return sim, meta, a
 
 
@@ -152,7 +160,8 @@ def save_checkpoint(path: str, sim: Sim, meta: dict, **more) -> None:
 
 def write_xyz(path: str, sim: Sim, time_s: float, append: bool = True) -> None:
     """Extended XYZ frame (OVITO / ParaView / ASE read it): SI positions with y = 0, radius,
-    velocity, angular velocity (about y), fixed flag."""
+    velocity, angular velocity (about y), fixed flag (species B base, W an open chute's walls and
+    parked grains, G mobile)."""
     if sim.batched:
         raise ValueError("write_xyz takes a single system")
     u = sim.units
@@ -165,10 +174,11 @@ def write_xyz(path: str, sim: Sim, time_s: float, append: bool = True) -> None:
     d = 2 * rad.max()
     lines = [str(n), f'Lattice="{lx:.9g} 0 0 0 {d:.9g} 0 0 0 {lz:.9g}" Properties=species:S:1:pos:R:3:radius:R:1:'
              f'velo:R:3:omega:R:3:fixed:I:1 Time={time_s:.9g} pbc="T F F"']
+    held = np.asarray(sim.chute.inv_mass) == 0
     for i in range(n):
-        sp = "B" if i < sim.chute.n_base else "G"
+        sp = "B" if i < sim.chute.n_base else ("W" if held[i] else "G")
         lines.append(f"{sp} {pos[i, 0]:.9g} 0 {pos[i, 1]:.9g} {rad[i]:.6g} {vel[i, 0]:.6g} 0 {vel[i, 1]:.6g} "
-                     f"0 {om[i]:.6g} 0 {int(i < sim.chute.n_base)}")
+                     f"0 {om[i]:.6g} 0 {int(held[i])}")
     with open(path, "a" if append else "w") as f:
         f.write("\n".join(lines) + "\n")
 

@@ -268,7 +268,7 @@ def _base_window(chute: Chute, skin: float) -> int:
 
 
 def base_candidates(pos, chute: Chute, skin: float, capacity: int):
-    """(bi, bk, count): pairs (mobile i, base k) with |r_k - r_i| < R_i + R_k + skin, compacted
+    """(bi, bk, count): pairs (mobile i: inv_mass > 0, base k) with |r_k - r_i| < R_i + R_k + skin, compacted
     into ``capacity`` slots (pad N); count > capacity means overflow."""
     n, nb = chute.n, chute.n_base
     if nb == 0:  # no base (unit tests of the contact law)
@@ -281,7 +281,7 @@ def base_candidates(pos, chute: Chute, skin: float, capacity: int):
     d = pos[ks] - pos[:, None, :]
     dx = wrap_x(d[..., 0], chute.lx)
     reach = chute.radius[:, None] + chute.radius[ks] + skin
-    ok = (dx * dx + d[..., 1] ** 2 < reach**2) & (jnp.arange(n) >= nb)[:, None]
+    ok = (dx * dx + d[..., 1] ** 2 < reach**2) & (chute.inv_mass > 0)[:, None]  # mobile (not base, wall, parked)
     ok = ok.reshape(-1)
     rows = jnp.broadcast_to(jnp.arange(n, dtype=jnp.int32)[:, None], ks.shape).reshape(-1)
     cols = ks.reshape(-1).astype(jnp.int32)

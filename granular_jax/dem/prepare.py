@@ -114,7 +114,8 @@ def at_rest(u_max_m_s):
         s = series_si(sim, last_s=0.0)  # the last chunk
         n = sim.blocks_per_chunk
         ke = np.max(s["ke_j"][-n:], axis=0)
-        m_tot = np.sum(np.asarray(sim.chute.mass)[..., sim.chute.n_base:], axis=-1) * sim.units.mass
+        mass = np.asarray(sim.chute.mass)
+        m_tot = np.sum(np.where(np.asarray(sim.chute.inv_mass) > 0, mass, 0.0), axis=-1) * sim.units.mass
         v_rms = np.sqrt(2 * ke / m_tot)
         return sim.chunk >= 2 and bool(np.all(v_rms < u_max_m_s)) and np.abs(s["u_top_m_s"][-n:]).max() < u_max_m_s
     return f

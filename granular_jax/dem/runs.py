@@ -82,6 +82,7 @@ class Sim:
     n_stale: int = 0  # chunks redone with shorter blocks
     profile_sums: object = None  # running ProfileSums of a steady measurement (checkpointed)
     stage: int = 0  # the stage of run_protocol being run (checkpointed)
+    open_end: object = None  # an open chute's layout (granular_jax.dem.open_chute.OpenEnd) or None: periodic
 
     @property
     def steps_per_chunk(self) -> int:
@@ -164,7 +165,8 @@ def advance(sim: Sim, n_chunks: int | None = None, *, duration_s: float | None =
     while (target is None and done_chunks < int(n_chunks)) or (target is not None and _step0(sim) < target):
         done_chunks += 1
         while True:
-            kw = dict(observe=observe, n_blocks=sim.blocks_per_chunk, block_steps=sim.block_steps,
+            kw = dict(observe=observe if sim.open_end is None else sim.open_end.observer(),
+                      n_blocks=sim.blocks_per_chunk, block_steps=sim.block_steps,
                       skin=sim.skin, schedule=sim.schedule)
             fn = run_blocks_batch if sim.batched else run_blocks_jit
             new, ser, flags = fn(sim.state, sim.chute, sim.law, sim.protocol, tu, **kw)
@@ -190,6 +192,8 @@ def advance(sim: Sim, n_chunks: int | None = None, *, duration_s: float | None =
             break
         sim.state = new
         sim.chunk += 1
+        if sim.open_end is not None:  # the grains past the open end leave the dynamics
+            sim.open_end.remove_outflow(sim)
         if float(np.max(flags["motion"])) < GROW_BELOW and sim.block_steps < sim.max_block_steps:
             sim.block_steps = min(2 * sim.block_steps, sim.max_block_steps)
         ser = jax.device_get(ser)
@@ -238,8 +242,11 @@ def series_si(sim: Sim, last_s: float | None = None) -> dict:
     u = sim.units
     dt = np.asarray(sim.law.dt)
     t = s["step"] * (dt if not sim.batched else dt[None, :]) * u.time
-    p = jax.tree_util.tree_map(np.asarray, sim.protocol)
-    theta = np.rad2deg(p.theta0 + p.theta_dot * t)  # Protocol.theta in numpy (no float32 rounding)
+    if "theta" in s:  # recorded by a driver that changes the protocol within a stage (the held erosion ramp)
+        theta = np.rad2deg(s["theta"])
+    else:
+        p = jax.tree_util.tree_map(np.asarray, sim.protocol)
+        theta = np.rad2deg(p.theta0 + p.theta_dot * t)  # Protocol.theta in numpy (no float32 rounding)
     return dict(t_s=t, theta_deg=theta, u_top_m_s=s["u_top"] * u.velocity, ke_j=s["ke"] * u.mass * u.velocity**2,
                 n_sliding=s["n_sliding"], z_max_m=s["z_max"] * u.length)
 
@@ -496,10 +503,14 @@ def batch_sims(sims, protocols=None) -> Sim:
         arrays = jax.device_put(arrays, NamedSharding(Mesh(np.array(jax.devices()), ("b",)), PartitionSpec("b")))
     pos, vel, omega, chute, law, prot, hist = arrays
     s0 = sims[0]
-    return new_sim(pos, vel, omega, chute, law, prot, s0.units, skin=s0.skin,
-                   block_steps=min(s.block_steps for s in sims), blocks_per_chunk=s0.blocks_per_chunk,
-                   schedule=s0.schedule, history=hist, max_block_steps=s0.max_block_steps,
-                   min_capacity=(k, p, max(c[2] for c in caps)))
+    if any(s.open_end != s0.open_end for s in sims):
+        raise ValueError("batch_sims: members must share the open chute's layout (or all be periodic)")
+    out = new_sim(pos, vel, omega, chute, law, prot, s0.units, skin=s0.skin,
+                  block_steps=min(s.block_steps for s in sims), blocks_per_chunk=s0.blocks_per_chunk,
+                  schedule=s0.schedule, history=hist, max_block_steps=s0.max_block_steps,
+                  min_capacity=(k, p, max(c[2] for c in caps)))
+    out.open_end = s0.open_end
+    return out
 
 
 def member(sim: Sim, i: int) -> Sim:

@@ -106,7 +106,10 @@ def check_dt_ratio(dt_over_tcol: float) -> None:
 class Chute(eqx.Module):
     """Grains and box of one chute (internal units).
 
-    radius, inv_mass, inv_inertia: (N,); the first ``n_base`` grains are fixed.
+    radius, inv_mass, inv_inertia: (N,); the first ``n_base`` grains are fixed (the base), and
+    so is any grain with inv_mass = 0 (the walls of an open chute and the grains it removed,
+    :mod:`granular_jax.dem.open_chute`): every force, measure and table treats
+    ``inv_mass > 0`` as "mobile".
     lx: period in x [d]; lz: height of the neighbour-search box [d] (grains must stay in
     0 <= z < lz - cutoff, asserted after every chunk, so the search never wraps in z).
     """
@@ -119,10 +122,14 @@ class Chute(eqx.Module):
     lz: float = eqx.field(static=True)
 
     @classmethod
-    def build(cls, diameters, n_base: int, lx: float, lz: float, dtype=jnp.float64) -> Chute:
+    def build(cls, diameters, n_base: int, lx: float, lz: float, dtype=jnp.float64, fixed=None) -> Chute:
+        """``fixed``: (N,) bool, grains beyond the base that do not move (inverse mass 0)."""
         d = np.asarray(diameters, dtype=np.float64)
         mass = np.pi / 6.0 * d**3
-        inv_m = np.where(np.arange(d.size) < n_base, 0.0, 1.0 / mass)
+        held = np.arange(d.size) < n_base
+        if fixed is not None:
+            held = held | np.asarray(fixed, bool)
+        inv_m = np.where(held, 0.0, 1.0 / mass)
         inv_i = inv_m * 10.0 / d**2
         return cls(radius=jnp.asarray(0.5 * d, dtype), inv_mass=jnp.asarray(inv_m, dtype),
                    inv_inertia=jnp.asarray(inv_i, dtype), n_base=int(n_base), lx=float(lx), lz=float(lz))

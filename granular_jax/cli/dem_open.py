@@ -1,0 +1,157 @@
+"""``granular-jax dem prepare --open`` and ``dem run --protocol erosion``: the laboratory protocol
+on an open DEM chute (:mod:`granular_jax.dem.open_chute`); registered by :mod:`granular_jax.cli.dem`.
+
+Lengths of the DEM commands are in grain diameters d: ``--lx`` of ``dem prepare --open`` is the
+chute length L (the box period is L + 8 d), ``--camera`` / ``--camera-width`` the camera
+window's centre (from the upper wall) and width. Files of an erosion run: ``result.json``
+(theta_start_deg, theta_hold_deg, h_start/h_stop/delta_h_over_d, t_start_s, t_stop_s, the grain
+accounting, the final deposit along the chute, where the motion began), ``timeseries.csv``
+(the camera's u_top, h_cam_over_d, n_active, phase), ``surface_xt.csv`` (u_x and h_x on the
+bins along the chute against time: the spatio-temporal picture of the paper's Fig. 5c),
+``final.npz`` and ``checkpoint.npz`` (``--resume`` continues bit for bit).
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+
+from .._checks import check_nonnegative, check_positive, check_range
+from .common import check_out, enable_x64, prepare_out
+
+
+def cmd_prepare_open(args, st, out: str) -> int:
+    """Pour and settle at --fill-angle with the gate closed (:func:`~granular_jax.dem.open_chute.prepare_open`)."""
+    from ..dem.open_chute import LENGTH_MIN
+
+    check_range("fill-angle", args.fill_angle, 0.0, 60.0, "deg")
+    if st.lx < LENGTH_MIN:
+        raise ValueError(f"lx (the open chute's length) must be >= {LENGTH_MIN:g} d, got {st.lx:g}")
+    enable_x64(not st.float32)
+    from ..dem.io import packing_meta, save_state
+    from ..dem.open_chute import prepare_open
+    from ..dem.system import Units
+    from ..params import Contact, Material
+
+    mat, con = Material(), Contact()
+    sim, info = prepare_open(args.h, st.lx, st.seed, st.law(mat, con), Units.of(mat), pour_s=st.pour_s,
+                             settle_s=st.settle_s, theta_deg=args.fill_angle, dtype=st.dtype,
+                             log=lambda m: print(m, file=sys.stderr))
+    save_state(out, sim, packing_meta(dict(info, rest_deg=args.fill_angle), mat, con, st.stiffness_scale,
+                                      st.dt_over_tcol), kind="packing")
+    print(f"wrote {out}: open chute, {info['n_mobile']} grains, h = {args.h:g} d, L = {st.lx:g} d, "
+          f"camera h = {info['h_cam_over_d']:.2f} d")
+    return 0
+
+
+def _validate(args):
+    check_positive("rate", args.rate, "deg/s")
+    ut = 0.1 if args.ut is None else args.ut
+    check_positive("ut", ut, "m/s")
+    check_positive("u-stop", args.u_stop, "m/s")
+    check_positive("duration", args.duration, "s")
+    check_positive("window", args.window, "s")
+    check_positive("checkpoint-every", args.checkpoint_every, "s")
+    if args.snapshot_every is not None:
+        check_positive("snapshot-every", args.snapshot_every, "s")
+    if args.camera is not None:
+        check_nonnegative("camera", args.camera, "d")
+    if args.camera_width is not None:
+        check_positive("camera-width", args.camera_width, "d")
+    check_out(args.out)
+    from ..dem.io import read_npz
+
+    _, meta = read_npz(args.packing)
+    if "open_end" not in meta:
+        raise ValueError(f"packing: {args.packing!r} is a periodic chute; --protocol erosion needs an open one "
+                         "(dem prepare --open)")
+    if args.resume and not os.path.isfile(os.path.join(args.out, "checkpoint.npz")):
+        raise ValueError(f"resume: no checkpoint.npz in {args.out!r}")
+    return ut, meta
+
+
+def cmd_run_erosion(args) -> int:
+    """``dem run PACKING --protocol erosion``: :func:`granular_jax.dem.open_chute.erosion`."""
+    ut, pmeta = _validate(args)
+    theta0 = args.angle if args.angle is not None else float(pmeta.get("fill_deg", 14.3))
+    check_range("angle", theta0, -90, 90, "deg")
+    enable_x64(not args.float32)
+    import jax.numpy as jnp
+
+    from .. import __version__
+    from ..dem.io import load_checkpoint, load_sim, save_checkpoint, save_state, write_xyz
+    from ..dem.open_chute import erosion, erosion_protocol, open_series_si
+    from ..dem.runs import BlowUpError, Progress
+    from ..io import write_csv
+    from ..tables import write_result, write_timeseries
+
+    dtype = jnp.float32 if args.float32 else jnp.float64
+    ck = os.path.join(args.out, "checkpoint.npz")
+    if args.resume:
+        sim, meta, resume = load_checkpoint(ck, dtype=dtype)
+        wall_used = float(meta.get("wall_s", 0.0))
+    else:
+        sim, meta, _ = load_sim(args.packing, dtype=dtype, stiffness_scale=args.stiffness_scale, dt_over_tcol=args.dt)
+        resume, wall_used = None, 0.0
+        sim.open_end = sim.open_end.with_camera(args.camera, args.camera_width)
+    if args.stiffness_scale is not None:
+        meta["stiffness_scale"] = args.stiffness_scale
+    if args.dt is not None:
+        meta["dt_over_tcol"] = args.dt
+    oe = sim.open_end
+    params = dict(protocol="erosion", rate_deg_s=args.rate, threshold_m_s=ut, u_stop_m_s=args.u_stop,
+                  angle_deg=theta0, duration_s=args.duration, window_s=args.window, camera_d=oe.camera,
+                  camera_width_d=oe.window, length_d=oe.length, packing=args.packing,
+                  stiffness_scale=meta["stiffness_scale"], dt_over_tcol=meta["dt_over_tcol"],
+                  float32=bool(args.float32))
+    prepare_out(args.out)
+    xyz = os.path.join(args.out, "snapshots.xyz")
+    if not args.resume and os.path.exists(xyz):
+        os.remove(xyz)
+    t_wall0 = time.time()
+    last_ck, next_snap = [time.time()], [0.0]
+
+    def checkpoint(s):
+        save_checkpoint(ck, s, meta, wall_s=wall_used + time.time() - t_wall0, run=params)
+
+    pbar = Progress("dem run erosion", args.duration, disable=args.quiet)
+
+    def on_chunk(s, ser):
+        pbar(s, ser)
+        if args.snapshot_every is not None and s.time_s >= next_snap[0]:
+            write_xyz(xyz, s, s.time_s)
+            next_snap[0] = s.time_s + args.snapshot_every
+        if time.time() - last_ck[0] >= args.checkpoint_every:
+            checkpoint(s)
+            last_ck[0] = time.time()
+
+    ramp = erosion_protocol(args.rate, ut, theta0)
+    try:
+        res = erosion(sim, ramp, args.u_stop, args.duration, window_s=args.window, on_chunk=on_chunk, resume=resume)
+    except BlowUpError as e:
+        checkpoint(sim)
+        raise BlowUpError(f"{str(e).splitlines()[0]} (last good checkpoint: {ck})") from None
+    finally:
+        pbar.close()
+    s = open_series_si(sim)
+    write_timeseries(os.path.join(args.out, "timeseries.csv"),
+                     {k: s[k] for k in ("t_s", "theta_deg", "u_top_m_s", "ke_j", "n_sliding", "z_max_m",
+                                        "h_cam_over_d", "n_active", "phase")})
+    xt = {"t_s": s["t_s"]}
+    for k in range(oe.n_xbins):
+        xt[f"u_x{k}_m_s"] = s["u_x_m_s"][:, k]
+    for k in range(oe.n_xbins):
+        xt[f"h_x{k}_over_d"] = s["h_x_over_d"][:, k]
+    write_csv(os.path.join(args.out, "surface_xt.csv"), xt)
+    save_state(os.path.join(args.out, "final.npz"), sim, dict(meta, run=params), kind="packing")
+    checkpoint(sim)
+    result = dict(parameters=params, version=__version__,
+                  packing_meta={k: v for k, v in meta.items() if k != "capacities"}, **res)
+    result["wall_s"] = wall_used + time.time() - t_wall0
+    write_result(os.path.join(args.out, "result.json"), result)  # last: marks a finished run
+    fmt = lambda v: "-" if v is None else f"{v:.3f}"  # noqa: E731
+    print(f"wrote {args.out}: theta_start_deg = {fmt(res['theta_start_deg'])}, h_start = "
+          f"{res['h_start_over_d']:.2f} d, h_stop = {fmt(res['h_stop_over_d'])} d, removed {res['n_removed']} of "
+          f"{res['n_initial']} grains" + ("" if res["stopped"] else " (not stopped within --duration)"))
+    return 0
