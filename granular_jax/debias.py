@@ -147,7 +147,7 @@ class DebiasResult:
         out = self.fit.summary()
         out.update(theta_repose_deg=self.theta_repose_deg, theta_repose_stderr_deg=self.theta_repose_stderr_deg,
                    residuals_deg=self.rows["residual_deg"], model=self.model, chi2=self.chi2, aic=self.aic,
-                   bic=self.bic)
+                   bic=self.bic, information_criterion="chi2 + penalty (theta_std_deg as the errors)")
         return out
 
 
