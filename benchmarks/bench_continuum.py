@@ -1,12 +1,15 @@
 """Continuum sweep timings (issue 2). Prints one ``key: value`` line per figure.
 
-    python benchmarks/bench_continuum.py [--quick] [--nonlocal]
+    python benchmarks/bench_continuum.py [--quick] [--nonlocal [--only sweep|checks|notebook ...]]
 
 The default grid is the paper's Fig. 3: rates 0.1, 1, 10 deg/s x h/d = 10..150 step 10,
 start (u_t = 0.1 m/s) and stop, 90 solves; --quick uses 3 thicknesses. ``--nonlocal`` times the
 same grid with the NGF rheology (issue 13: A = 0.48, t0 = 1e-3 s, u_stop = 7e-4 m/s) and runs the
 slow cases of tests/test_nonlocal.py (arrest at h_stop, hold above/below h_stop, seed, local limit
-of u_top(t), grid/step convergence, gradients against finite differences).
+of u_top(t), grid/step convergence, gradients against finite differences) and notebook 06 at its small
+size (the case of tests/test_notebook_06.py). ``--only`` picks parts: ``sweep`` (the Fig. 3 grid with
+NGF and, in the same process, the local model: trace/lower, XLA compile and run, ahead of time),
+``checks`` (the slow-test cases), ``notebook``.
 """
 
 import argparse
@@ -30,8 +33,112 @@ sys.path.insert(0, os.path.dirname(__file__))
 from numpy_reference import threshold_angle_numpy  # noqa: E402
 
 
-def nonlocal_main(hs, rates):
+def _sweep_block(hs, rates, ngf):
+    """The first block of the columns ``sweep`` builds for this grid (solve_batch's blocking)."""
+    from granular_jax import Material
+    from granular_jax.sweep import NONLOCAL_FIELDS, protocol_columns
+
+    rows = [(p, h, r) for p in ("start", "stop") for h in hs for r in rates]
+    thr = [0.1 if p == "start" else (7e-4 if ngf is not None else 0.0) for p, _, _ in rows]
+    prot = Protocol.from_columns([p for p, _, _ in rows], [r for _, _, r in rows], thr,
+                                 [8.0 if p == "start" else 24.0 for p, _, _ in rows])
+    cols = dict(h=np.array([h for _, h, _ in rows]) * Material().d, **protocol_columns(prot),
+                mu_s=np.full(len(rows), 0.274), beta=np.full(len(rows), 0.93))
+    if ngf is not None:
+        cols.update({k: np.full(len(rows), float(getattr(ngf, k))) for k in NONLOCAL_FIELDS})
+    n, ndev = len(rows), len(jax.devices())
+    nblocks = max(1, -(-n // (ndev * 64)))
+    block = -(-n // (nblocks * ndev)) * ndev
+    return {k: v[:block] for k, v in cols.items()}, nblocks
+
+
+def nonlocal_sweep(hs, rates, hlo_dump=None):
+    """The Fig. 3 grid with NGF and with the local model, in the same process: sweep() end to end
+    (first call - second call = compilation), then the compiled block ahead of time, split into trace +
+    lower and XLA compile, with the size of the optimised HLO."""
+    import re
+
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    from granular_jax import Material, Rheology
+    from granular_jax.rheology import Nonlocal
+    from granular_jax.sweep import BATCH_FIELDS, NONLOCAL_FIELDS, _solve_sharded
+    from granular_jax.continuum import SolverOptions
+
+    d = Material().d
+    for name, ngf in (("nonlocal", Nonlocal()), ("local", None)):
+        jax.clear_caches()  # each model compiled from scratch, ahead of time first
+        cols, nblocks = _sweep_block(hs, rates, ngf)
+        mesh = Mesh(np.array(jax.devices()), ("batch",))
+        sh = NamedSharding(mesh, PartitionSpec("batch"))
+        fields = BATCH_FIELDS + (NONLOCAL_FIELDS if ngf is not None else ())
+        args = (tuple(jax.device_put(np.asarray(cols[k], dtype=float), sh) for k in fields), Material(),
+                SolverOptions(), "map", mesh)
+        t0 = time.perf_counter()
+        lowered = _solve_sharded.lower(*args)
+        t1 = time.perf_counter()
+        compiled = lowered.compile()
+        t2 = time.perf_counter()
+        hlo = compiled.as_text()
+        if hlo_dump:
+            os.makedirs(hlo_dump, exist_ok=True)
+            with open(os.path.join(hlo_dump, f"{name}_sweep_block.hlo"), "w") as f:
+                f.write(hlo)
+        ops = [m.group(1) for m in (re.search(r"=\s.*?\s([a-z][a-z0-9-]*)\(", ln) for ln in hlo.splitlines()
+                                    if " = " in ln) if m]
+        print(f"{name}_aot_trace_lower_s: {t1 - t0:.2f}")
+        print(f"{name}_aot_xla_compile_s: {t2 - t1:.2f} (block of {len(cols['h'])} solves, {nblocks} blocks)")
+        print(f"{name}_aot_first_call_s: {t2 - t0:.2f}")
+        print(f"{name}_hlo_instructions: {len(ops)} (while {ops.count('while')}, fusion {ops.count('fusion')}, "
+              f"conditional {ops.count('conditional')}, custom-call {ops.count('custom-call')})")
+        jax.clear_caches()
+        kw = dict(u_stop=7e-4, nonlocal_rheology=ngf) if ngf is not None else {}
+        t0 = time.perf_counter()
+        ds = sweep(hs, rates, progress=False, **kw)
+        first = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        ds = sweep(hs, rates, progress=False, **kw)
+        second = time.perf_counter() - t0
+        n = int(ds.attrs["solves"])
+        print(f"{name}_solves: {n}")
+        print(f"{name}_compile_s: {first - second:.2f} (sweep: first call - second call)")
+        print(f"{name}_sweep_compiled_s: {second:.3f}")
+        print(f"{name}_per_solve_ms: {1e3 * second / n:.2f}")
+    # compile alone (ahead of time), robust to a loaded machine: one NGF solve against the local one
+    for name, rh in (("local", Rheology()), ("nonlocal", Nonlocal())):
+        t0 = time.perf_counter()
+        jax.jit(threshold_angle).lower(20 * d, Protocol.make("start", 1.0), rh).compile()
+        print(f"compile_one_solve_aot_s_{name}: {time.perf_counter() - t0:.2f}")
+
+
+def nonlocal_notebook():
+    """notebooks/06_inertia_vs_nonlocal.ipynb at its small size (the case of tests/test_notebook_06.py)."""
+    import pathlib
+
+    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "tests"))
+    from test_notebook_06 import check_output, run_notebook
+
+    with tempfile.TemporaryDirectory() as tmp:
+        text = run_notebook(tmp)
+        for line in text.splitlines():
+            if "accounts for" in line or line.startswith("{"):
+                print(f"notebook_06: {line}")
+        check_output(text, tmp)
+    print("notebook_06_ok: True")
+
+
+def nonlocal_main(hs, rates, only=None, hlo_dump=None):
     """The NGF lines (issue 13); the checks are the cases of the slow tests in tests/test_nonlocal.py."""
+    only = set(only or ("sweep", "checks", "notebook"))
+    if "sweep" in only:
+        nonlocal_sweep(hs, rates, hlo_dump)
+    if "checks" in only:
+        nonlocal_checks()
+    if "notebook" in only:
+        nonlocal_notebook()
+
+
+def nonlocal_checks():
     import jax.numpy as jnp
 
     from granular_jax import Material, Rheology
@@ -43,22 +150,6 @@ def nonlocal_main(hs, rates):
 
     d = Material().d
     ngf = Nonlocal()
-    t0 = time.perf_counter()
-    ds = sweep(hs, rates, u_stop=7e-4, progress=False, nonlocal_rheology=ngf)
-    first = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    ds = sweep(hs, rates, u_stop=7e-4, progress=False, nonlocal_rheology=ngf)
-    second = time.perf_counter() - t0
-    n = int(ds.attrs["solves"])
-    print(f"nonlocal_solves: {n}")
-    print(f"nonlocal_compile_s: {first - second:.2f}")
-    print(f"nonlocal_sweep_compiled_s: {second:.3f}")
-    print(f"nonlocal_per_solve_ms: {1e3 * second / n:.2f}")
-    # compile alone (ahead of time), robust to a loaded machine: the NGF solve against the local one
-    for name, rh in (("local", Rheology()), ("nonlocal", ngf)):
-        t0 = time.perf_counter()
-        jax.jit(threshold_angle).lower(20 * d, Protocol.make("start", 1.0), rh).compile()
-        print(f"compile_one_solve_aot_s_{name}: {time.perf_counter() - t0:.2f}")
 
     def batch(rows):
         p = Protocol.from_columns([r["protocol"] for r in rows], [r["rate"] for r in rows],
@@ -153,12 +244,15 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--nonlocal", dest="ngf", action="store_true", help="the NGF lines (issue 13) instead")
+    ap.add_argument("--only", action="append", choices=("sweep", "checks", "notebook"),
+                    help="with --nonlocal: only these parts (repeatable)")
+    ap.add_argument("--hlo-dump", help="with --nonlocal: write the optimised HLO of the sweep blocks to this folder")
     args = ap.parse_args()
     hs = [10.0, 80.0, 150.0] if args.quick else list(np.arange(10.0, 151.0, 10.0))
     rates = [0.1, 1.0, 10.0]
     print(f"backend: {jax.default_backend()} devices: {len(jax.devices())}")
     if args.ngf:
-        return nonlocal_main(hs, rates)
+        return nonlocal_main(hs, rates, args.only, args.hlo_dump)
     for method in ("map", "vmap"):
         t0 = time.perf_counter()
         ds = sweep(hs, rates, method=method, progress=False)
