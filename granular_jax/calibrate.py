@@ -465,7 +465,8 @@ def nonlocal_steady_model(params, theta, h, d, phi, g=9.81, ngf: Nonlocal = Nonl
         u, _, _ = nonlocal_steady_state(th, args, n_cells)
         return u[-1] * jnp.sqrt(g_ * d_)
 
-    return jax.vmap(one)(theta, h, d, phi, g)
+    cols = (jnp.asarray(v, dtype=float) for v in (theta, h, d, phi, g))  # numpy constants trip custom_root
+    return jax.vmap(one)(*cols)
 
 
 def steady_guess(angle_deg, h_m, u_top_m_s, d_m, phi, g=9.81) -> dict:

@@ -404,13 +404,27 @@ def nonlocal_step(u0, g0, x_guess, dt, theta1, args: NonlocalArgs):
     return u1, x1[1::2], x1, ok > 0.5
 
 
+def _tri_bands(lin, n: int, dtype):
+    """(lower, diag, upper) of a linear map on face vectors whose row k involves faces k-1, k, k+1
+    only: three probes (faces coloured k mod 3), lower[0] = upper[-1] = 0."""
+    face = jnp.arange(n)
+    on = (face[None, :] % 3 == jnp.arange(3)[:, None]).astype(dtype)  # (3, n)
+    resp = jax.vmap(lin)(on)  # resp[c, k] = J[k, j] for the j in {k-1, k, k+1} with j = c (mod 3)
+    diag = resp[face % 3, face]
+    lower = jnp.where(face > 0, resp[(face - 1) % 3, face], 0.0)
+    upper = jnp.where(face < n - 1, resp[(face + 1) % 3, face], 0.0)
+    return lower, diag, upper
+
+
 def nonlocal_steady_state(theta, args: NonlocalArgs, n: int):
     """The discrete steady NGF flow on a fixed slope: (u (n,), g (n,), tau (n,)).
 
     At steady state tau is static (mu = tan theta at every face), g solves the steady fluidity
     equation A^2 g'' + (mu - mu_s) g - beta mu g^2 / sqrt(P) = 0 with its boundary conditions
     (Newton from g_loc, so the flowing branch is found wherever it exists, h > h_stop), and
-    u = cumsum(g tau / P dz). Differentiable (implicit function theorem).
+    u = cumsum(g tau / P dz). The Jacobian is tridiagonal (faces couple to their neighbours only):
+    three probes and a tridiagonal solve per Newton iteration. Differentiable (implicit function
+    theorem).
     """
     tau = static_stress(theta, args, n)
     P = face_pressure(theta, args, n)
@@ -424,8 +438,7 @@ def nonlocal_steady_state(theta, args: NonlocalArgs, n: int):
         def body(carry):
             g, it, _ = carry
             F, lin = jax.linearize(f, g)
-            J = jax.vmap(lin)(jnp.eye(n, dtype=g.dtype)).T
-            new = g - jnp.linalg.solve(J, F)
+            new = g - _tri_solve(*_tri_bands(lin, n, g.dtype), F)
             done = jnp.max(jnp.abs(new - g)) <= 1e3 * jnp.finfo(g.dtype).eps * (jnp.max(jnp.abs(new)) + 1e-300)
             return new, it + 1, done
 
@@ -433,9 +446,12 @@ def nonlocal_steady_state(theta, args: NonlocalArgs, n: int):
         return g
 
     def tangent_solve(lin, y):
-        J = jax.vmap(lin)(jnp.eye(n, dtype=y.dtype)).T
-        return jax.lax.custom_linear_solve(lin, y, solve=lambda _f, b: jnp.linalg.solve(J, b),
-                                           transpose_solve=lambda _f, b: jnp.linalg.solve(J.T, b))
+        lower, diag, upper = _tri_bands(lin, n, y.dtype)
+        zero1 = jnp.zeros_like(diag[:1])
+        lower_t = jnp.concatenate([zero1, upper[:-1]])  # J^T[k, k-1] = J[k-1, k]
+        upper_t = jnp.concatenate([lower[1:], zero1])  # J^T[k, k+1] = J[k+1, k]
+        return jax.lax.custom_linear_solve(lin, y, solve=lambda _f, b: _tri_solve(lower, diag, upper, b),
+                                           transpose_solve=lambda _f, b: _tri_solve(lower_t, diag, upper_t, b))
 
     g = jax.lax.custom_root(f, jnp.maximum(g_loc, args.g_min), solve, tangent_solve)
     u = jnp.cumsum(g * tau / P) * (args.H / n)
