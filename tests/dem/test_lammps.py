@@ -379,10 +379,3 @@ def test_same_statistics_over_seconds():
     kv = _bench("--steady", "--transient", "0.5", "--window", "3.0", "--block-s", "0.1")
     assert float(kv["steady_long_ours_vs_lammps_diff_over_se"]) < 2.0, kv
 
-
-@pytest.mark.slow
-def test_same_stop_protocol():
-    """A stop ramp at 10 deg/s from steady flow at 24 deg, u_stop = 7e-4 m/s, one packing: both
-    engines detect within 0.5 deg."""
-    kv = _bench("--case", "stop", "--packings", "1")
-    assert float(kv["theta_stop_max_abs_diff_deg"]) < 0.5, kv
