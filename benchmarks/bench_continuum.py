@@ -55,7 +55,8 @@ def _sweep_block(hs, rates, ngf):
 def nonlocal_sweep(hs, rates, hlo_dump=None):
     """The Fig. 3 grid with NGF and with the local model, in the same process: sweep() end to end
     (first call - second call = compilation), then the compiled block ahead of time, split into trace +
-    lower and XLA compile, with the size of the optimised HLO."""
+    lower and XLA compile, with the size of the optimised HLO. Each time is wall clock with the process's
+    CPU time beside it (on a shared core the CPU time is the better estimate of the time on an idle one)."""
     import re
 
     from jax.sharding import Mesh, NamedSharding, PartitionSpec
@@ -74,11 +75,12 @@ def nonlocal_sweep(hs, rates, hlo_dump=None):
         fields = BATCH_FIELDS + (NONLOCAL_FIELDS if ngf is not None else ())
         args = (tuple(jax.device_put(np.asarray(cols[k], dtype=float), sh) for k in fields), Material(),
                 SolverOptions(), "map", mesh)
-        t0 = time.perf_counter()
+        clock = lambda: (time.perf_counter(), time.process_time())  # noqa: E731
+        c0 = clock()
         lowered = _solve_sharded.lower(*args)
-        t1 = time.perf_counter()
+        c1 = clock()
         compiled = lowered.compile()
-        t2 = time.perf_counter()
+        c2 = clock()
         hlo = compiled.as_text()
         if hlo_dump:
             os.makedirs(hlo_dump, exist_ok=True)
@@ -86,24 +88,26 @@ def nonlocal_sweep(hs, rates, hlo_dump=None):
                 f.write(hlo)
         ops = [m.group(1) for m in (re.search(r"=\s.*?\s([a-z][a-z0-9-]*)\(", ln) for ln in hlo.splitlines()
                                     if " = " in ln) if m]
-        print(f"{name}_aot_trace_lower_s: {t1 - t0:.2f}")
-        print(f"{name}_aot_xla_compile_s: {t2 - t1:.2f} (block of {len(cols['h'])} solves, {nblocks} blocks)")
-        print(f"{name}_aot_first_call_s: {t2 - t0:.2f}")
+        span = lambda a, b: f"{b[0] - a[0]:.2f} (cpu {b[1] - a[1]:.2f})"  # noqa: E731
+        print(f"{name}_aot_trace_lower_s: {span(c0, c1)}")
+        print(f"{name}_aot_xla_compile_s: {span(c1, c2)} (block of {len(cols['h'])} solves, {nblocks} blocks)")
+        print(f"{name}_aot_first_call_s: {span(c0, c2)}")
         print(f"{name}_hlo_instructions: {len(ops)} (while {ops.count('while')}, fusion {ops.count('fusion')}, "
               f"conditional {ops.count('conditional')}, custom-call {ops.count('custom-call')})")
         jax.clear_caches()
         kw = dict(u_stop=7e-4, nonlocal_rheology=ngf) if ngf is not None else {}
-        t0 = time.perf_counter()
+        c0 = clock()
         ds = sweep(hs, rates, progress=False, **kw)
-        first = time.perf_counter() - t0
-        t0 = time.perf_counter()
+        c1 = clock()
         ds = sweep(hs, rates, progress=False, **kw)
-        second = time.perf_counter() - t0
+        c2 = clock()
         n = int(ds.attrs["solves"])
+        first, second = (c1[0] - c0[0], c1[1] - c0[1]), (c2[0] - c1[0], c2[1] - c1[1])
         print(f"{name}_solves: {n}")
-        print(f"{name}_compile_s: {first - second:.2f} (sweep: first call - second call)")
-        print(f"{name}_sweep_compiled_s: {second:.3f}")
-        print(f"{name}_per_solve_ms: {1e3 * second / n:.2f}")
+        print(f"{name}_compile_s: {first[0] - second[0]:.2f} (cpu {first[1] - second[1]:.2f}; sweep: first call - "
+              "second call, every cache cleared)")
+        print(f"{name}_sweep_compiled_s: {second[0]:.3f} (cpu {second[1]:.3f})")
+        print(f"{name}_per_solve_ms: {1e3 * second[0] / n:.2f}")
     # compile alone (ahead of time), robust to a loaded machine: one NGF solve against the local one
     for name, rh in (("local", Rheology()), ("nonlocal", Nonlocal())):
         t0 = time.perf_counter()
