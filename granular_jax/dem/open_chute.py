@@ -235,10 +235,11 @@ def build_open_chute(h: float, length: float, seed: int, polydispersity=0.2, phi
     n = grain_count(h, length, phi_ref, polydispersity)
     dm = truncated_gaussian(rng, n, half_width=polydispersity)
     inner = length - 1.4
-    pm = pour_positions(n, inner, dm, rng)
+    z0 = 3.0 + 0.6 + 0.1  # above the tallest base grain (2.5 d + 20 %) for the largest grain, jitter included
+    pm = pour_positions(n, inner, dm, rng, z0=z0)
     pm[:, 0] += 0.7
     per_row = max(1, int(inner // 1.3))
-    top = 3.5 + (math.ceil(n / per_row) - 1) * 1.3 + 0.05 + 0.6  # the loose lattice's top [d]
+    top = z0 + (math.ceil(n / per_row) - 1) * 1.3 + 0.05 + 0.6  # the loose lattice's top [d]
     n_wall = int(math.ceil((top + 1.0) / WALL_PITCH))
     zw = 0.5 + WALL_PITCH * np.arange(n_wall)
     wall = np.stack([np.full(n_wall, lx - 0.5), zw], 1)

@@ -1,0 +1,180 @@
+"""The laboratory protocol in both models (issue 11): DEM open chute against the continuum open chute.
+
+    python benchmarks/dem_erosion.py --h 10,15 --rates 10,1 --packings 2 --length 100 --float32
+    python benchmarks/dem_erosion.py --table      # the summary of OUT/erosion_dem.csv
+
+Per thickness h: ``--packings`` open chutes (seeds 0, 1000, ...; ``dem prepare --open``: pour with
+the gate closed, settle at 14.3 deg) as one vmapped batch at the default stiffness; per rate the
+erosion run (:func:`granular_jax.dem.open_chute.erosion`: the gate opens, tilt, hold at detection
+of the camera's windowed u_top >= u_t, until it falls to u_stop). Beside each, the continuum
+open chute (:func:`granular_jax.continuum.open_chute.erosion_run`) on the same chute length,
+camera window, h_start, rate and thresholds, with Table II's rheology and the local fit of the
+DEM at / 100 (``--fit``), for both outlets (``lip``: grains fall off the end, as the DEM's open
+end; ``free``). Stage states are pickled in ``OUT/state/`` (resumable, ``_stages.Stages``).
+Prints ``key: value`` lines; writes ``OUT/erosion_dem.csv`` (one row per packing and rate) and
+``OUT/compare.csv`` (the continuum beside the DEM means).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import os
+import sys
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+
+def _args(argv):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--h", default="10,15", help="h_start [d]")
+    ap.add_argument("--rates", default="10,1", help="tilt rates [deg/s], run in this order")
+    ap.add_argument("--packings", type=int, default=2)
+    ap.add_argument("--length", type=float, default=100.0, help="chute length L [d]")
+    ap.add_argument("--camera", type=float, default=0.5, help="camera centre as a fraction of L")
+    ap.add_argument("--camera-width", type=float, default=0.2, help="camera width as a fraction of L")
+    ap.add_argument("--ut", type=float, default=0.1, help="u_t [m/s]")
+    ap.add_argument("--u-stop", type=float, default=0.005, help="u_stop [m/s]")
+    ap.add_argument("--hold-s", type=float, default=4.0, help="the run goes on at most this after the ramp's "
+                    "time to 30 deg [s]")
+    ap.add_argument("--fit", default="0.3303,0.5147", help="mu_s,beta of the DEM's local fit at / 100")
+    ap.add_argument("--float32", action="store_true")
+    ap.add_argument("--out", default="docs/dem_erosion")
+    ap.add_argument("--table", action="store_true")
+    ap.add_argument("--quiet", action="store_true")
+    return ap.parse_args(argv)
+
+
+def summary(path) -> str:
+    import numpy as np
+
+    with open(path) as f:
+        rows = list(csv.DictReader(f))
+    groups = {}
+    for r in rows:
+        groups.setdefault((float(r["h_start_over_d"]), float(r["rate_deg_s"])), []).append(r)
+    out = ["| h_start/d | rate [deg/s] | theta_start [deg] | h_stop/d | removed / initial | motion began at x/L |",
+           "|---|---|---|---|---|---|"]
+
+    def ms(rs, k):
+        v = np.array([float(r[k]) if r[k] not in ("", "None") else np.nan for r in rs])
+        return f"{np.nanmean(v):.2f} +- {np.nanstd(v, ddof=1):.2f}" if np.isfinite(v).sum() > 1 else (
+            f"{np.nanmean(v):.2f}" if np.isfinite(v).any() else "-")
+    for (h, rate), rs in sorted(groups.items()):
+        out.append(f"| {h:g} | {rate:g} | {ms(rs, 'theta_start_deg')} | {ms(rs, 'h_stop_over_d')} | "
+                   f"{', '.join(r['n_removed'] + '/' + r['n_initial'] for r in rs)} | {ms(rs, 'onset_x_over_l')} |")
+    return "\n".join(out)
+
+
+def main(argv=None):
+    a = _args(argv)
+    if a.table:
+        print(summary(os.path.join(a.out, "erosion_dem.csv")))
+        return 0
+    import jax
+
+    jax.config.update("jax_enable_x64", not a.float32)
+    import jax.numpy as jnp
+    import numpy as np
+
+    from _stages import Stages
+    from granular_jax.dem.open_chute import erosion, erosion_protocol, prepare_open
+    from granular_jax.dem.runs import batch_sims, stack_members
+    from granular_jax.dem.settings import Settings
+    from granular_jax.dem.system import Units
+    from granular_jax.io import write_csv
+    from granular_jax.params import Material, Rheology
+
+    st = Settings(float32=a.float32)
+    dtype = jnp.float32 if a.float32 else jnp.float64
+    mat = Material()
+    units = Units.of(mat)
+    law = st.law(mat)
+    hs = [float(x) for x in a.h.split(",")]
+    rates = [float(x) for x in a.rates.split(",")]
+    b = a.packings
+    kv = lambda k, v: print(f"{k}: {v}", flush=True)  # noqa: E731
+    cam, win = a.camera * a.length, a.camera_width * a.length
+    kv("setup", f"L = {a.length:g} d, camera {cam:g} d (width {win:g} d), h = {hs} d, rates = {rates} deg/s, "
+       f"packings = {b}, u_t = {a.ut:g}, u_stop = {a.u_stop:g} m/s, stiffness / {st.stiffness_scale:g}, "
+       f"{'float32' if a.float32 else 'float64'}")
+
+    def do_fill(h):
+        def fn(_, cb):
+            sims = []
+            for k in range(b):
+                s, info = prepare_open(h, a.length, 1000 * k, law, units, pour_s=st.pour_s, settle_s=st.settle_s,
+                                       dtype=dtype, on_chunk=cb, log=lambda m: None)
+                s.open_end = s.open_end.with_camera(cam, win)
+                sims.append(s)
+            batch = batch_sims(sims)
+            return batch, dict(n_mobile=info["n_mobile"], h_cam=[float(np.asarray(s.series["h_cam"][-1])[-1])
+                                                                   for s in sims])
+        return fn
+
+    def do_erosion(rate):
+        def fn(sim, cb):
+            ramp = stack_members([erosion_protocol(rate, a.ut)] * b)
+            res = erosion(sim, ramp, a.u_stop, (30.0 - 14.3) / rate + a.hold_s, on_chunk=cb)
+            return sim, dict(result=res)
+        return fn
+
+    campaigns = {}
+    for h in hs:
+        tree = {"fill": (None, do_fill(h))}
+        total = {"fill": (st.pour_s + st.settle_s) * b}
+        for r in rates:
+            tree[f"erosion_{r:g}"] = ("fill", do_erosion(r))
+            total[f"erosion_{r:g}"] = (30.0 - 14.3) / r + a.hold_s
+        tag = f"open_L{a.length:g}_h{h:g}_{st.stiffness_scale:g}_{'float32' if a.float32 else 'float64'}"
+        campaigns[h] = Stages(os.path.join(a.out, "state"), tag, tree, kv, a.quiet, total)
+
+    from granular_jax.continuum.open_chute import ChuteGeometry, chute_protocol, erosion_run
+
+    mu_fit, beta_fit = (float(x) for x in a.fit.split(","))
+    rheos = {"table2": Rheology(), "fit100": Rheology(mu_s=mu_fit, beta=beta_fit)}
+    d = mat.d
+    rows, comp = [], []
+    for r in rates:
+        for h, sg in campaigns.items():
+            name = f"erosion_{r:g}"
+            res = sg[name][1]["result"]
+            for k in range(b):
+                row = {key: res[key][k] for key in ("theta_start_deg", "theta_hold_deg", "t_start_s", "t_stop_s",
+                                                     "h_start_over_d", "h_stop_over_d", "delta_h_over_d",
+                                                     "n_initial", "n_removed", "onset_t_s")}
+                row.update(h_start_nominal_over_d=h, rate_deg_s=r, packing=k, u_t_m_s=a.ut, u_stop_m_s=a.u_stop,
+                           length_m=a.length * d, camera_m=cam * d, window_m=win * d,
+                           onset_x_over_l=None if res["onset_x_m"][k] is None else res["onset_x_m"][k] / (a.length * d),
+                           h_x_end_over_d=" ".join(f"{v:.2f}" for v in res["h_x_over_d"][k]),
+                           cpu_s=sg[name][1]["cpu_s"])
+                rows.append(dict(row, h_start_over_d=row["h_start_over_d"]))
+            th = np.array([np.nan if v is None else v for v in res["theta_start_deg"]], float)
+            hst = np.array([np.nan if v is None else v for v in res["h_stop_over_d"]], float)
+            kv(f"dem_h{h:g}_rate{r:g}", f"theta_start {np.nanmean(th):.2f} (members {th.round(2).tolist()}), "
+               f"h_start {np.mean(res['h_start_over_d']):.2f} d, h_stop {np.nanmean(hst):.2f} d (members "
+               f"{hst.round(2).tolist()}), removed {res['n_removed']} of {res['n_initial'][0]}, motion began at "
+               f"x = {res['onset_x_m']} m")
+            h0 = float(np.mean(res["h_start_over_d"]))
+            for rname, rh in rheos.items():
+                for outlet in ("lip", "free"):
+                    geo = ChuteGeometry(length_m=a.length * d, camera_m=cam * d, window_m=win * d,
+                                        n_cells=max(20, int(round(a.length / 2))), outlet=outlet)
+                    c = erosion_run(h0 * d, chute_protocol(r, a.ut), a.u_stop, rh, mat, geo)
+                    ct, ch = float(c.theta_start_deg), float(c.h_stop_over_d)
+                    kv(f"continuum_{rname}_{outlet}_h{h:g}_rate{r:g}", f"theta_start {ct:.2f}, h_stop {ch:.2f} d")
+                    comp.append(dict(h_start_over_d=h0, rate_deg_s=r, rheology=rname, outlet=outlet,
+                                     mu_s=rh.mu_s, beta=rh.beta, theta_start_deg=ct, h_stop_over_d=ch,
+                                     dem_theta_start_deg=float(np.nanmean(th)),
+                                     dem_h_stop_over_d=float(np.nanmean(hst))))
+            os.makedirs(a.out, exist_ok=True)
+            write_csv(os.path.join(a.out, "erosion_dem.csv"), rows)
+            write_csv(os.path.join(a.out, "compare.csv"), comp)
+    for h, sg in campaigns.items():
+        t = sg.timing(*[n for n in sg.tree if sg.done(n)])
+        kv(f"total_h{h:g}", f"simulated {t['simulated_s']:.2f} s, cpu {t['cpu_s']:.0f} s ({b} packings)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
