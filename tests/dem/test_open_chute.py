@@ -93,7 +93,7 @@ def test_open_end_removes_grains_and_the_accounting_is_exact(open_packing):
 
 def _erosion_run(path, out=None):
     """An erosion run from 26 deg (it flows at once: detected within a few chunks, then held),
-    0.035 s; with ``out``: checkpointed there two chunks after the detection, reloaded, resumed."""
+    0.06 s; with ``out``: checkpointed there one chunk after the detection, reloaded, resumed."""
     from granular_jax.dem.io import load_checkpoint, save_checkpoint
     from granular_jax.dem.open_chute import erosion, erosion_protocol
 
@@ -102,25 +102,25 @@ def _erosion_run(path, out=None):
     ramp = erosion_protocol(5.0, 0.01, 26.0)
     sim, meta, _ = load_sim(path)
     if out is None:
-        return sim, erosion(sim, ramp, 1e-4, 0.035)
+        return sim, erosion(sim, ramp, 1e-4, 0.06)
 
     class Stop(Exception):
         pass
 
     seen = []
 
-    def on_chunk(s, ser):  # checkpoint two chunks after the detection, then stop
+    def on_chunk(s, ser):  # checkpoint one chunk after the detection's, then stop
         seen.append(1 in np.asarray(s.series["phase"][-1]))
-        if any(seen[:-2]):
+        if any(seen[:-1]):
             save_checkpoint(out, s, meta)
             raise Stop
 
     with pytest.raises(Stop):
-        erosion(sim, ramp, 1e-4, 0.035, on_chunk=on_chunk)
+        erosion(sim, ramp, 1e-4, 0.06, on_chunk=on_chunk)
     sim2, meta, resume = load_checkpoint(out)
     assert sim2.open_end == sim.open_end
     assert 1 in np.concatenate(resume["series"]["phase"])  # detected and held before the checkpoint
-    return sim2, erosion(sim2, ramp, 1e-4, 0.035, resume=resume)
+    return sim2, erosion(sim2, ramp, 1e-4, 0.06, resume=resume)
 
 
 def test_erosion_holds_at_detection_and_resumes_bit_for_bit(open_packing, tmp_path):
