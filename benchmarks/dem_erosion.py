@@ -41,8 +41,47 @@ def _args(argv):
     ap.add_argument("--float32", action="store_true")
     ap.add_argument("--out", default="docs/dem_erosion")
     ap.add_argument("--table", action="store_true")
+    ap.add_argument("--figure", default=None, metavar="TAG",
+                    help="draw OUT/TAG.png from OUT/series_TAG.npz (TAG e.g. open_L100_h10_100_float32_erosion_10)")
     ap.add_argument("--quiet", action="store_true")
     return ap.parse_args(argv)
+
+
+SERIES = ("t_s", "theta_deg", "u_top_m_s", "h_cam_over_d", "u_x_m_s", "h_x_over_d", "phase", "n_active")
+
+
+def figure(out: str, tag: str, member: int = 0) -> str:
+    """OUT/<tag>.png from the series and result of one erosion stage: the DEM run's theta and
+    camera u_top, u_s(x, t) (the paper's Fig. 5c) and the deposit (``dem plot``'s erosion figure)."""
+    import pickle
+
+    import matplotlib
+    import numpy as np
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from granular_jax.dem.plot import _erosion_figure
+    from granular_jax.io import atomic_write
+    from granular_jax.params import Material
+
+    z = np.load(os.path.join(out, f"series_{tag}.npz"))
+    with open(os.path.join(out, "state", f"{tag}.pkl"), "rb") as f:
+        res = pickle.load(f)[1]["result"]
+    one = {k: (v[member] if isinstance(v, list) else v) for k, v in res.items()}
+    pick = lambda a: a[:, member] if a.ndim >= 2 else a  # noqa: E731
+    n = z["u_x_m_s"].shape[-1]
+    xt = {"t_s": pick(z["t_s"])}
+    for k in range(n):
+        xt[f"u_x{k}_m_s"] = z["u_x_m_s"][:, member, k] if z["u_x_m_s"].ndim == 3 else z["u_x_m_s"][:, k]
+        xt[f"h_x{k}_over_d"] = z["h_x_over_d"][:, member, k] if z["h_x_over_d"].ndim == 3 else z["h_x_over_d"][:, k]
+    ts = {k: pick(z[k]) for k in ("t_s", "theta_deg", "u_top_m_s")}
+    fig = _erosion_figure(plt, xt, ts, one, Material().d)
+    fig.suptitle(f"{tag}, packing {member}")
+    fig.tight_layout()
+    path = os.path.join(out, f"{tag}.png")
+    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
+    plt.close(fig)
+    return path
 
 
 def summary(path) -> str:
@@ -71,6 +110,9 @@ def main(argv=None):
     if a.table:
         print(summary(os.path.join(a.out, "erosion_dem.csv")))
         return 0
+    if a.figure:
+        print(f"wrote {figure(a.out, a.figure)}")
+        return 0
     import jax
 
     jax.config.update("jax_enable_x64", not a.float32)
@@ -78,7 +120,7 @@ def main(argv=None):
     import numpy as np
 
     from _stages import Stages
-    from granular_jax.dem.open_chute import erosion, erosion_protocol, prepare_open
+    from granular_jax.dem.open_chute import erosion, erosion_protocol, open_series_si, prepare_open
     from granular_jax.dem.runs import batch_sims, stack_members
     from granular_jax.dem.settings import Settings
     from granular_jax.dem.system import Units
@@ -112,10 +154,13 @@ def main(argv=None):
                                                                    for s in sims])
         return fn
 
-    def do_erosion(rate):
+    def do_erosion(rate, tag):
         def fn(sim, cb):
             ramp = stack_members([erosion_protocol(rate, a.ut)] * b)
             res = erosion(sim, ramp, a.u_stop, (30.0 - 14.3) / rate + a.hold_s, on_chunk=cb)
+            s = open_series_si(sim)  # the stage pickle keeps no series: the spatio-temporal record here
+            np.savez_compressed(os.path.join(a.out, f"series_{tag}_erosion_{rate:g}.npz"),
+                                **{k: np.asarray(s[k], np.float32) for k in SERIES})
             return sim, dict(result=res)
         return fn
 
@@ -123,10 +168,10 @@ def main(argv=None):
     for h in hs:
         tree = {"fill": (None, do_fill(h))}
         total = {"fill": (st.pour_s + st.settle_s) * b}
-        for r in rates:
-            tree[f"erosion_{r:g}"] = ("fill", do_erosion(r))
-            total[f"erosion_{r:g}"] = (30.0 - 14.3) / r + a.hold_s
         tag = f"open_L{a.length:g}_h{h:g}_{st.stiffness_scale:g}_{'float32' if a.float32 else 'float64'}"
+        for r in rates:
+            tree[f"erosion_{r:g}"] = ("fill", do_erosion(r, tag))
+            total[f"erosion_{r:g}"] = (30.0 - 14.3) / r + a.hold_s
         campaigns[h] = Stages(os.path.join(a.out, "state"), tag, tree, kv, a.quiet, total)
 
     from granular_jax.continuum.open_chute import ChuteGeometry, chute_protocol, erosion_run
