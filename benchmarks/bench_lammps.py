@@ -1,7 +1,7 @@
 """Our DEM against LAMMPS (issue 12): speed, steady statistics, a start ramp, MPI. Prints
 ``key: value`` lines.
 
-    python benchmarks/bench_lammps.py [--case speed,steady,start,stop,mpi] [--duration 2] [--steps 4000]
+    python benchmarks/bench_lammps.py [--case speed,steady,fresh,start,stop,mpi] [--duration 2] [--steps 4000]
     python benchmarks/bench_lammps.py --steady [--transient 0.5 --window 3 --block-s 0.1 --packings 2]
 
 - ``speed``: particle-steps/s (mobile grains x steps / wall time) of both engines on the
@@ -13,8 +13,11 @@
   at 24 deg of docs/dem_stiffness (state/100_float32_s24.pkl, cast to float64), --duration
   seconds each, window the second half; standard errors by block averaging (10 blocks), for
   the two-packing mean the larger of that and the scatter between the packings;
-  LAMMPS starts with fresh springs, ours with the packing's (and, ``fresh``, ours with fresh
-  springs too: what the missing history costs).
+  LAMMPS starts with fresh springs, ours with the packing's.
+- ``fresh``: what the fresh springs of the LAMMPS export cost, in our engine only: packing 0
+  with its springs kept, with every spring zeroed at t = 0, and with the springs kept and the
+  positions perturbed by --perturb d (--realisations: the realisation scatter), a start ramp
+  (10 deg/s from rest at 8 deg) and a short steady run at 24 deg (see :func:`case_fresh`).
 - ``mpi``: a LAMMPS steady run of packing 0 (--mpi-duration, 0.03 s) with ``--np 2`` (slabs
   along x) against ``--np 1``: u_top sample by sample (the decomposition changes only the
   order of sums: round-off growth) and over the window.
@@ -73,15 +76,29 @@ def f64_members(name):
 
 
 def fresh(sim):
-    """The same Sim with every spring zeroed (what a LAMMPS data file starts from)."""
-    import equinox as eqx
-    import jax.numpy as jnp
+    """The same single Sim with every tangential spring zeroed (what a LAMMPS data file starts from)."""
+    from granular_jax.dem import lammps as L
+    return L.fresh_springs(sim)
 
-    c = sim.state.contacts
-    st = eqx.tree_at(lambda s: (s.contacts.hshear, s.contacts.bshear), sim.state,
-                     (jnp.zeros_like(c.hshear), jnp.zeros_like(c.bshear)))
-    import dataclasses
-    return dataclasses.replace(sim, state=st, series={})
+
+def variant(sim, *, springs=True, perturb=0.0, seed=0):
+    """A single Sim from ``sim``'s state at t = 0: the contact history kept (``springs``, as
+    ``dem run`` does) or zeroed (:func:`granular_jax.dem.lammps.fresh_springs`: the LAMMPS
+    export's start), the mobile grains' positions perturbed by ``perturb`` [d] (standard normal
+    per coordinate, ``seed``: a realisation of the same packing), forces evaluated at t = 0."""
+    import jax.numpy as jnp
+    import numpy as np
+
+    from granular_jax.dem.neighbors import capacities
+    from granular_jax.dem.runs import new_sim
+
+    if perturb:
+        st = sim.state
+        mob = np.asarray(sim.chute.inv_mass) > 0
+        dx = np.random.default_rng(seed).standard_normal(st.pos.shape) * perturb * mob[:, None]
+        sim = new_sim(st.pos + jnp.asarray(dx, st.pos.dtype), st.vel, st.omega, sim.chute, sim.law, sim.protocol,
+                      sim.units, history=st.contacts, skin=sim.skin, min_capacity=capacities(st.contacts))
+    return sim if springs else fresh(sim)
 
 
 def block_se(u, blocks=10):
@@ -191,11 +208,6 @@ def case_steady(a):
     out("u_top_24_ours_m_s", f"{mo[0]:.4f} +- {mo[1]:.4f}")
     out("u_top_24_lammps_m_s", f"{ml[0]:.4f} +- {ml[1]:.4f}")
     _compare("steady_ours_vs_lammps", mo, ml)
-    if "fresh" in a.case:
-        of, _, _ = _ours_steady([fresh(s) for s in sims], a.duration)
-        mf = mean(of)
-        out("u_top_24_ours_fresh_springs_m_s", f"{mf[0]:.4f} +- {mf[1]:.4f}")
-        _compare("steady_fresh_vs_history", mf, mo)
 
 
 def case_mpi(a):
@@ -356,6 +368,106 @@ def case_stop(a):
     out("theta_stop_max_abs_diff_deg", f"{np.max(np.abs(diffs)):.3f}")
 
 
+def _spring_stats(tag, sim):
+    """How loaded the packing's springs are: nonzero springs, the largest |s| [d], and the
+    mobilised friction k_t |s| / (mu* k_n delta) over touching pairs (median, fraction >= 0.99;
+    no mean: a grazing pair keeps the spring capped at its last, larger overlap)."""
+    import numpy as np
+
+    c, law = sim.state.contacts, sim.law
+    hs, bs = np.asarray(c.hshear).ravel(), np.asarray(c.bshear).ravel()
+    s = np.concatenate([hs[hs != 0], bs[bs != 0]])
+    out(f"{tag}_nonzero_springs", len(s))
+    out(f"{tag}_max_abs_spring_d", f"{np.max(np.abs(s)) if len(s) else 0.0:.3g}")
+    n = sim.chute.n
+    pos, rad = np.asarray(sim.state.pos), np.asarray(sim.chute.radius)
+    h = np.asarray(c.hidx)
+    ii = np.broadcast_to(np.arange(n), h.shape)
+    ok = h < n
+    i, j, sh = ii[ok], h[ok], np.asarray(c.hshear)[ok]
+    bi, bk, bsh = np.asarray(c.bi), np.asarray(c.bk), np.asarray(c.bshear)
+    bok = bi < n
+    i, j, sh = np.concatenate([i, bi[bok]]), np.concatenate([j, bk[bok]]), np.concatenate([sh, bsh[bok]])
+    dx = pos[j, 0] - pos[i, 0]
+    dx -= float(sim.chute.lx) * np.round(dx / float(sim.chute.lx))
+    delta = rad[i] + rad[j] - np.hypot(dx, pos[j, 1] - pos[i, 1])
+    touch = delta > 0
+    mob = float(law.k_t) * np.abs(sh[touch]) / (float(law.mu_p) * float(law.k_n) * delta[touch])
+    out(f"{tag}_touching_pairs", int(touch.sum()))
+    out(f"{tag}_mobilised_friction_median", f"{np.median(mob):.3g}")
+    out(f"{tag}_mobilised_friction_ge_0.99", f"{np.mean(mob >= 0.99):.3g}")
+
+
+def case_fresh(a):
+    """``fresh``: what starting with fresh springs (the LAMMPS export) costs, in our engine
+    only (same engine both ways: the springs are the only difference). From packing 0 of the
+    packings the LAMMPS checks use, one batch each of: springs kept (as ``dem run``), every
+    tangential spring zeroed at t = 0 (``fresh``: what LAMMPS starts from), and springs kept
+    with the mobile grains' positions perturbed by --perturb d (--realisations of them: the
+    chaotic realisation scatter that judges the difference).
+
+    (a) start ramp at 10 deg/s from rest at 8 deg (state 100_float32_settle, u_t = 0.1 m/s);
+    (b) unless --fresh-no-steady, steady 24 deg from the steady flow (100_float32_s24):
+    u_top over (--fresh-transient, --fresh-transient + --fresh-window] s, SE from 0.1 s blocks."""
+    import numpy as np
+
+    from granular_jax.dem.runs import advance, batch_sims, ramp, series_si
+    from granular_jax.protocol import Protocol
+
+    def members(sim):
+        names = ["kept", "fresh"] + [f"perturbed_{k}" for k in range(a.realisations)]
+        sims = [variant(sim), variant(sim, springs=False)]
+        sims += [variant(sim, perturb=a.perturb, seed=k + 1) for k in range(a.realisations)]
+        return names, sims
+
+    out("fresh_perturb_d", f"{a.perturb:g}")
+    sim0 = f64_members("100_float32_settle")[0]
+    _spring_stats("start_packing", sim0)
+    prot = Protocol.start(10.0, u_t=0.1, theta0_deg=8.0)
+    names, sims = members(sim0)
+    batch = batch_sims(sims, prot)
+    t0, c0 = time.perf_counter(), time.process_time()
+    r = ramp(batch, max_duration_s=8.0)
+    out("fresh_start_wall_s", f"{time.perf_counter() - t0:.1f}")
+    out("fresh_start_cpu_s", f"{time.process_time() - c0:.1f}")
+    th = dict(zip(names, np.asarray(r["theta_detect_deg"], float).reshape(-1)))
+    for k, v in th.items():
+        out(f"theta_start_{k}_deg", f"{v:.3f}")
+    out("theta_start_fresh_minus_kept_deg", f"{th['fresh'] - th['kept']:+.3f}")
+    kept = [th["kept"]] + [th[k] for k in names[2:]]
+    for k in names[2:]:
+        out(f"theta_start_{k}_minus_kept_deg", f"{th[k] - th['kept']:+.3f}")
+    if len(kept) > 1:
+        sd = float(np.std(kept, ddof=1))
+        out("theta_start_kept_realisations_mean_deg", f"{np.mean(kept):.3f}")
+        out("theta_start_kept_realisations_std_deg", f"{sd:.3f}")
+        out("theta_start_fresh_minus_kept_mean_over_std", f"{(th['fresh'] - np.mean(kept)) / sd:+.3g}")
+    if a.fresh_no_steady:
+        return
+    sim0 = f64_members("100_float32_s24")[0]
+    _spring_stats("steady_state", sim0)
+    names, sims = members(sim0)
+    batch = batch_sims(sims, Protocol.constant(24.0))
+    total = a.fresh_transient + a.fresh_window
+    t0, c0 = time.perf_counter(), time.process_time()
+    advance(batch, duration_s=total)
+    out("fresh_steady_wall_s", f"{time.perf_counter() - t0:.1f}")
+    out("fresh_steady_cpu_s", f"{time.process_time() - c0:.1f}")
+    s = series_si(batch)
+    t = s["t_s"][:, 0]
+    w = t > a.fresh_transient * (1 + 1e-12)
+    res = {}
+    for i, k in enumerate(names):
+        m, se, nb = _blocks(t[w], s["u_top_m_s"][w, i], 0.1)
+        res[k] = (m, se)
+        out(f"u_top_24_{k}_m_s", f"{m:.4f} +- {se:.4f} ({nb} blocks)")
+        early = t <= 0.05
+        out(f"u_top_24_{k}_first_0.05s_m_s", f"{np.mean(s['u_top_m_s'][early, i]):.4f}")
+    _compare("steady_fresh_vs_kept", res["fresh"], res["kept"])
+    for k in names[2:]:
+        _compare(f"steady_{k}_vs_kept", res[k], res["kept"])
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--case", default="speed,steady,fresh,mpi,start")
@@ -368,6 +480,11 @@ def main(argv=None):
     ap.add_argument("--transient", type=float, default=0.5, help="--steady: discarded first [s]")
     ap.add_argument("--window", type=float, default=3.0, help="--steady: measured window [s]")
     ap.add_argument("--block-s", type=float, default=0.1, help="--steady: block length of the standard errors [s]")
+    ap.add_argument("--perturb", type=float, default=1e-9, help="fresh: position perturbation of the realisations [d]")
+    ap.add_argument("--realisations", type=int, default=1, help="fresh: perturbed runs with the springs kept")
+    ap.add_argument("--fresh-transient", type=float, default=0.25, help="fresh: steady, discarded first [s]")
+    ap.add_argument("--fresh-window", type=float, default=0.5, help="fresh: steady, measured window [s]")
+    ap.add_argument("--fresh-no-steady", action="store_true", help="fresh: the start ramps only")
     ap.add_argument("--save", default=None, help="--steady: save the u_top series here (.npz)")
     a = ap.parse_args(argv)
     import jax
@@ -379,6 +496,8 @@ def main(argv=None):
         case_speed(a)
     if "steady" in cases:
         case_steady(a)
+    if "fresh" in cases:
+        case_fresh(a)
     if "mpi" in cases:
         case_mpi(a)
     if "start" in cases:

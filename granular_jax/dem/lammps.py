@@ -38,7 +38,8 @@ rho d^3, so dt, k_n, gamma_n... are the numbers of :class:`~granular_jax.dem.sys
   trailing ``fix ave/time ... ave window M`` and ``fix halt`` ends a ramp when it crosses
   the threshold or |theta| passes :data:`~granular_jax.protocol.THETA_LIMIT_DEG`;
 - history: a LAMMPS data file cannot carry contact springs, so a run starts with fresh
-  springs (s = 0): export zeroes them in the reference too (``fresh_springs``);
+  springs (s = 0; ``fresh_springs`` in export.json): :func:`fresh_springs` gives our engine
+  the same start (docs/lammps/README.md: what that costs);
 - a stop ramp's pre-flow is a fixed ``preflow_s`` at theta0 (no steadiness test inside
   LAMMPS): import runs the steadiness test of ``dem run`` on it and records its drift.
 
@@ -93,6 +94,28 @@ def _single(sim):
     if sim.batched:
         raise ValueError("lammps export takes a single system (one packing), not a batch")
     return sim
+
+
+def fresh_springs(sim):
+    """The single Sim ``sim`` with every tangential spring zeroed (grain-grain ``shear`` and
+    base ``bshear``; positions, velocities, spins, tables and step unchanged) and its t = 0
+    forces re-evaluated with them: the state an export starts LAMMPS from (a data file
+    carries no contact history), for running our engine beside it (benchmarks/bench_lammps.py
+    ``--case fresh`` measures what the lost springs cost)."""
+    import jax.numpy as jnp
+
+    from .neighbors import History, capacities
+    from .runs import new_sim
+
+    _single(sim)
+    st, c = sim.state, sim.state.contacts
+    hist = History(c.nbrs.idx, jnp.zeros_like(c.shear), c.bi, c.bk, jnp.zeros_like(c.bshear))
+    out = new_sim(st.pos, st.vel, st.omega, sim.chute, sim.law, sim.protocol, sim.units, skin=sim.skin,
+                  block_steps=sim.block_steps, blocks_per_chunk=sim.blocks_per_chunk, schedule=sim.schedule,
+                  history=hist, step=int(np.asarray(st.step)), max_block_steps=sim.max_block_steps,
+                  min_capacity=capacities(c), exact_capacity=True)
+    out.open_end = sim.open_end
+    return out
 
 
 def write_data(path: str, sim) -> None:

@@ -262,6 +262,56 @@ def test_start_ramp_halts_inside_lammps_at_the_detection_of_dem_run(small_packin
     assert 20.0 < res["theta_start_deg"] < 80.0
 
 
+def test_export_starts_lammps_with_the_fresh_springs_of_fresh_springs(small_packing, tmp_path):
+    """The packing's springs are not exported: the data file has atoms and velocities only,
+    LAMMPS's step-0 tangential forces are all zero, and its step-0 forces and torques are those
+    of our engine on :func:`granular_jax.dem.lammps.fresh_springs` of the same state (the
+    reference of bench_lammps.py ``--case fresh``), which zeroes exactly the springs; with the
+    springs kept they differ (the packing's springs carry load)."""
+    sim, _, _ = load_sim(small_packing[0])
+    c = sim.state.contacts
+    hs, bs = np.asarray(c.hshear), np.asarray(c.bshear)
+    assert np.count_nonzero(hs) + np.count_nonzero(bs) > 20
+    fr = L.fresh_springs(sim)
+    fc = fr.state.contacts
+    for a, b in ((sim.state.pos, fr.state.pos), (sim.state.vel, fr.state.vel), (sim.state.omega, fr.state.omega),
+                 (c.nbrs.idx, fc.nbrs.idx), (c.hidx, fc.hidx), (c.bi, fc.bi), (c.bk, fc.bk)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert not np.any(np.asarray(fc.hshear)) and not np.any(np.asarray(fc.bshear))
+    np.testing.assert_array_equal(np.asarray(c.hshear), hs)  # the original is untouched
+
+    out = str(tmp_path / "ex")
+    dt_s = float(sim.law.dt) * sim.units.time
+    desc = L.export(sim, out, sim.protocol, 2 * dt_s * (1 - 1e-9), sample_every=1, trace_every=1, profile_snapshots=0)
+    assert desc["fresh_springs"] is True
+    with open(os.path.join(out, L.DATA)) as f:
+        heads = [ln for ln in f.read().splitlines() if ln and ln[0].isalpha() and not ln[0].isdigit()]
+    assert [h for h in heads if not h.startswith("granular_jax")] == ["Atoms # sphere", "Velocities"]
+    L.run(out, progress=False)
+    step, atoms = L.read_dump(os.path.join(out, "trace.dump"))[0]
+    cstep, pairs = L.read_dump(os.path.join(out, "contacts.dump"))[0]
+    assert step == 0 and cstep == 0 and len(pairs[next(iter(pairs))]) > 20
+    _, _, _, (_, _, ft_l) = L.frames_to_state(desc, atoms, pairs)
+    assert np.all(ft_l == 0.0)
+    order = np.argsort(atoms["id"])
+    f_l = np.stack([atoms["fx"][order], atoms["fy"][order]], 1)
+    t_l = -atoms["tqz"][order]
+    law0 = eqx.tree_at(lambda l: l.dt, sim.law, jnp.zeros_like(sim.law.dt))  # LAMMPS's setup: no increment
+
+    def ours(s):
+        st = initial_state_jit(s.state.pos, s.state.vel, s.state.omega, s.state.contacts, s.chute, law0,
+                               s.protocol, s.units.time, 0)
+        return np.asarray(st.force), np.asarray(st.torque)
+
+    scale = np.max(np.abs(f_l))
+    f_f, t_f = ours(fr)
+    np.testing.assert_allclose(f_f, f_l, rtol=0, atol=1e-10 * scale)
+    np.testing.assert_allclose(t_f, t_l, rtol=0, atol=1e-10 * scale)
+    f_k, t_k = ours(sim)
+    # (at rest the spring torques are small against the largest net force: 5e-4 of it here)
+    assert np.max(np.abs(t_k - t_l)) > 1e-5 * scale and np.max(np.abs(f_k - f_l)) > 1e-5 * scale
+
+
 def test_cli_export_run_import_and_missing_lammps(small_packing, tmp_path, monkeypatch, capsys):
     from granular_jax.cli import main
     out, run = str(tmp_path / "ex"), str(tmp_path / "run")
