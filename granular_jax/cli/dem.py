@@ -176,6 +176,91 @@ def _validate_run(args) -> tuple[str, float, float]:
     return run
 
 
+class RunFiles:
+    """What ``dem run`` does around any protocol: load the packing (or, ``--resume``, the
+    checkpoint in OUT), apply --stiffness-scale / --dt to its meta, prepare OUT, and per chunk
+    (:meth:`on_chunk`) the progress bar, an XYZ snapshot every --snapshot-every simulated seconds
+    and a checkpoint every --checkpoint-every wall seconds; :meth:`finish` writes final.npz, the
+    last checkpoint and result.json (last: it marks a finished run). The protocol-specific
+    parameters are added to ``params`` before :meth:`start`."""
+
+    def __init__(self, args):
+        import jax.numpy as jnp
+
+        from ..dem.io import load_checkpoint, load_sim
+
+        self.args = args
+        dtype = jnp.float32 if args.float32 else jnp.float64
+        self.ck = os.path.join(args.out, "checkpoint.npz")
+        if args.resume:
+            self.sim, self.meta, self.resume = load_checkpoint(self.ck, dtype=dtype)
+            self.wall_used = float(self.meta.get("wall_s", 0.0))
+        else:
+            self.sim, self.meta, _ = load_sim(args.packing, dtype=dtype, stiffness_scale=args.stiffness_scale,
+                                              dt_over_tcol=args.dt)
+            self.resume, self.wall_used = None, 0.0
+        if args.stiffness_scale is not None:
+            self.meta["stiffness_scale"] = args.stiffness_scale
+        if args.dt is not None:
+            self.meta["dt_over_tcol"] = args.dt
+        self.params = dict(protocol=args.protocol, rate_deg_s=args.rate, window_s=args.window,
+                           duration_s=args.duration, packing=args.packing,
+                           stiffness_scale=self.meta["stiffness_scale"], dt_over_tcol=self.meta["dt_over_tcol"],
+                           float32=bool(args.float32))
+
+    def start(self, total_s: float) -> None:
+        """Prepare OUT (a fresh run removes an old snapshots.xyz) and start the clocks and the bar."""
+        from ..dem.runs import Progress
+
+        prepare_out(self.args.out)
+        self.xyz = os.path.join(self.args.out, "snapshots.xyz")
+        if not self.args.resume and os.path.exists(self.xyz):
+            os.remove(self.xyz)
+        self.t_wall0 = time.time()
+        self.last_ck, self.next_snap = time.time(), 0.0
+        self.pbar = Progress(f"dem run {self.args.protocol}", total_s, disable=self.args.quiet)
+
+    def wall_s(self) -> float:
+        return self.wall_used + time.time() - self.t_wall0
+
+    def checkpoint(self, s) -> None:
+        from ..dem.io import save_checkpoint
+        save_checkpoint(self.ck, s, self.meta, wall_s=self.wall_s(), run=self.params)
+
+    def on_chunk(self, s, ser) -> None:
+        from ..dem.io import write_xyz
+
+        self.pbar(s, ser)
+        if self.args.snapshot_every is not None and s.time_s >= self.next_snap:
+            write_xyz(self.xyz, s, s.time_s)
+            self.next_snap = s.time_s + self.args.snapshot_every
+        if time.time() - self.last_ck >= self.args.checkpoint_every:
+            self.checkpoint(s)
+            self.last_ck = time.time()
+
+    def blew_up(self, e):
+        """The BlowUpError to raise: the last good chunk checkpointed, named in one line."""
+        from ..dem.runs import BlowUpError
+        self.checkpoint(self.sim)  # sim holds the last good chunk
+        return BlowUpError(f"{str(e).splitlines()[0]} (last good checkpoint: {self.ck})")
+
+    def finish(self, result: dict) -> dict:
+        """final.npz, the last checkpoint, result.json (``parameters``, version, packing meta,
+        ``result``, wall_s); returns what was written to result.json."""
+        from .. import __version__
+        from ..dem.io import save_state
+        from ..tables import write_result
+
+        out = dict(parameters=self.params, version=__version__,
+                   packing_meta={k: v for k, v in self.meta.items() if k != "capacities"}, **result)
+        out["wall_s"] = self.wall_s()
+        save_state(os.path.join(self.args.out, "final.npz"), self.sim, dict(self.meta, run=self.params),
+                   kind="packing")
+        self.checkpoint(self.sim)
+        write_result(os.path.join(self.args.out, "result.json"), out)  # last: marks a finished run
+        return out
+
+
 def cmd_run(args) -> int:
     if args.protocol == "erosion":
         from .dem_open import cmd_run_erosion
@@ -183,77 +268,32 @@ def cmd_run(args) -> int:
     kind, angle, thr = _validate_run(args)
     enable_x64(not args.float32)
     protocol = Protocol.make(kind, args.rate, thr, angle, dem=True)
-    import jax.numpy as jnp
+    from ..dem.io import write_profiles
+    from ..dem.runs import BlowUpError, NotSteadyError, run_protocol, series_si
+    from ..tables import write_timeseries
 
-    from .. import __version__
-    from ..dem.io import load_checkpoint, load_sim, save_checkpoint, save_state, write_profiles, write_xyz
-    from ..dem.runs import BlowUpError, NotSteadyError, Progress, run_protocol, series_si
-    from ..tables import write_result, write_timeseries
-
-    dtype = jnp.float32 if args.float32 else jnp.float64
-    ck = os.path.join(args.out, "checkpoint.npz")
-    if args.resume:
-        sim, meta, resume = load_checkpoint(ck, dtype=dtype)
-        wall_used = float(meta.get("wall_s", 0.0))
-    else:
-        sim, meta, _ = load_sim(args.packing, dtype=dtype, stiffness_scale=args.stiffness_scale, dt_over_tcol=args.dt)
-        resume, wall_used = None, 0.0
-    if args.stiffness_scale is not None:
-        meta["stiffness_scale"] = args.stiffness_scale
-    if args.dt is not None:
-        meta["dt_over_tcol"] = args.dt
-    params = dict(protocol=args.protocol, rate_deg_s=args.rate, threshold_m_s=thr, angle_deg=angle,
-                  duration_s=args.duration, preflow_s=args.preflow, steady_window_s=args.steady_window,
-                  preflow_min_s=args.preflow_min, steady_tol=args.steady_tol, window_s=args.window,
-                  packing=args.packing,
-                  stiffness_scale=meta["stiffness_scale"], dt_over_tcol=meta["dt_over_tcol"],
-                  float32=bool(args.float32))
-    prepare_out(args.out)
-    xyz = os.path.join(args.out, "snapshots.xyz")
-    if not args.resume and os.path.exists(xyz):
-        os.remove(xyz)
-    t_wall0 = time.time()
-    last_ck, next_snap = [time.time()], [0.0]
-
-    def checkpoint(s):
-        save_checkpoint(ck, s, meta, wall_s=wall_used + time.time() - t_wall0, run=params)
-
-    total_s = args.duration + (args.preflow if kind == "stop" and args.preflow > 0 else 0.0)  # at most
-    pbar = Progress(f"dem run {args.protocol}", total_s, disable=args.quiet)
-
-    def on_chunk(s, ser):
-        pbar(s, ser)
-        if args.snapshot_every is not None and s.time_s >= next_snap[0]:
-            write_xyz(xyz, s, s.time_s)
-            next_snap[0] = s.time_s + args.snapshot_every
-        if time.time() - last_ck[0] >= args.checkpoint_every:
-            checkpoint(s)
-            last_ck[0] = time.time()
-
+    run = RunFiles(args)
+    run.params.update(threshold_m_s=thr, angle_deg=angle, preflow_s=args.preflow, steady_window_s=args.steady_window,
+                      preflow_min_s=args.preflow_min, steady_tol=args.steady_tol)
+    run.start(args.duration + (args.preflow if kind == "stop" and args.preflow > 0 else 0.0))  # at most
+    sim = run.sim
     try:
         res = run_protocol(sim, protocol, args.duration, preflow_s=args.preflow, steady_window_s=args.steady_window,
                            preflow_min_s=args.preflow_min, steady_tol=args.steady_tol, window_s=args.window,
-                           resume=resume, on_chunk=on_chunk)
+                           resume=run.resume, on_chunk=run.on_chunk)
     except BlowUpError as e:
-        checkpoint(sim)  # sim holds the last good chunk
-        raise BlowUpError(f"{str(e).splitlines()[0]} (last good checkpoint: {ck})") from None
+        raise run.blew_up(e) from None
     except NotSteadyError as e:  # the pre-flow hit --preflow: a user limit, exit 2 (resumable with a larger one)
-        checkpoint(sim)
-        raise ValueError(f"{str(e).splitlines()[0]} (checkpoint: {ck}; --resume with a larger --preflow "
+        run.checkpoint(sim)
+        raise ValueError(f"{str(e).splitlines()[0]} (checkpoint: {run.ck}; --resume with a larger --preflow "
                          "continues it)") from None
     finally:
-        pbar.close()
-    result = dict(parameters=params, version=__version__,
-                  packing_meta={k: v for k, v in meta.items() if k != "capacities"})
+        run.pbar.close()
     profiles = res.pop("profiles", None)
-    result.update(res)
-    result["wall_s"] = wall_used + time.time() - t_wall0
     if profiles is not None:
         write_profiles(os.path.join(args.out, "profiles.csv"), profiles, sim.units)
     write_timeseries(os.path.join(args.out, "timeseries.csv"), series_si(sim))
-    save_state(os.path.join(args.out, "final.npz"), sim, dict(meta, run=params), kind="packing")
-    checkpoint(sim)
-    write_result(os.path.join(args.out, "result.json"), result)  # last: marks a finished run
+    result = run.finish(res)
     print(f"wrote {args.out}: " + ", ".join(f"{k} = {result[k]}" for k in
                                              ("theta_start_deg", "theta_stop_deg", "u_top_m_s") if k in result))
     return 0

@@ -15,10 +15,9 @@ from __future__ import annotations
 
 import os
 import sys
-import time
 
 from .._checks import check_nonnegative, check_positive, check_range
-from .common import check_out, enable_x64, prepare_out
+from .common import check_out, enable_x64
 
 
 def cmd_prepare_open(args, st, out: str) -> int:
@@ -77,63 +76,27 @@ def cmd_run_erosion(args) -> int:
     theta0 = args.angle if args.angle is not None else float(pmeta.get("fill_deg", 14.3))
     check_range("angle", theta0, -90, 90, "deg")
     enable_x64(not args.float32)
-    import jax.numpy as jnp
-
-    from .. import __version__
-    from ..dem.io import load_checkpoint, load_sim, save_checkpoint, save_state, write_xyz
     from ..dem.open_chute import erosion, erosion_protocol, open_series_si
-    from ..dem.runs import BlowUpError, Progress
+    from ..dem.runs import BlowUpError
     from ..io import write_csv
-    from ..tables import write_result, write_timeseries
+    from ..tables import write_timeseries
+    from .dem import RunFiles
 
-    dtype = jnp.float32 if args.float32 else jnp.float64
-    ck = os.path.join(args.out, "checkpoint.npz")
-    if args.resume:
-        sim, meta, resume = load_checkpoint(ck, dtype=dtype)
-        wall_used = float(meta.get("wall_s", 0.0))
-    else:
-        sim, meta, _ = load_sim(args.packing, dtype=dtype, stiffness_scale=args.stiffness_scale, dt_over_tcol=args.dt)
-        resume, wall_used = None, 0.0
+    run = RunFiles(args)
+    sim = run.sim
+    if run.resume is None:
         sim.open_end = sim.open_end.with_camera(args.camera, args.camera_width)
-    if args.stiffness_scale is not None:
-        meta["stiffness_scale"] = args.stiffness_scale
-    if args.dt is not None:
-        meta["dt_over_tcol"] = args.dt
     oe = sim.open_end
-    params = dict(protocol="erosion", rate_deg_s=args.rate, threshold_m_s=ut, u_stop_m_s=args.u_stop,
-                  angle_deg=theta0, duration_s=args.duration, window_s=args.window, camera_d=oe.camera,
-                  camera_width_d=oe.window, length_d=oe.length, packing=args.packing,
-                  stiffness_scale=meta["stiffness_scale"], dt_over_tcol=meta["dt_over_tcol"],
-                  float32=bool(args.float32))
-    prepare_out(args.out)
-    xyz = os.path.join(args.out, "snapshots.xyz")
-    if not args.resume and os.path.exists(xyz):
-        os.remove(xyz)
-    t_wall0 = time.time()
-    last_ck, next_snap = [time.time()], [0.0]
-
-    def checkpoint(s):
-        save_checkpoint(ck, s, meta, wall_s=wall_used + time.time() - t_wall0, run=params)
-
-    pbar = Progress("dem run erosion", args.duration, disable=args.quiet)
-
-    def on_chunk(s, ser):
-        pbar(s, ser)
-        if args.snapshot_every is not None and s.time_s >= next_snap[0]:
-            write_xyz(xyz, s, s.time_s)
-            next_snap[0] = s.time_s + args.snapshot_every
-        if time.time() - last_ck[0] >= args.checkpoint_every:
-            checkpoint(s)
-            last_ck[0] = time.time()
-
-    ramp = erosion_protocol(args.rate, ut, theta0)
+    run.params.update(threshold_m_s=ut, u_stop_m_s=args.u_stop, angle_deg=theta0, camera_d=oe.camera,
+                      camera_width_d=oe.window, length_d=oe.length)
+    run.start(args.duration)
     try:
-        res = erosion(sim, ramp, args.u_stop, args.duration, window_s=args.window, on_chunk=on_chunk, resume=resume)
+        res = erosion(sim, erosion_protocol(args.rate, ut, theta0), args.u_stop, args.duration, window_s=args.window,
+                      on_chunk=run.on_chunk, resume=run.resume)
     except BlowUpError as e:
-        checkpoint(sim)
-        raise BlowUpError(f"{str(e).splitlines()[0]} (last good checkpoint: {ck})") from None
+        raise run.blew_up(e) from None
     finally:
-        pbar.close()
+        run.pbar.close()
     s = open_series_si(sim)
     write_timeseries(os.path.join(args.out, "timeseries.csv"),
                      {k: s[k] for k in ("t_s", "theta_deg", "u_top_m_s", "ke_j", "n_sliding", "z_max_m",
@@ -144,12 +107,7 @@ def cmd_run_erosion(args) -> int:
     for k in range(oe.n_xbins):
         xt[f"h_x{k}_over_d"] = s["h_x_over_d"][:, k]
     write_csv(os.path.join(args.out, "surface_xt.csv"), xt)
-    save_state(os.path.join(args.out, "final.npz"), sim, dict(meta, run=params), kind="packing")
-    checkpoint(sim)
-    result = dict(parameters=params, version=__version__,
-                  packing_meta={k: v for k, v in meta.items() if k != "capacities"}, **res)
-    result["wall_s"] = wall_used + time.time() - t_wall0
-    write_result(os.path.join(args.out, "result.json"), result)  # last: marks a finished run
+    run.finish(res)
     fmt = lambda v: "-" if v is None else f"{v:.3f}"  # noqa: E731
     print(f"wrote {args.out}: theta_start_deg = {fmt(res['theta_start_deg'])}, h_start = "
           f"{res['h_start_over_d']:.2f} d, h_stop = {fmt(res['h_stop_over_d'])} d, removed {res['n_removed']} of "

@@ -47,7 +47,7 @@ from .._checks import check_positive, check_range
 from ..protocol import DETECT_WINDOW_S, LAB_THETA0_DEG, THETA_LIMIT_DEG, Protocol, first_detection
 from .measure import kinetic_energy, surface_mask
 from .neighbors import dense_capacities
-from .prepare import H_MIN, at_rest, grain_count, make_base, pour_positions, truncated_gaussian
+from .prepare import at_rest, check_geometry, grain_count, make_base, pour_positions, truncated_gaussian
 from .runs import BlowUpError, Sim, advance, new_sim, restart, series_si
 from .system import Chute, Law, Units
 
@@ -222,10 +222,7 @@ def build_open_chute(h: float, length: float, seed: int, polydispersity=0.2, phi
     the upper wall and the gate, and N = round(phi_ref L h / E[m]) grains (h fixes N through
     the package's definition of h, as for the periodic chute) on a loose lattice in
     0.7 <= x < L - 0.7. Camera: centre L/2, width L/5 unless given [d]."""
-    check_positive("h", h, "d")
-    check_positive("length", length, "d")
-    if float(h) < H_MIN:
-        raise ValueError(f"h must be >= {H_MIN:g} d (a few grains), got {float(h):g}")
+    check_geometry(h, length)
     if float(length) < LENGTH_MIN:
         raise ValueError(f"length must be >= {LENGTH_MIN:g} d, got {float(length):g}")
     length = float(length)
@@ -345,7 +342,8 @@ class _Erosion:
                 if hit_start[b] >= 0:
                     phase[k:, b] = self.phase[b] = 1
                     # the flow at the camera decays afterwards: a stop in this chunk only after the detection
-                    later, _ = first_detection(stop_rule, t, u, self.window_s, start=hit_start[b] + 1)
+                    later = (first_detection(stop_rule, t, u, self.window_s, start=hit_start[b] + 1)[0]
+                             if hit_start[b] + 1 < len(t) else np.full_like(hit_start, -1))
                     if later[b] >= 0:
                         phase[later[b] - start:, b] = self.phase[b] = 2
                 elif theta_deg[-1, b] > THETA_LIMIT_DEG or h_cam[-1, b] < DRAINED_FRACTION * h0[b]:
