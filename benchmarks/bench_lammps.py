@@ -404,7 +404,8 @@ def case_fresh(a):
     packings the LAMMPS checks use, one batch each of: springs kept (as ``dem run``), every
     tangential spring zeroed at t = 0 (``fresh``: what LAMMPS starts from), and springs kept
     with the mobile grains' positions perturbed by --perturb d (--realisations of them: the
-    chaotic realisation scatter that judges the difference).
+    chaotic realisation scatter that judges the difference); --fresh-realisations: start ramps
+    with the springs zeroed and the same perturbed positions (paired with the kept ones).
 
     (a) start ramp at 10 deg/s from rest at 8 deg (state 100_float32_settle, u_t = 0.1 m/s);
     (b) unless --fresh-no-steady, steady 24 deg from the steady flow (100_float32_s24):
@@ -414,17 +415,19 @@ def case_fresh(a):
     from granular_jax.dem.runs import advance, batch_sims, ramp, series_si
     from granular_jax.protocol import Protocol
 
-    def members(sim):
+    def members(sim, fresh_realisations=0):
         names = ["kept", "fresh"] + [f"perturbed_{k}" for k in range(a.realisations)]
         sims = [variant(sim), variant(sim, springs=False)]
         sims += [variant(sim, perturb=a.perturb, seed=k + 1) for k in range(a.realisations)]
+        names += [f"fresh_perturbed_{k}" for k in range(fresh_realisations)]  # the same perturbations
+        sims += [variant(sim, springs=False, perturb=a.perturb, seed=k + 1) for k in range(fresh_realisations)]
         return names, sims
 
     out("fresh_perturb_d", f"{a.perturb:g}")
     sim0 = f64_members("100_float32_settle")[0]
     _spring_stats("start_packing", sim0)
     prot = Protocol.start(10.0, u_t=0.1, theta0_deg=8.0)
-    names, sims = members(sim0)
+    names, sims = members(sim0, a.fresh_realisations)
     batch = batch_sims(sims, prot)
     t0, c0 = time.perf_counter(), time.process_time()
     r = ramp(batch, max_duration_s=8.0)
@@ -434,14 +437,26 @@ def case_fresh(a):
     for k, v in th.items():
         out(f"theta_start_{k}_deg", f"{v:.3f}")
     out("theta_start_fresh_minus_kept_deg", f"{th['fresh'] - th['kept']:+.3f}")
-    kept = [th["kept"]] + [th[k] for k in names[2:]]
-    for k in names[2:]:
+    pert = [k for k in names if k.startswith("perturbed_")]
+    kept = [th["kept"]] + [th[k] for k in pert]
+    fr = [th["fresh"]] + [th[k] for k in names if k.startswith("fresh_perturbed_")]
+    for k in pert:
         out(f"theta_start_{k}_minus_kept_deg", f"{th[k] - th['kept']:+.3f}")
+        if "fresh_" + k in th:  # paired: the same perturbed positions, springs zeroed
+            out(f"theta_start_fresh_{k}_minus_{k}_deg", f"{th['fresh_' + k] - th[k]:+.3f}")
     if len(kept) > 1:
         sd = float(np.std(kept, ddof=1))
+        out("theta_start_kept_realisations", len(kept))
         out("theta_start_kept_realisations_mean_deg", f"{np.mean(kept):.3f}")
         out("theta_start_kept_realisations_std_deg", f"{sd:.3f}")
         out("theta_start_fresh_minus_kept_mean_over_std", f"{(th['fresh'] - np.mean(kept)) / sd:+.3g}")
+    if len(fr) > 1 and len(kept) > 1:
+        sf = float(np.std(fr, ddof=1))
+        se = float(np.hypot(np.std(kept, ddof=1) / np.sqrt(len(kept)), sf / np.sqrt(len(fr))))
+        out("theta_start_fresh_realisations", len(fr))
+        out("theta_start_fresh_realisations_mean_deg", f"{np.mean(fr):.3f}")
+        out("theta_start_fresh_realisations_std_deg", f"{sf:.3f}")
+        out("theta_start_fresh_minus_kept_means_deg", f"{np.mean(fr) - np.mean(kept):+.3f} +- {se:.3f}")
     if a.fresh_no_steady:
         return
     sim0 = f64_members("100_float32_s24")[0]
@@ -466,6 +481,9 @@ def case_fresh(a):
     _compare("steady_fresh_vs_kept", res["fresh"], res["kept"])
     for k in names[2:]:
         _compare(f"steady_{k}_vs_kept", res[k], res["kept"])
+    kept = [res["kept"][0]] + [res[k][0] for k in names if k.startswith("perturbed_")]
+    if len(kept) > 1:
+        out("u_top_24_kept_realisations_std_m_s", f"{np.std(kept, ddof=1):.4f}")
 
 
 def main(argv=None):
@@ -482,6 +500,8 @@ def main(argv=None):
     ap.add_argument("--block-s", type=float, default=0.1, help="--steady: block length of the standard errors [s]")
     ap.add_argument("--perturb", type=float, default=1e-9, help="fresh: position perturbation of the realisations [d]")
     ap.add_argument("--realisations", type=int, default=1, help="fresh: perturbed runs with the springs kept")
+    ap.add_argument("--fresh-realisations", type=int, default=0,
+                    help="fresh: start ramps with the springs zeroed and the same perturbations as --realisations")
     ap.add_argument("--fresh-transient", type=float, default=0.25, help="fresh: steady, discarded first [s]")
     ap.add_argument("--fresh-window", type=float, default=0.5, help="fresh: steady, measured window [s]")
     ap.add_argument("--fresh-no-steady", action="store_true", help="fresh: the start ramps only")
