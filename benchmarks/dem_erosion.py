@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import itertools
 import os
 import sys
 
@@ -40,6 +41,9 @@ def _args(argv):
     ap.add_argument("--fit", default="0.3303,0.5147", help="mu_s,beta of the DEM's local fit at / 100")
     ap.add_argument("--float32", action="store_true")
     ap.add_argument("--out", default="docs/dem_erosion")
+    ap.add_argument("--continuum-ut", default=None, help="the continuum's thresholds u_t [m/s] beside the DEM's "
+                    "(default: --ut only)")
+    ap.add_argument("--done-only", action="store_true", help="no DEM runs: tables from the stages already done")
     ap.add_argument("--table", action="store_true")
     ap.add_argument("--figure", default=None, metavar="TAG",
                     help="draw OUT/TAG.png from OUT/series_TAG.npz (TAG e.g. open_L100_h10_100_float32_erosion_10)")
@@ -179,10 +183,12 @@ def main(argv=None):
     mu_fit, beta_fit = (float(x) for x in a.fit.split(","))
     rheos = {"table2": Rheology(), "fit100": Rheology(mu_s=mu_fit, beta=beta_fit)}
     d = mat.d
-    rows, comp = [], []
+    rows, comp, todo = [], [], []
     for r in rates:
         for h, sg in campaigns.items():
             name = f"erosion_{r:g}"
+            if a.done_only and not sg.done(name):
+                continue
             res = sg[name][1]["result"]
             for k in range(b):
                 row = {key: res[key][k] for key in ("theta_start_deg", "theta_hold_deg", "t_start_s", "t_stop_s",
@@ -200,21 +206,29 @@ def main(argv=None):
                f"h_start {np.mean(res['h_start_over_d']):.2f} d, h_stop {np.nanmean(hst):.2f} d (members "
                f"{hst.round(2).tolist()}), removed {res['n_removed']} of {res['n_initial'][0]}, motion began at "
                f"x = {res['onset_x_m']} m")
-            h0 = float(np.mean(res["h_start_over_d"]))
-            for rname, rh in rheos.items():
-                for outlet in ("lip", "free"):
-                    geo = ChuteGeometry(length_m=a.length * d, camera_m=cam * d, window_m=win * d,
-                                        n_cells=max(20, int(round(a.length / 2))), outlet=outlet)
-                    c = erosion_run(h0 * d, chute_protocol(r, a.ut), a.u_stop, rh, mat, geo)
-                    ct, ch = float(c.theta_start_deg), float(c.h_stop_over_d)
-                    kv(f"continuum_{rname}_{outlet}_h{h:g}_rate{r:g}", f"theta_start {ct:.2f}, h_stop {ch:.2f} d")
-                    comp.append(dict(h_start_over_d=h0, rate_deg_s=r, rheology=rname, outlet=outlet,
-                                     mu_s=rh.mu_s, beta=rh.beta, theta_start_deg=ct, h_stop_over_d=ch,
-                                     dem_theta_start_deg=float(np.nanmean(th)),
-                                     dem_h_stop_over_d=float(np.nanmean(hst))))
+            todo.append((h, r, float(np.mean(res["h_start_over_d"])), th, hst))
             os.makedirs(a.out, exist_ok=True)
             write_csv(os.path.join(a.out, "erosion_dem.csv"), rows)
-            write_csv(os.path.join(a.out, "compare.csv"), comp)
+    # the continuum in float64 (the DEM ran in its own precision): after every DEM stage
+    jax.config.update("jax_enable_x64", True)
+    for h, r, h0, th, hst in todo:
+        uts = [a.ut] if a.continuum_ut is None else [float(x) for x in a.continuum_ut.split(",")]
+        for rname, rh in rheos.items():
+            for outlet, ut in itertools.product(("lip", "free"), uts):
+                geo = ChuteGeometry(length_m=a.length * d, camera_m=cam * d, window_m=win * d,
+                                    n_cells=max(20, int(round(a.length / 2))), outlet=outlet)
+                c = erosion_run(h0 * d, chute_protocol(r, ut), a.u_stop, rh, mat, geo)
+                ct, ch = float(c.theta_start_deg), float(c.h_stop_over_d)
+                kv(f"continuum_{rname}_{outlet}_ut{ut:g}_h{h:g}_rate{r:g}",
+                   f"theta_start {ct:.2f}, h_stop {ch:.2f} d, drained "
+                   f"{float(c.mass_out_over_d2) / float(c.mass_in_over_d2):.2f} of the mass")
+                comp.append(dict(h_start_over_d=h0, rate_deg_s=r, rheology=rname, outlet=outlet, u_t_m_s=ut,
+                                 drained_fraction=float(c.mass_out_over_d2) / float(c.mass_in_over_d2),
+                                 mu_s=rh.mu_s, beta=rh.beta, theta_start_deg=ct, h_stop_over_d=ch,
+                                 dem_theta_start_deg=float(np.nanmean(th)),
+                                 dem_h_stop_over_d=float(np.nanmean(hst))))
+    if comp:
+        write_csv(os.path.join(a.out, "compare.csv"), comp)
     for h, sg in campaigns.items():
         t = sg.timing(*[n for n in sg.tree if sg.done(n)])
         kv(f"total_h{h:g}", f"simulated {t['simulated_s']:.2f} s, cpu {t['cpu_s']:.0f} s ({b} packings)")
