@@ -220,7 +220,8 @@ def first_detection(protocol: Protocol, t, u_top, window_s=DETECT_WINDOW_S, star
 
     t: (n,) sample times [s]; u_top: (n,) or (n, B) [m/s] with a batched protocol (leaves
     (B,)). ``start``: only samples from this index on are tested (the earlier ones fill
-    their windows: a driver that tested them already passes the series' tail). Returns
+    their windows: a driver that tested them already passes the series' tail; start = n
+    tests none). Returns
     (first, u_window): the index of the first detected sample per member ((B,) int, -1
     where never), and the windowed u_top (same shape as u_top).
     """
@@ -230,5 +231,7 @@ def first_detection(protocol: Protocol, t, u_top, window_s=DETECT_WINDOW_S, star
     hit = np.asarray(p.detected(u[start:]))
     if hit.ndim == 1:
         hit = hit[:, None]
+    if hit.shape[0] == 0:  # nothing left to test (start past the last sample)
+        return np.full(hit.shape[1], -1), u
     first = np.where(hit.any(axis=0), hit.argmax(axis=0) + start, -1)
     return first, u

@@ -66,6 +66,7 @@ def test_first_detection_on_sampled_series():
     assert first_detection(Protocol.start(1.0, 0.1), t, u, window_s=0.03, start=60)[0].tolist() == [60]
     assert first_detection(Protocol.start(1.0, 0.1), t, u, window_s=0.03, start=30)[0].tolist() == [51]
     assert first_detection(Protocol.start(1.0, 0.1), t[45:], u[45:], window_s=0.03, start=5)[0].tolist() == [6]
+    assert first_detection(Protocol.start(1.0, 0.1), t, u, window_s=0.03, start=len(t))[0].tolist() == [-1]
     # a batch of a start and a stop member, one never detected
     prot = Protocol.from_columns(["start", "stop"], [1.0, 1.0], [0.5, 1e-3], [8.0, 24.0])
     first, _ = first_detection(prot, t, np.stack([u, 0.3 - 0.3 * t], 1), window_s=0.0)

@@ -342,8 +342,7 @@ class _Erosion:
                 if hit_start[b] >= 0:
                     phase[k:, b] = self.phase[b] = 1
                     # the flow at the camera decays afterwards: a stop in this chunk only after the detection
-                    later = (first_detection(stop_rule, t, u, self.window_s, start=hit_start[b] + 1)[0]
-                             if hit_start[b] + 1 < len(t) else np.full_like(hit_start, -1))
+                    later, _ = first_detection(stop_rule, t, u, self.window_s, start=hit_start[b] + 1)
                     if later[b] >= 0:
                         phase[later[b] - start:, b] = self.phase[b] = 2
                 elif theta_deg[-1, b] > THETA_LIMIT_DEG or h_cam[-1, b] < DRAINED_FRACTION * h0[b]:
