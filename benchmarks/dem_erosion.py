@@ -199,7 +199,7 @@ def main(argv=None):
                            onset_x_over_l=None if res["onset_x_m"][k] is None else res["onset_x_m"][k] / (a.length * d),
                            h_x_end_over_d=" ".join(f"{v:.2f}" for v in res["h_x_over_d"][k]),
                            cpu_s=sg[name][1]["cpu_s"])
-                rows.append(dict(row, h_start_over_d=row["h_start_over_d"]))
+                rows.append(row)
             th = np.array([np.nan if v is None else v for v in res["theta_start_deg"]], float)
             hst = np.array([np.nan if v is None else v for v in res["h_stop_over_d"]], float)
             kv(f"dem_h{h:g}_rate{r:g}", f"theta_start {np.nanmean(th):.2f} (members {th.round(2).tolist()}), "

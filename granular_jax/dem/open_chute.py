@@ -44,7 +44,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._checks import check_positive, check_range
-from ..protocol import DETECT_WINDOW_S, LAB_THETA0_DEG, THETA_LIMIT_DEG, Protocol, first_detection
+from ..protocol import DETECT_WINDOW_S, LAB_THETA0_DEG, THETA_LIMIT_DEG, Protocol, first_detection, running_mean
 from .measure import kinetic_energy, surface_mask
 from .neighbors import dense_capacities
 from .prepare import at_rest, check_geometry, grain_count, make_base, pour_positions, truncated_gaussian
@@ -419,7 +419,6 @@ def erosion_result(sim: Sim, u_stop: float, window_s: float = DETECT_WINDOW_S) -
     u_t = np.asarray(sim.protocol.u_threshold, float).reshape(-1)
     acc = oe.accounting(sim)
     xb = (np.arange(oe.n_xbins) + 0.5) * oe.length / oe.n_xbins * sim.units.length
-    from ..protocol import running_mean
     uxw = running_mean(ux.reshape(len(t), -1), t, window_s).reshape(ux.shape)
     rows = []
     for b in range(phase.shape[1]):
