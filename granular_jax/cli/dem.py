@@ -91,7 +91,7 @@ def _settings(args, **more) -> Settings:
     names = dict(lx="lx", seed="seed", stiffness_scale="stiffness_scale", dt="dt_over_tcol", pour_s="pour_s",
                  flow_s="flow_s", settle_s="settle_s", float32="float32", packings="packings",
                  duration="duration_s", first_factor="first_factor", steady_tol="steady_tol", u_flow="u_flow",
-                 steady_window="steady_window_s", preflow="preflow_s")
+                 steady_window="steady_window_s", preflow="preflow_s", until_steady="until_steady_s")
     kw = {field: getattr(args, flag) for flag, field in names.items() if getattr(args, flag, None) is not None}
     return dataclasses.replace(DEFAULTS, **kw, **more).validate()
 
@@ -353,6 +353,8 @@ def _engine(args):
 def cmd_flow_curve(args) -> int:
     from ..dem.flowcurve import check_grid
 
+    if (args.until_steady or 0) > 0 and args.engine != "ours":
+        raise ValueError("until-steady: only with --engine ours (the LAMMPS ladder runs --duration per angle)")
     flow_curve, start_stop_angles, _, kw = _engine(args)
     st, h_list = _campaign(args)
     _, angles = check_grid(h_list, args.angle)
@@ -445,6 +447,9 @@ def register(subparsers) -> None:
     f = sub.add_parser("flow-curve", help="steady runs over angles x thicknesses -> runs.csv, local.csv")
     _campaign_flags(f)
     _flag(f, "--angle", None, "angles [deg]", type=numbers("angle"), default=CAMPAIGN_ANGLES)
+    _flag(f, "--until-steady", "until_steady_s", "> 0: every angle flows until steady by the drift test and the "
+          "momentum balance (bulk |mu - tan theta| < 0.005) over the trailing --steady-window, at most this [s] "
+          "(instead of --duration); 0: --duration per angle")
     f.add_argument("--rates", type=numbers("rates"), default=None,
                    help="also start/stop ramps at these rates [deg/s] -> angles.csv")
     f.set_defaults(func=cmd_flow_curve)

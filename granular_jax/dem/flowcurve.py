@@ -67,15 +67,23 @@ from ..tables import write_angles as write_angles_table
 from ..tables import LOCAL_COLUMNS, write_local, write_runs
 from .measure import Z_BASE, bulk
 from .prepare import check_geometry, prepare_packings
-from .runs import (Progress, Sim, advance, batch_sims, flow_until_steady, member, ramp, restart, series_si,
+from .runs import (Progress, Sim, advance, batch_sims, flow_until_balanced, flow_until_steady, member, ramp, restart,
+                   series_si,
                    stack_members, steady_measure)
 from .settings import Settings
 
 
 def _steady_at(batched: Sim, angle_deg: float, duration_s: float, st: Settings, on_chunk=None) -> dict:
-    """One steady run of a batch at a fixed angle from t = 0 (:func:`steady_measure`)."""
+    """One steady run of a batch at a fixed angle from t = 0: :func:`steady_measure` over
+    ``duration_s``, or with ``st.until_steady_s`` > 0 :func:`flow_until_balanced` (steady by
+    drift and momentum balance over the trailing ``st.steady_window_s``, at most
+    until_steady_s)."""
     b = int(np.asarray(batched.state.step).shape[0])
     restart(batched, stack_members([Protocol.constant(angle_deg)] * b))
+    if st.until_steady_s > 0:
+        return flow_until_balanced(batched, st.until_steady_s, window_s=st.steady_window_s,
+                                   momentum_tol=st.momentum_tol, steady_tol=st.steady_tol, u_flow=st.u_flow,
+                                   dz=st.dz, margin=st.margin, phi_min=st.phi_min, on_chunk=on_chunk)
     return steady_measure(batched, duration_s, transient_fraction=st.transient_fraction, steady_tol=st.steady_tol,
                           u_flow=st.u_flow, dz=st.dz, on_chunk=on_chunk)
 
@@ -87,39 +95,57 @@ def ladder(batched: Sim, h_over_d: float, angles_deg, st: Settings, *, first_run
     units = batched.units
     runs, local = [], []
     top = None
-    b = int(np.asarray(batched.state.step).shape[0])
     for j, a in enumerate(sorted(angles_deg, reverse=True)):
         dur = st.duration_s * (st.first_factor if j == 0 else 1.0)
+        if st.until_steady_s > 0:
+            dur = st.until_steady_s
         cb = pbar
         t0 = time.perf_counter()
         res = _steady_at(batched, a, dur, st, on_chunk=cb)
         wall = time.perf_counter() - t0
         if j == 0 and keep_top:
             top = dataclasses.replace(batched, series={})
-        for i in range(b):
-            run = first_run + len(runs)
-            pr = res["member_profiles"][i]
-            bk = bulk(pr, st.margin, st.phi_min)
-            steady, flowing = bool(res["steady"][i]), bool(res["flowing"][i])
-            mu_minus_tan = float(bk["mu"] - np.tan(np.deg2rad(a)))  # NaN without bulk bins
-            runs.append(dict(run=run, angle_deg=float(a), h_over_d=float(h_over_d), d_m=units.length,
-                             u_top_m_s=float(res["u_top_m_s"][i]), u_top_std_m_s=float(res["u_top_std_m_s"][i]),
-                             phi=bk["phi"], steady=steady, flowing=flowing, drift=float(res["drift"][i]),
-                             u_late_m_s=float(res["u_late_m_s"][i]), I_mean=bk["I"], mu_mean=bk["mu"],
-                             mu_minus_tan=mu_minus_tan,
-                             steady_momentum=bool(steady and abs(mu_minus_tan) < st.momentum_tol),
-                             n_bulk_bins=bk["n_bins"], h_surface_over_d=bk["z_surface"] - Z_BASE,
-                             packing=i, duration_s=dur,
-                             window_s=float(res["window_s"][1][i] - res["window_s"][0][i]), lx_over_d=st.lx,
-                             stiffness_scale=st.stiffness_scale, wall_s=wall / b))
-            if flowing:
-                for k in np.flatnonzero(bk["mask"]):
-                    local.append(dict(run=run, z_over_d=float(pr["z"][k] - Z_BASE), I=float(pr["I"][k]),
-                                      mu=float(pr["mu"][k]), phi=float(pr["phi"][k]),
-                                      shear_rate_1_s=float(pr["shear_rate"][k] / units.time),
-                                      sigma_zz_pa=float(pr["sigma_zz"][k] * units.stress),
-                                      u_m_s=float(pr["u"][k] * units.velocity), steady=steady))
+        r, lo = run_rows(res, a, h_over_d, dur, wall, st, units, first_run=first_run + len(runs))
+        runs += r
+        local += lo
     return runs, local, top
+
+
+def run_rows(res: dict, angle_deg: float, h_over_d: float, duration_s: float, wall_s: float, st: Settings, units,
+             first_run: int = 0):
+    """The runs.csv and local.csv rows of one steady measurement of a batch (``res`` of
+    :func:`steady_measure` or :func:`flow_until_balanced`, with member_profiles) at
+    ``angle_deg``: one run per member, numbered from ``first_run``; bulk bins of the flowing
+    members (:func:`granular_jax.dem.measure.bulk`). wall_s: the batch's wall time."""
+    a = float(angle_deg)
+    b = len(res["member_profiles"])
+    window = np.broadcast_to(np.asarray(res["window_s"][1], float) - np.asarray(res["window_s"][0], float), (b,))
+    runs, local = [], []
+    for i in range(b):
+        run = first_run + i
+        pr = res["member_profiles"][i]
+        bk = bulk(pr, st.margin, st.phi_min)
+        steady, flowing = bool(np.atleast_1d(res["steady"])[i]), bool(np.atleast_1d(res["flowing"])[i])
+        mu_minus_tan = float(bk["mu"] - np.tan(np.deg2rad(a)))  # NaN without bulk bins
+        pick = lambda k, i=i: float(np.atleast_1d(res[k])[i])  # noqa: E731
+        runs.append(dict(run=run, angle_deg=a, h_over_d=float(h_over_d), d_m=units.length,
+                         u_top_m_s=pick("u_top_m_s"), u_top_std_m_s=pick("u_top_std_m_s"),
+                         phi=bk["phi"], steady=steady, flowing=flowing, drift=pick("drift"),
+                         u_late_m_s=pick("u_late_m_s"), I_mean=bk["I"], mu_mean=bk["mu"],
+                         mu_minus_tan=mu_minus_tan,
+                         steady_momentum=bool(steady and abs(mu_minus_tan) < st.momentum_tol),
+                         n_bulk_bins=bk["n_bins"], h_surface_over_d=bk["z_surface"] - Z_BASE,
+                         packing=i, duration_s=float(res.get("flowed_s", duration_s)),
+                         window_s=float(window[i]), lx_over_d=st.lx,
+                         stiffness_scale=st.stiffness_scale, wall_s=wall_s / b))
+        if flowing:
+            for k in np.flatnonzero(bk["mask"]):
+                local.append(dict(run=run, z_over_d=float(pr["z"][k] - Z_BASE), I=float(pr["I"][k]),
+                                  mu=float(pr["mu"][k]), phi=float(pr["phi"][k]),
+                                  shear_rate_1_s=float(pr["shear_rate"][k] / units.time),
+                                  sigma_zz_pa=float(pr["sigma_zz"][k] * units.stress),
+                                  u_m_s=float(pr["u"][k] * units.velocity), steady=steady))
+    return runs, local
 
 
 def check_grid(h_list, angles):

@@ -33,9 +33,12 @@ import numpy as np
 from ..protocol import DETECT_WINDOW_S, Protocol, first_detection, past_limit
 from .integrate import State, initial_state, initial_state_jit, run_blocks_batch, run_blocks_jit
 from .measure import (
+    MOMENTUM_TOL,
+    PHI_MIN,
     STEADY_TOL,
     U_FLOW,
     add_sums,
+    bulk,
     ensemble_sums,
     observe,
     profile_sums_batch_jit,
@@ -318,8 +321,7 @@ def steady_measure(sim: Sim, duration_s: float, *, transient_fraction=0.5, windo
     what follows the resume)."""
     t_start = sim.time_s
     t_window = t_start + transient_fraction * float(duration_s) if window_start_s is None else float(window_start_s)
-    nbin = int(math.ceil((sim.chute.lz - 3.0) / dz))
-    edges = jnp.asarray(np.arange(nbin + 1) * dz, sim.state.pos.dtype)
+    edges = profile_edges(sim, dz)
     acc = {"sums": sums}
     n_before = 0 if window_start_s is not None else sum(len(v) for v in sim.series.get("u_top", []))
     sim.profile_sums = sums
@@ -341,21 +343,37 @@ def steady_measure(sim: Sim, duration_s: float, *, transient_fraction=0.5, windo
     res = steady_stats(s["u_top_m_s"][i0:], steady_tol, u_flow)
     res["window_s"] = (s["t_s"][i0], s["t_s"][-1])
     if acc["sums"] is not None:
-        theta = np.deg2rad(sim.theta_deg())
         res["sums"] = sums = jax.device_get(acc["sums"])
-        ens = ensemble_sums(sums) if sim.batched else sums
-        mass = np.asarray(ens.mass)
-        occupied = np.nonzero(mass > 1e-9 * mass.max())[0]
-        keep = min(nbin, (occupied[-1] + 2) if occupied.size else 1)
-
-        def profile(x):
-            return {k: v[:keep] for k, v in profiles(x, np.asarray(edges), sim.chute.lx, theta).items()}
-
-        res["profiles"] = profile(ens)
-        if sim.batched:
-            res["member_profiles"] = [profile(jax.tree_util.tree_map(lambda a, i=i: a[i], sums))
-                                      for i in range(np.asarray(sums.n).shape[0])]
+        res.update(window_profiles(sim, sums, edges))
     return res
+
+
+def profile_edges(sim: Sim, dz: float = 1.0):
+    """The bin edges of the measured profiles: ``dz`` from z = 0 up to the escape bound lz - 3
+    (fixed by the chute, so resumed and repeated measurements share their bins)."""
+    nbin = int(math.ceil((sim.chute.lz - 3.0) / dz))
+    return jnp.asarray(np.arange(nbin + 1) * dz, sim.state.pos.dtype)
+
+
+def window_profiles(sim: Sim, sums, edges) -> dict:
+    """``profiles`` (the ensemble over members for a batch) and, for a batch,
+    ``member_profiles`` from summed snapshots (:func:`granular_jax.dem.measure.profiles` at
+    the sim's current angle), the empty bins above the layer trimmed."""
+    theta = np.deg2rad(sim.theta_deg())
+    nbin = int(np.asarray(edges).shape[0]) - 1
+    ens = ensemble_sums(sums) if sim.batched else sums
+    mass = np.asarray(ens.mass)
+    occupied = np.nonzero(mass > 1e-9 * mass.max())[0]
+    keep = min(nbin, (occupied[-1] + 2) if occupied.size else 1)
+
+    def profile(x):
+        return {k: v[:keep] for k, v in profiles(x, np.asarray(edges), sim.chute.lx, theta).items()}
+
+    out = dict(profiles=profile(ens))
+    if sim.batched:
+        out["member_profiles"] = [profile(jax.tree_util.tree_map(lambda a, i=i: a[i], sums))
+                                  for i in range(np.asarray(sums.n).shape[0])]
+    return out
 
 
 def trailing_steady(sim: Sim, window_s: float, steady_tol=STEADY_TOL, u_flow=U_FLOW) -> dict:
@@ -413,6 +431,65 @@ def flow_until_steady(sim: Sim, max_s: float, *, window_s: float, steady_tol=STE
             f"{', '.join(f'{x:+.3g}' for x in drift)} (tolerance {steady_tol:g}), u_top "
             f"{', '.join(f'{x:.3g}' for x in u)} m/s (flowing above {u_flow:g}); raise the limit "
             f"(dem run --preflow, dem prepare --flow-s) or check that the layer flows at this angle")
+    res["flowed_s"] = sim.time_s
+    return res
+
+
+def flow_until_balanced(sim: Sim, max_s: float, *, window_s: float, momentum_tol=MOMENTUM_TOL,
+                        steady_tol=STEADY_TOL, u_flow=U_FLOW, dz=1.0, margin=2.0, phi_min=PHI_MIN,
+                        min_s: float = 0.0, on_chunk=None) -> dict:
+    """Advance ``sim`` (at its protocol, from its current time) until every member is steady
+    by the drift test of :func:`trailing_steady` over the trailing ``window_s`` *and* by the
+    momentum balance of a uniform layer, |<mu>_bulk - tan theta| < momentum_tol, with mu from
+    the profiles coarse-grained over the snapshots of the chunks that end in that window
+    (:func:`granular_jax.dem.measure.bulk`, ``margin`` [d], ``phi_min``); at least ``min_s``,
+    at most ``max_s`` of stage time. Unlike :func:`flow_until_steady` it does not raise: a
+    run that is not steady by ``max_s`` is returned flagged (a flow curve keeps it).
+
+    Returns the trailing window's u_top statistics (:func:`trailing_steady`), its
+    ``profiles``/``member_profiles`` (:func:`window_profiles`), ``mu_minus_tan`` and
+    ``steady_momentum`` (per member for a batch: steady by both tests), ``window_s`` =
+    (start, end) and ``flowed_s``."""
+    edges = profile_edges(sim, dz)
+    f = profile_sums_batch_jit if sim.batched else profile_sums_jit
+    snaps = []  # (chunk end time [s], profile sums of the state there)
+    tan = float(np.tan(np.deg2rad(sim.theta_deg())))
+
+    def measure(s):
+        tr = trailing_steady(s, window_s, steady_tol, u_flow)
+        ws = tr["window_s"][1] - float(window_s)
+        inside = [x for t, x in snaps if t > ws * (1 + 1e-12)]
+        if not inside:
+            return tr, None, np.full(np.shape(tr["u_top_m_s"]), np.nan)
+        sums = functools.reduce(add_sums, inside)
+        pr = window_profiles(s, sums, edges)
+        prs = pr["member_profiles"] if s.batched else [pr["profiles"]]
+        mmt = np.array([bulk(x, margin, phi_min)["mu"] - tan for x in prs])
+        return tr, pr, mmt if s.batched else mmt[0]
+
+    def cb(s, ser):
+        snaps.append((s.time_s, jax.device_get(f(s.state, s.chute, s.law, edges))))
+        while len(snaps) > 1 and snaps[1][0] <= s.time_s - float(window_s):
+            snaps.pop(0)  # older than the window (one kept: the edge chunk)
+        if on_chunk is not None:
+            on_chunk(s, ser)
+
+    def check(s):
+        if s.time_s < min_s * (1 - 1e-9):
+            return False
+        tr, _, mmt = measure(s)
+        return bool(tr["all_steady"] and np.all(np.abs(mmt) < momentum_tol))
+
+    remaining = float(max_s) - sim.time_s
+    if remaining > 0:
+        advance(sim, duration_s=remaining, on_chunk=cb, stop_when=check)
+    res, pr, mmt = measure(sim)
+    if pr is not None:
+        res.update(pr)
+    res["mu_minus_tan"] = mmt
+    long_enough = res["window_s"][1] >= 2 * float(window_s) * (1 - 1e-9)
+    res["steady_momentum"] = np.asarray(res["steady"]) & (np.abs(mmt) < momentum_tol) & long_enough
+    res["window_s"] = (res["window_s"][1] - float(window_s), res["window_s"][1])
     res["flowed_s"] = sim.time_s
     return res
 

@@ -43,7 +43,10 @@ class Settings:
     ``1 - transient_fraction`` of a run is its measurement window
     (:func:`granular_jax.dem.runs.steady_measure`). Campaigns: ``packings`` packings per
     thickness descend the angle ladder, ``duration_s`` per angle (``first_factor`` times
-    that for the top angle, from rest); start ramps begin at rest at ``start_theta0_deg``,
+    that for the top angle, from rest), or with ``until_steady_s`` > 0 each angle until it
+    is steady by the drift test and the momentum balance over the trailing
+    ``steady_window_s`` (:func:`granular_jax.dem.runs.flow_until_balanced`), at most
+    until_steady_s; start ramps begin at rest at ``start_theta0_deg``,
     stop ramps from steady flow at ``theta_top_deg``. ``dem run``: at most ``run_s`` of
     simulated time; stop runs first flow at their start angle until steady (at most
     ``preflow_s``). runs.csv's ``steady_momentum``: steady, and the bulk
@@ -71,6 +74,7 @@ class Settings:
     packings: int = 2
     duration_s: float = 1.0  # per ladder step [s]
     first_factor: float = 2.0  # the top angle runs first_factor x duration_s (from rest)
+    until_steady_s: float = 0.0  # > 0: each ladder step flows until steady by drift and momentum, at most this [s]
     start_theta0_deg: float = 14.0  # start ramps of a campaign begin at rest here
     theta_top_deg: float = 26.0  # stop ramps of dem angles begin from steady flow here
     # ramps and dem run
@@ -92,8 +96,11 @@ class Settings:
         for k in ("duration_s", "first_factor", "u_flow", "dz", "pour_s", "flow_s", "settle_s", "steady_tol",
                   "window_s", "momentum_tol"):
             check_positive(k.replace("_", "-"), getattr(self, k))
-        for k in ("preflow_s", "steady_window_s", "preflow_min_s"):
+        for k in ("preflow_s", "steady_window_s", "preflow_min_s", "until_steady_s"):
             check_nonnegative(k.replace("_", "-"), getattr(self, k))
+        if self.until_steady_s > 0 and not self.steady_window_s > 0:
+            raise ValueError("until-steady needs a steady window: steady-window must be > 0 s, got "
+                             f"{self.steady_window_s}")
         check_range("transient-fraction", self.transient_fraction, 0.0, 1.0)
         check_range("phi-min", self.phi_min, 0.0, 1.0)
         return self

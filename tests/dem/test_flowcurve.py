@@ -69,6 +69,36 @@ def test_momentum_balance_column(campaign):
     assert "steady_momentum" in cols
 
 
+def test_flow_until_balanced_window_is_steady_measures(campaign):
+    """flow_until_balanced's trailing window is the measurement steady_measure makes over the
+    same window of the same run (the same state gives the same trajectory): the same profiles
+    and u_top; its mu_minus_tan is the bulk mu of its profiles - tan(theta). A momentum
+    tolerance no run meets runs it to max_s, flagged; tolerances every run meets stop it at the
+    first chunk that completes two windows."""
+    from granular_jax.dem.runs import flow_until_balanced, restart, stack_members, steady_measure
+    from granular_jax.protocol import Protocol
+
+    _, _, _, kept = campaign
+    _, top, theta = kept[6.0]
+
+    def fresh():
+        sim = dataclasses.replace(top, series={})
+        return restart(sim, stack_members([Protocol.constant(theta)] * 2))
+
+    res = flow_until_balanced(fresh(), 0.04, window_s=0.015, momentum_tol=1e-12, u_flow=0.0)
+    assert res["flowed_s"] >= 0.04 * (1 - 1e-9) and not np.any(res["steady_momentum"])
+    ref = steady_measure(fresh(), 0.04, window_start_s=res["window_s"][0], u_flow=0.0)
+    for mine, theirs in zip(res["member_profiles"], ref["member_profiles"]):
+        for k in ("phi", "u", "mu", "I"):
+            np.testing.assert_allclose(mine[k], theirs[k], rtol=1e-9, equal_nan=True)
+    np.testing.assert_allclose(res["u_top_m_s"], ref["u_top_m_s"], rtol=2e-2)
+    tan = np.tan(np.deg2rad(theta))
+    for i, pr in enumerate(res["member_profiles"]):
+        assert res["mu_minus_tan"][i] == pytest.approx(bulk(pr)["mu"] - tan, abs=1e-12)
+    easy = flow_until_balanced(fresh(), 0.04, window_s=0.006, momentum_tol=10.0, steady_tol=10.0, u_flow=0.0)
+    assert np.all(easy["steady_momentum"]) and 0.012 <= easy["flowed_s"] < 0.04
+
+
 def test_flags(campaign):
     _, runs, _, _ = campaign
     by_angle = {a: [r for r in runs if r["angle_deg"] == a] for a in (4.0, 30.0)}
