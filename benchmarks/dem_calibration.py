@@ -1,115 +1,247 @@
-"""The DEM calibration, reduced scale: DEM flow curves -> granular-jax calibrate (local and
-steady losses) -> DEM start/stop ramps -> granular-jax compare. Prints `key: value` lines.
+"""The DEM calibration at the default stiffness (issue 10, section 3): steady flow curves by the
+momentum balance -> mu_s, beta (local and steady losses) per thickness and for all together.
+Prints `key: value` lines; writes OUT/runs.csv, local.csv, flowcurve.nc (all runs), the two
+calibrations (OUT/cal_local, OUT/cal_steady: ``granular-jax calibrate`` on the momentum-steady
+runs) and OUT/fits.csv (one fit per thickness and the miss of the common fit at each).
 
-    python benchmarks/dem_calibration.py --out /tmp/demcal/run --float32 [--h 20,30] [--angle 21:26:2.5]
-        [--lx 20] [--packings 2] [--stiffness-scale 3e4] [--duration 0.3] [--rates 30,60]
+    python benchmarks/dem_calibration.py --out docs/dem_calibration --h 10,20 --packings 2 --lx 40 --float32
+    python benchmarks/dem_calibration.py --out docs/dem_calibration --tables   # tables and fits only
 
-Defaults are sized for a shared 2-core CPU (about 30 minutes at ~1.5e5 particle-steps/s):
-L_x = 20 d (40 d is --lx 40, about twice the time), h = 20 and 30 d, three angles 21-26 deg,
-two packings, stiffness / 3e4 (E/p about 80 at the base of the thickest layer), 0.3 s per
-ladder step (0.6 s for the top angle), ramps at 30 and 60 deg/s (start from rest at 18 deg).
-Nothing is tuned towards the paper's mu_s = 0.274, beta = 0.93. These defaults are short of
-steady; the steady calibration in the README (L_x = 40 d, stiffness / 1e4, 1.5 s per angle) and
-its commands are in docs/dem_calibration/README.md.
+Per thickness h the ladder starts from the steady flow at 24 deg of the Fig. 3 campaign
+(``--from-state``, default docs/dem_fig3/state: its ``s24`` stage, the first ``--packings`` of
+its four packings; run ``benchmarks/dem_fig3.py --h H`` first if it is missing), then runs 24,
+25 (from 24), 23 (from 24), 22, 21, 20 deg (each from the one above): every angle flows until
+every member is steady by the drift test *and* the momentum balance, bulk |mu - tan theta| <
+0.005, both over the trailing ``--window`` (:func:`granular_jax.dem.runs.flow_until_balanced`),
+at most ``--max-s``; the measurement is that trailing window. A run not steady by then stays in
+runs.csv (``steady_momentum`` false) and is left out of the calibrations. Stages are resumable
+(pickles in OUT/state, committed), like dem_fig3.py.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
+import csv
+import glob
 import os
+import pickle
+import re
 import subprocess
 import sys
-import time
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+KEEP = ("u_top_m_s", "u_top_std_m_s", "u_late_m_s", "drift", "drift_prev", "flowing", "steady", "mu_minus_tan",
+        "steady_momentum", "window_s", "flowed_s", "member_profiles")
+TABLE_II = dict(mu_s=0.274, beta=0.93)
 
 
-def sh(cmd):
-    print("# $ " + " ".join(cmd), flush=True)
-    r = subprocess.run(cmd, capture_output=True, text=True)
-    sys.stdout.write("".join("# " + ln + "\n" for ln in r.stdout.splitlines()))
-    if r.returncode != 0:
-        sys.stdout.write("".join("# " + ln + "\n" for ln in r.stderr.splitlines()[-5:]))
-    sys.stdout.flush()
-    return r.returncode
+def _args(argv):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--out", default="docs/dem_calibration")
+    ap.add_argument("--h", default="10,20,30,40", help="thicknesses [d]")
+    ap.add_argument("--angles", default="24,25,23,22,21,20", help="ladder order [deg] (24 first: the start state)")
+    ap.add_argument("--packings", type=int, default=2)
+    ap.add_argument("--lx", type=float, default=40.0)
+    ap.add_argument("--stiffness-scale", type=float, default=None, help="default: Settings' (the DEM default)")
+    ap.add_argument("--window", type=float, default=0.5, help="trailing window of both steadiness tests [s]")
+    ap.add_argument("--max-s", type=float, default=6.0, help="each angle flows at most this [s]")
+    ap.add_argument("--from-state", default="docs/dem_fig3/state", help="state dir of the Fig. 3 campaign (s24)")
+    ap.add_argument("--float32", action="store_true")
+    ap.add_argument("--tables", action="store_true", help="only assemble the tables and fits from OUT/state")
+    ap.add_argument("--quiet", action="store_true")
+    a = ap.parse_args(argv)
+    if a.packings < 1 or a.packings > 4:
+        ap.error(f"packings must be in [1, 4] (the Fig. 3 campaign has 4), got {a.packings}")
+    for k in ("window", "max_s", "lx"):
+        if not getattr(a, k) > 0:
+            ap.error(f"{k.replace('_', '-')} must be > 0, got {getattr(a, k)}")
+    if a.max_s < 2 * a.window:
+        ap.error(f"max-s must be >= 2 x window ({2 * a.window:g} s), got {a.max_s:g}")
+    return a
+
+
+def parents(angles):
+    """{angle: parent stage name}: the angle already run nearest to it on its side of 24 deg,
+    else the start state s24."""
+    out = {}
+    for i, a in enumerate(angles):
+        lo, hi = min(24.0, a), max(24.0, a)
+        done = [x for x in angles[:i] if lo <= x <= hi]
+        out[a] = f"a{min(done, key=lambda x: abs(x - a)):g}" if done else "s24"
+    return out
+
+
+def assemble(out, st, units):
+    """Every angle stage pickled in OUT/state -> runs and local rows (sorted by h, then angle
+    descending), numbered in that order."""
+    from granular_jax.dem.flowcurve import run_rows
+
+    found = []
+    for p in glob.glob(os.path.join(out, "state", "h*_a*.pkl")):
+        m = re.match(r"h([\d.]+)_([\de.+]+)_(float\d+)_a([\d.]+)\.pkl$", os.path.basename(p))
+        if m:
+            found.append((float(m.group(1)), float(m.group(4)), p))
+    runs, local = [], []
+    for h, a, p in sorted(found, key=lambda x: (x[0], -x[1])):
+        with open(p, "rb") as f:
+            _, info = pickle.load(f)
+        r, lo = run_rows(info["res"], a, h, info["res"]["flowed_s"], info["wall_s"], st, units, first_run=len(runs))
+        runs += r
+        local += lo
+    return runs, local
+
+
+def fits(runs, local, kv):
+    """One (mu_s, beta) fit per thickness and for all (local loss on the bulk bins, steady loss
+    on u_top, momentum-steady runs only), and the miss of the common steady fit per thickness."""
+    import numpy as np
+
+    from granular_jax.calibrate import calibrate, steady_model
+    from granular_jax.params import Material
+
+    mat = Material()
+    ok = {r["run"] for r in runs if r["steady_momentum"]}
+    rows = []
+    hs = sorted({r["h_over_d"] for r in runs})
+
+    def fit(sel_h):
+        rr = [r for r in runs if r["run"] in ok and r["h_over_d"] in sel_h]
+        ll = [b for b in local if b["run"] in {r["run"] for r in rr}]
+        out = {}
+        if len(rr) >= 2:
+            sd = dict(angle_deg=np.array([r["angle_deg"] for r in rr]),
+                      h_m=np.array([r["h_over_d"] * r["d_m"] for r in rr]),
+                      u_top_m_s=np.array([r["u_top_m_s"] for r in rr]), d_m=np.array([r["d_m"] for r in rr]),
+                      phi=np.array([r["phi"] for r in rr]), sigma=np.array([r["u_top_std_m_s"] for r in rr]))
+            out["steady"] = (calibrate(steady=sd, material=mat), sd)
+        if len(ll) >= 2:
+            out["local"] = (calibrate(local=dict(I=np.array([b["I"] for b in ll]), mu=np.array([b["mu"] for b in ll])),
+                                      material=mat), None)
+        return out, len(rr), len(ll)
+
+    common, n_all, nb_all = fit(hs)
+    for h in hs + ["all"]:
+        res, n, nb = (common, n_all, nb_all) if h == "all" else fit([h])
+        row = dict(h_over_d=h, runs_steady=n, runs_total=sum(1 for r in runs if h == "all" or r["h_over_d"] == h),
+                   bulk_bins=nb)
+        for loss in ("local", "steady"):
+            if loss in res:
+                fr = res[loss][0]
+                row.update({f"{loss}_mu_s": fr.values["mu_s"], f"{loss}_mu_s_se": fr.stderr["mu_s"],
+                            f"{loss}_beta": fr.values["beta"], f"{loss}_beta_se": fr.stderr["beta"]})
+        if h != "all" and "steady" in common and n:
+            rr = [r for r in runs if r["run"] in ok and r["h_over_d"] == h]
+            u = np.array([r["u_top_m_s"] for r in rr])
+            pred = np.asarray(steady_model(common["steady"][0].values, np.deg2rad([r["angle_deg"] for r in rr]),
+                                           np.array([h * r["d_m"] for r in rr]), np.array([r["d_m"] for r in rr]),
+                                           np.array([r["phi"] for r in rr])))
+            row["common_fit_u_miss_rms"] = float(np.sqrt(np.mean((pred / u - 1) ** 2)))
+            row["common_fit_u_miss_mean"] = float(np.mean(pred / u - 1))
+        rows.append(row)
+        kv(f"fit_h{h}", ", ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in row.items()
+                                  if k != "h_over_d"))
+    return rows
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--out", required=True)
-    ap.add_argument("--h", default="20,30")
-    ap.add_argument("--angle", default="21:26:2.5")
-    ap.add_argument("--lx", type=float, default=20.0)
-    ap.add_argument("--packings", type=int, default=2)
-    ap.add_argument("--stiffness-scale", type=float, default=3e4)
-    ap.add_argument("--duration", type=float, default=0.3)
-    ap.add_argument("--rates", default="30,60")
-    ap.add_argument("--start-theta0", type=float, default=18.0)
-    ap.add_argument("--flow-s", type=float, default=0.15, help="preparation: flow at 24 deg [s]")
-    ap.add_argument("--settle-s", type=float, default=0.25, help="preparation: settle at 8 deg (at most) [s]")
-    ap.add_argument("--float32", action="store_true")
-    ap.add_argument("--skip-dem", action="store_true", help="reuse OUT/flow (runs.csv, local.csv, angles.csv)")
-    a = ap.parse_args(argv)
+    a = _args(argv)
     import jax
-    if not a.float32:
-        jax.config.update("jax_enable_x64", True)
-    from granular_jax._checks import parse_numbers
-    from granular_jax.dem.flowcurve import flow_curve, start_stop_angles
-    from granular_jax.dem.settings import Settings
 
-    flow = os.path.join(a.out, "flow")
-    os.makedirs(flow, exist_ok=True)
-    st = Settings(lx=a.lx, packings=a.packings, stiffness_scale=a.stiffness_scale, duration_s=a.duration, pour_s=0.3,
-                  flow_s=a.flow_s, settle_s=a.settle_s, float32=a.float32,
-                  steady_window_s=0)  # a fixed --flow-s flow stage, as when the tables were made
-    h_list, angles = parse_numbers("h", a.h), parse_numbers("angle", a.angle)
-    rates = parse_numbers("rates", a.rates)
-    print(f"lx_over_d: {a.lx:g}\nh_over_d: {a.h}\nangles_deg: {a.angle}\npackings: {a.packings}\n"
-          f"stiffness_scale: {a.stiffness_scale:g}\nduration_s: {a.duration:g}\nrates_deg_s: {a.rates}", flush=True)
-    t0 = time.perf_counter()
-    if not a.skip_dem:
-        runs, local, kept = flow_curve(h_list, angles, st, out=flow, progress=False, keep=True,
-                                       log=lambda m: print("# " + m, flush=True))
-        t_flow = time.perf_counter() - t0
-        print(f"runs: {len(runs)}\nruns_flowing: {sum(r['flowing'] for r in runs)}\n"
-              f"runs_steady: {sum(r['steady'] for r in runs)}\nlocal_bins: {len(local)}\n"
-              f"wall_flow_curve_s: {t_flow:.0f}", flush=True)
-        for r in runs:
-            print(f"# run {r['run']}: h = {r['h_over_d']:g} d, theta = {r['angle_deg']:g}, packing {r['packing']}: "
-                  f"u_top = {r['u_top_m_s']:.4f} +- {r['u_top_std_m_s']:.4f} m/s, drift {r['drift']:.3f}, "
-                  f"phi = {r['phi']:.3f}, I = {r['I_mean']:.3f}, mu = {r['mu_mean']:.3f}, "
-                  f"flowing {r['flowing']}, steady {r['steady']}", flush=True)
-    for loss in ("local", "steady"):
-        cal = os.path.join(a.out, f"cal_{loss}")
-        rc = sh(["granular-jax", "calibrate", "--runs", os.path.join(flow, "runs.csv"), "--local",
-                 os.path.join(flow, "local.csv"), "--loss", loss, "--out", cal])
-        if rc == 0:
-            with open(os.path.join(cal, "calibration.json")) as f:
-                c = json.load(f)
-            for k in ("mu_s", "beta", "mu_s_stderr", "beta_stderr"):
-                print(f"{loss}_{k}: {c[k]:.4g}")
-            print(f"{loss}_points: {c['n_points']}", flush=True)
-    if not a.skip_dem:
-        t1 = time.perf_counter()
-        rows = start_stop_angles(kept, rates, st, start_theta0=a.start_theta0, out=flow, progress=False)
-        print(f"ramps: {len(rows)}\nramps_detected: {sum(r['detected'] for r in rows)}\n"
-              f"wall_ramps_s: {time.perf_counter() - t1:.0f}", flush=True)
-        for r in rows:
-            print(f"# {r['protocol']} h = {r['h_over_d']:g} d, {r['rate_deg_s']:g} deg/s, packing {r['packing']}: "
-                  f"theta = {r['theta_deg']:.2f} deg (detected {r['detected']})", flush=True)
-    for loss in ("local", "steady"):
-        cal = os.path.join(a.out, f"cal_{loss}", "calibration.json")
-        if os.path.isfile(cal) and os.path.isfile(os.path.join(flow, "angles.csv")):
-            cmp_dir = os.path.join(a.out, f"compare_{loss}")
-            if sh(["granular-jax", "compare", "--dem-angles", os.path.join(flow, "angles.csv"), "--calibration", cal,
-                   "--out", cmp_dir]) == 0:
-                from granular_jax.io import read_csv
-                g = read_csv(os.path.join(cmp_dir, "compare.csv"))
-                for i in range(len(g["protocol"])):
-                    print(f"compare_{loss}_{g['protocol'][i]}_h{g['h_over_d'][i]:g}_rate{g['rate_deg_s'][i]:g}: "
-                          f"dem {g['mean'][i]:.2f} +- {g['std'][i]:.2f} deg (n={int(g['n'][i])}), "
-                          f"continuum {g['theta_continuum_deg'][i]:.2f} deg")
-    print(f"wall_total_s: {time.perf_counter() - t0:.0f}", flush=True)
+    jax.config.update("jax_enable_x64", not a.float32)
+    import dataclasses
+
+    import numpy as np
+
+    from _stages import Stages, restore
+    from granular_jax.dem.flowcurve import write_tables
+    from granular_jax.dem.runs import batch_sims, flow_until_balanced, member, restart, stack_members
+    from granular_jax.dem.settings import Settings
+    from granular_jax.dem.system import Units
+    from granular_jax.io import write_csv
+    from granular_jax.params import Material
+    from granular_jax.protocol import Protocol
+
+    st = Settings(lx=a.lx, float32=a.float32, packings=a.packings, until_steady_s=a.max_s, steady_window_s=a.window,
+                  **({} if a.stiffness_scale is None else dict(stiffness_scale=a.stiffness_scale)))
+    units = Units.of(Material())
+    dtype_name = "float32" if a.float32 else "float64"
+    hs = [float(x) for x in a.h.split(",")]
+    angles = [float(x) for x in a.angles.split(",")]
+    if not angles or angles[0] != 24.0:
+        raise SystemExit("angles: the ladder must begin at 24 deg (its start state is the steady flow at 24 deg)")
+    b = a.packings
+    kv = lambda k, v: print(f"{k}: {v}", flush=True)  # noqa: E731
+    kv("setup", f"lx = {a.lx:g} d, h = {hs} d, angles = {angles} deg, packings = {b}, stiffness / "
+       f"{st.stiffness_scale:g}, {dtype_name}, window {a.window:g} s, at most {a.max_s:g} s per angle")
+
+    def do_s24(h, tag):
+        src = os.path.join(a.from_state, f"{tag}_s24.pkl")
+
+        def fn(_, cb):
+            if not os.path.isfile(src):
+                raise SystemExit(f"from-state: {src} is missing: run benchmarks/dem_fig3.py --h {h:g} --lx {a.lx:g} "
+                                 f"{'--float32 ' if a.float32 else ''}first (its s24 stage)")
+            with open(src, "rb") as f:
+                snap, info = pickle.load(f)
+            sim = restore(snap)
+            return batch_sims([member(sim, k) for k in range(b)]), dict(source=src, s24_flowed_s=info.get("flowed_s"))
+        return fn
+
+    def do_angle(angle):
+        def fn(sim, cb):
+            restart(sim, stack_members([Protocol.constant(angle)] * b))
+            res = flow_until_balanced(sim, a.max_s, window_s=a.window, momentum_tol=st.momentum_tol,
+                                      steady_tol=st.steady_tol, u_flow=st.u_flow, dz=st.dz, margin=st.margin,
+                                      phi_min=st.phi_min, on_chunk=cb)
+            keep = {k: res[k] for k in KEEP if k in res}
+            keep["member_profiles"] = [{k: np.asarray(v) for k, v in p.items()} for p in keep["member_profiles"]]
+            return sim, dict(res=keep)
+        return fn
+
+    if not a.tables:
+        par = parents(angles)
+        for h in hs:
+            tag = f"h{h:g}_{st.stiffness_scale:g}_{dtype_name}"
+            tree = {"s24": (None, do_s24(h, tag))}
+            tree.update({f"a{x:g}": (par[x], do_angle(x)) for x in angles})
+            sg = Stages(os.path.join(a.out, "state"), tag, tree, kv, a.quiet, {f"a{x:g}": a.max_s for x in angles})
+            for x in angles:
+                res = sg[f"a{x:g}"][1]["res"]
+                kv(f"run_h{h:g}_a{x:g}", "u_top " + ", ".join(f"{u:.4f}" for u in np.atleast_1d(res["u_top_m_s"]))
+                   + " m/s, mu - tan " + ", ".join(f"{m:+.4f}" for m in np.atleast_1d(res["mu_minus_tan"]))
+                   + f", steady_momentum {list(map(bool, np.atleast_1d(res['steady_momentum'])))}, "
+                   f"flowed {res['flowed_s']:.2f} s")
+
+    runs, local = assemble(a.out, st, units)
+    if not runs:
+        raise SystemExit(f"no angle stage in {a.out}/state yet")
+    st_tab = dataclasses.replace(st, packings=b)
+    write_tables(a.out, runs, local, st_tab)
+    n_ok = sum(r["steady_momentum"] for r in runs)
+    kv("runs", f"{len(runs)} ({n_ok} steady by drift and momentum balance), {len(local)} bulk bins")
+    # the calibrations' inputs: the momentum-steady runs only
+    ok = {r["run"] for r in runs if r["steady_momentum"]}
+    cal_runs = os.path.join(a.out, "runs_steady_momentum.csv")
+    cal_local = os.path.join(a.out, "local_steady_momentum.csv")
+    write_csv(cal_runs, [r for r in runs if r["run"] in ok])
+    write_csv(cal_local, [dict(bk, steady=bk["run"] in ok) for bk in local if bk["run"] in ok])
+    for loss in ("local", "steady") if ok else ():
+        cmd = [sys.executable, "-m", "granular_jax.cli", "calibrate", "--runs", cal_runs, "--local", cal_local,
+               "--loss", loss, "--out", os.path.join(a.out, f"cal_{loss}")]
+        r = subprocess.run(cmd, capture_output=True, text=True)
+        kv(f"calibrate_{loss}", (r.stdout.strip().splitlines() or [""])[-1] if r.returncode == 0
+           else f"failed: {r.stderr.strip().splitlines()[-1]}")
+    if not ok:
+        kv("calibrate", "skipped: no run is steady by the momentum balance yet")
+    rows = fits(runs, local, kv)
+    cols = list(dict.fromkeys(k for r in rows for k in r))
+    write_csv(os.path.join(a.out, "fits.csv"), [{k: r.get(k, float("nan")) for k in cols} for r in rows])
+    kv("table_II", f"mu_s {TABLE_II['mu_s']}, beta {TABLE_II['beta']}")
+    with open(os.path.join(a.out, "fits.csv")) as f:
+        kv("fits_csv_rows", len(list(csv.DictReader(f))))
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())
