@@ -1,8 +1,9 @@
 """The DEM calibration at the default stiffness (issue 10, section 3): steady flow curves by the
 momentum balance -> mu_s, beta (local and steady losses) per thickness and for all together.
 Prints `key: value` lines; writes OUT/runs.csv, local.csv, flowcurve.nc (all runs), the two
-calibrations (OUT/cal_local, OUT/cal_steady: ``granular-jax calibrate`` on the momentum-steady
-runs) and OUT/fits.csv (one fit per thickness and the miss of the common fit at each).
+calibrations (OUT/cal_local, OUT/cal_steady: ``granular-jax calibrate`` on the runs steady by
+both tests, ``steady_balance``) and OUT/fits.csv (one fit per thickness and the miss of the
+common fit at each).
 
     python benchmarks/dem_calibration.py --out docs/dem_calibration --h 10,20 --packings 2 --lx 40 --float32
     python benchmarks/dem_calibration.py --out docs/dem_calibration --tables   # tables and fits only
@@ -11,10 +12,11 @@ Per thickness h the ladder starts from the steady flow at 24 deg of the Fig. 3 c
 (``--from-state``, default docs/dem_fig3/state: its ``s24`` stage, the first ``--packings`` of
 its four packings; run ``benchmarks/dem_fig3.py --h H`` first if it is missing), then runs 24,
 25 (from 24), 23 (from 24), 22, 21, 20 deg (each from the one above): every angle flows until
-every member is steady by the drift test *and* the momentum balance, bulk |mu - tan theta| <
-0.005, both over the trailing ``--window`` (:func:`granular_jax.dem.runs.flow_until_balanced`),
-at most ``--max-s``; the measurement is that trailing window. A run not steady by then stays in
-runs.csv (``steady_momentum`` false) and is left out of the calibrations. Stages are resumable
+every member is steady by the drift test *and* the layer's momentum balance, |dU/dt| / (g cos
+theta) < 0.005, both over the trailing ``--window`` (:func:`granular_jax.dem.runs.flow_until_balanced`,
+which says why the bulk |mu - tan theta| is reported with its standard error rather than tested),
+at most ``--max-s``; then it is measured over ``--measure``. A run not steady by then stays in
+runs.csv (``steady_balance`` false) and is left out of the calibrations. Stages are resumable
 (pickles in OUT/state, committed), like dem_fig3.py.
 """
 
@@ -32,7 +34,7 @@ import sys
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 KEEP = ("u_top_m_s", "u_top_std_m_s", "u_late_m_s", "drift", "drift_prev", "flowing", "steady", "mu_minus_tan",
-        "steady_momentum", "window_s", "flowed_s", "member_profiles")
+        "mu_minus_tan_se", "accel_over_g_cos", "steady_balance", "window_s", "flowed_s", "passed_s", "member_profiles")
 TABLE_II = dict(mu_s=0.274, beta=0.93)
 
 
@@ -45,7 +47,8 @@ def _args(argv):
     ap.add_argument("--lx", type=float, default=40.0)
     ap.add_argument("--stiffness-scale", type=float, default=None, help="default: Settings' (the DEM default)")
     ap.add_argument("--window", type=float, default=0.5, help="trailing window of both steadiness tests [s]")
-    ap.add_argument("--max-s", type=float, default=6.0, help="each angle flows at most this [s]")
+    ap.add_argument("--max-s", type=float, default=6.0, help="each angle flows until steady, at most this [s]")
+    ap.add_argument("--measure", type=float, default=1.0, help="then the measurement window [s]")
     ap.add_argument("--from-state", default="docs/dem_fig3/state", help="state dir of the Fig. 3 campaign (s24)")
     ap.add_argument("--float32", action="store_true")
     ap.add_argument("--tables", action="store_true", help="only assemble the tables and fits from OUT/state")
@@ -53,7 +56,7 @@ def _args(argv):
     a = ap.parse_args(argv)
     if a.packings < 1 or a.packings > 4:
         ap.error(f"packings must be in [1, 4] (the Fig. 3 campaign has 4), got {a.packings}")
-    for k in ("window", "max_s", "lx"):
+    for k in ("window", "max_s", "lx", "measure"):
         if not getattr(a, k) > 0:
             ap.error(f"{k.replace('_', '-')} must be > 0, got {getattr(a, k)}")
     if a.max_s < 2 * a.window:
@@ -94,14 +97,14 @@ def assemble(out, st, units):
 
 def fits(runs, local, kv):
     """One (mu_s, beta) fit per thickness and for all (local loss on the bulk bins, steady loss
-    on u_top, momentum-steady runs only), and the miss of the common steady fit per thickness."""
+    on u_top; the runs steady by both tests only), and the miss of the common steady fit per thickness."""
     import numpy as np
 
     from granular_jax.calibrate import calibrate, steady_model
     from granular_jax.params import Material
 
     mat = Material()
-    ok = {r["run"] for r in runs if r["steady_momentum"]}
+    ok = {r["run"] for r in runs if r["steady_balance"]}
     rows = []
     hs = sorted({r["h_over_d"] for r in runs})
 
@@ -191,8 +194,9 @@ def main(argv=None):
     def do_angle(angle):
         def fn(sim, cb):
             restart(sim, stack_members([Protocol.constant(angle)] * b))
-            res = flow_until_balanced(sim, a.max_s, window_s=a.window, momentum_tol=st.momentum_tol,
-                                      steady_tol=st.steady_tol, u_flow=st.u_flow, dz=st.dz, margin=st.margin,
+            res = flow_until_balanced(sim, a.max_s, window_s=a.window, measure_s=a.measure,
+                                      momentum_tol=st.momentum_tol, steady_tol=st.steady_tol, u_flow=st.u_flow,
+                                      dz=st.dz, margin=st.margin,
                                       phi_min=st.phi_min, on_chunk=cb)
             keep = {k: res[k] for k in KEEP if k in res}
             keep["member_profiles"] = [{k: np.asarray(v) for k, v in p.items()} for p in keep["member_profiles"]]
@@ -209,21 +213,28 @@ def main(argv=None):
             for x in angles:
                 res = sg[f"a{x:g}"][1]["res"]
                 kv(f"run_h{h:g}_a{x:g}", "u_top " + ", ".join(f"{u:.4f}" for u in np.atleast_1d(res["u_top_m_s"]))
-                   + " m/s, mu - tan " + ", ".join(f"{m:+.4f}" for m in np.atleast_1d(res["mu_minus_tan"]))
-                   + f", steady_momentum {list(map(bool, np.atleast_1d(res['steady_momentum'])))}, "
-                   f"flowed {res['flowed_s']:.2f} s")
+                   + " m/s, bulk mu - tan " + ", ".join(f"{m:+.4f} +- {e:.4f}" for m, e in zip(
+                       np.atleast_1d(res["mu_minus_tan"]), np.atleast_1d(res["mu_minus_tan_se"])))
+                   + ", dU/dt/(g cos) " + ", ".join(f"{x:+.5f}" for x in np.atleast_1d(res["accel_over_g_cos"]))
+                   + f", steady {list(map(bool, np.atleast_1d(res['steady_balance'])))}, "
+                   f"passed at {res['passed_s']:.2f} s, flowed {res['flowed_s']:.2f} s")
 
     runs, local = assemble(a.out, st, units)
     if not runs:
         raise SystemExit(f"no angle stage in {a.out}/state yet")
     st_tab = dataclasses.replace(st, packings=b)
     write_tables(a.out, runs, local, st_tab)
-    n_ok = sum(r["steady_momentum"] for r in runs)
+    n_ok = sum(r["steady_balance"] for r in runs)
     kv("runs", f"{len(runs)} ({n_ok} steady by drift and momentum balance), {len(local)} bulk bins")
-    # the calibrations' inputs: the momentum-steady runs only
-    ok = {r["run"] for r in runs if r["steady_momentum"]}
-    cal_runs = os.path.join(a.out, "runs_steady_momentum.csv")
-    cal_local = os.path.join(a.out, "local_steady_momentum.csv")
+    mmt = np.array([r["mu_minus_tan"] for r in runs if r["steady_balance"]])
+    if mmt.size:
+        sd = np.nanstd(mmt, ddof=1) if mmt.size > 1 else np.nan
+        kv("bulk_mu_minus_tan_of_steady_runs", f"mean {np.nanmean(mmt):+.4f} +- {sd / np.sqrt(mmt.size):.4f} "
+           f"(sample std {sd:.4f}, {mmt.size} runs)")
+    # the calibrations' inputs: the runs steady by both tests only
+    ok = {r["run"] for r in runs if r["steady_balance"]}
+    cal_runs = os.path.join(a.out, "runs_steady_balance.csv")
+    cal_local = os.path.join(a.out, "local_steady_balance.csv")
     write_csv(cal_runs, [r for r in runs if r["run"] in ok])
     write_csv(cal_local, [dict(bk, steady=bk["run"] in ok) for bk in local if bk["run"] in ok])
     for loss in ("local", "steady") if ok else ():
@@ -233,7 +244,7 @@ def main(argv=None):
         kv(f"calibrate_{loss}", (r.stdout.strip().splitlines() or [""])[-1] if r.returncode == 0
            else f"failed: {r.stderr.strip().splitlines()[-1]}")
     if not ok:
-        kv("calibrate", "skipped: no run is steady by the momentum balance yet")
+        kv("calibrate", "skipped: no run is steady by both tests yet")
     rows = fits(runs, local, kv)
     cols = list(dict.fromkeys(k for r in rows for k in r))
     write_csv(os.path.join(a.out, "fits.csv"), [{k: r.get(k, float("nan")) for k in cols} for r in rows])

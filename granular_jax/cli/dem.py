@@ -448,8 +448,9 @@ def register(subparsers) -> None:
     _campaign_flags(f)
     _flag(f, "--angle", None, "angles [deg]", type=numbers("angle"), default=CAMPAIGN_ANGLES)
     _flag(f, "--until-steady", "until_steady_s", "> 0: every angle flows until steady by the drift test and the "
-          "momentum balance (bulk |mu - tan theta| < 0.005) over the trailing --steady-window, at most this [s] "
-          "(instead of --duration); 0: --duration per angle")
+          "momentum balance (|dU/dt| / (g cos theta) < 0.005, U the layer's mean velocity) over the trailing "
+          "--steady-window, at most this [s], then is measured over --duration; 0: --duration per angle from its "
+          "start")
     f.add_argument("--rates", type=numbers("rates"), default=None,
                    help="also start/stop ramps at these rates [deg/s] -> angles.csv")
     f.set_defaults(func=cmd_flow_curve)

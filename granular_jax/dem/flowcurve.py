@@ -75,13 +75,13 @@ from .settings import Settings
 
 def _steady_at(batched: Sim, angle_deg: float, duration_s: float, st: Settings, on_chunk=None) -> dict:
     """One steady run of a batch at a fixed angle from t = 0: :func:`steady_measure` over
-    ``duration_s``, or with ``st.until_steady_s`` > 0 :func:`flow_until_balanced` (steady by
-    drift and momentum balance over the trailing ``st.steady_window_s``, at most
-    until_steady_s)."""
+    ``duration_s``, or with ``st.until_steady_s`` > 0 :func:`flow_until_balanced` (until steady
+    by the drift test and the momentum balance over the trailing ``st.steady_window_s``, at
+    most until_steady_s; then measured over ``duration_s``)."""
     b = int(np.asarray(batched.state.step).shape[0])
     restart(batched, stack_members([Protocol.constant(angle_deg)] * b))
     if st.until_steady_s > 0:
-        return flow_until_balanced(batched, st.until_steady_s, window_s=st.steady_window_s,
+        return flow_until_balanced(batched, st.until_steady_s, window_s=st.steady_window_s, measure_s=duration_s,
                                    momentum_tol=st.momentum_tol, steady_tol=st.steady_tol, u_flow=st.u_flow,
                                    dz=st.dz, margin=st.margin, phi_min=st.phi_min, on_chunk=on_chunk)
     return steady_measure(batched, duration_s, transient_fraction=st.transient_fraction, steady_tol=st.steady_tol,
@@ -97,8 +97,6 @@ def ladder(batched: Sim, h_over_d: float, angles_deg, st: Settings, *, first_run
     top = None
     for j, a in enumerate(sorted(angles_deg, reverse=True)):
         dur = st.duration_s * (st.first_factor if j == 0 else 1.0)
-        if st.until_steady_s > 0:
-            dur = st.until_steady_s
         cb = pbar
         t0 = time.perf_counter()
         res = _steady_at(batched, a, dur, st, on_chunk=cb)
@@ -138,6 +136,10 @@ def run_rows(res: dict, angle_deg: float, h_over_d: float, duration_s: float, wa
                          packing=i, duration_s=float(res.get("flowed_s", duration_s)),
                          window_s=float(window[i]), lx_over_d=st.lx,
                          stiffness_scale=st.stiffness_scale, wall_s=wall_s / b))
+        if "steady_balance" in res:  # flow_until_balanced: the momentum balance of the layer
+            runs[-1].update(mu_minus_tan_se=pick("mu_minus_tan_se"), accel_over_g_cos=pick("accel_over_g_cos"),
+                            steady_balance=bool(np.atleast_1d(res["steady_balance"])[i]),
+                            passed_s=float(res["passed_s"]))
         if flowing:
             for k in np.flatnonzero(bk["mask"]):
                 local.append(dict(run=run, z_over_d=float(pr["z"][k] - Z_BASE), I=float(pr["I"][k]),

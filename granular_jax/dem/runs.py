@@ -435,64 +435,95 @@ def flow_until_steady(sim: Sim, max_s: float, *, window_s: float, steady_tol=STE
     return res
 
 
-def flow_until_balanced(sim: Sim, max_s: float, *, window_s: float, momentum_tol=MOMENTUM_TOL,
-                        steady_tol=STEADY_TOL, u_flow=U_FLOW, dz=1.0, margin=2.0, phi_min=PHI_MIN,
-                        min_s: float = 0.0, on_chunk=None) -> dict:
+def flow_until_balanced(sim: Sim, max_s: float, *, window_s: float, measure_s: float = 0.0,
+                        momentum_tol=MOMENTUM_TOL, steady_tol=STEADY_TOL, u_flow=U_FLOW, dz=1.0, margin=2.0,
+                        phi_min=PHI_MIN, min_s: float = 0.0, on_chunk=None) -> dict:
     """Advance ``sim`` (at its protocol, from its current time) until every member is steady
     by the drift test of :func:`trailing_steady` over the trailing ``window_s`` *and* by the
-    momentum balance of a uniform layer, |<mu>_bulk - tan theta| < momentum_tol, with mu from
-    the profiles coarse-grained over the snapshots of the chunks that end in that window
-    (:func:`granular_jax.dem.measure.bulk`, ``margin`` [d], ``phi_min``); at least ``min_s``,
-    at most ``max_s`` of stage time. Unlike :func:`flow_until_steady` it does not raise: a
-    run that is not steady by ``max_s`` is returned flagged (a flow curve keeps it).
+    layer's momentum balance over the same window, |dU/dt| / (g cos theta) < momentum_tol,
+    U(t) the mass-weighted mean downslope velocity of the snapshots taken after every chunk
+    (least-squares slope), i.e. |tan theta - mu_base| with mu_base the base's shear/normal
+    force ratio; at least ``min_s``, at most ``max_s`` of stage time. Then, if it passed and
+    ``measure_s`` > 0, it flows on for ``measure_s`` and measures over that (else over the
+    trailing window_s). It does not raise: a run not steady by ``max_s`` is returned flagged
+    (a flow curve keeps it).
 
-    Returns the trailing window's u_top statistics (:func:`trailing_steady`), its
-    ``profiles``/``member_profiles`` (:func:`window_profiles`), ``mu_minus_tan`` and
-    ``steady_momentum`` (per member for a batch: steady by both tests), ``window_s`` =
-    (start, end) and ``flowed_s``."""
+    Why not the bulk |<mu> - tan theta| < momentum_tol as the test: the bulk mean mu of one
+    member fluctuates by 0.023 over 0.5 s and 0.009 over 2 s at h = 10 d, L_x = 40 d
+    (measured), so that test passes or fails by chance; dU/dt resolves the balance to 1e-4.
+    The bulk mu is reported with its standard error.
+
+    Returns the window's u_top statistics (:func:`trailing_steady`), ``profiles`` /
+    ``member_profiles`` (:func:`window_profiles`), per member for a batch: ``mu_minus_tan``
+    (bulk, :func:`granular_jax.dem.measure.bulk`, ``margin`` [d], ``phi_min``) and
+    ``mu_minus_tan_se`` (from four sub-windows), ``accel_over_g_cos`` (dU/dt / (g cos theta)
+    over the window), ``steady_balance`` (steady by both tests); ``window_s`` = (start, end),
+    ``flowed_s``, ``passed_s`` (stage time at which the test passed, NaN if it did not)."""
     edges = profile_edges(sim, dz)
     f = profile_sums_batch_jit if sim.batched else profile_sums_jit
     snaps = []  # (chunk end time [s], profile sums of the state there)
-    tan = float(np.tan(np.deg2rad(sim.theta_deg())))
+    theta = np.deg2rad(sim.theta_deg())
+    tan, tu = float(np.tan(theta)), sim.units.time
+    keep_s = max(float(window_s), float(measure_s))
 
-    def measure(s):
-        tr = trailing_steady(s, window_s, steady_tol, u_flow)
-        ws = tr["window_s"][1] - float(window_s)
-        inside = [x for t, x in snaps if t > ws * (1 + 1e-12)]
-        if not inside:
-            return tr, None, np.full(np.shape(tr["u_top_m_s"]), np.nan)
-        sums = functools.reduce(add_sums, inside)
-        pr = window_profiles(s, sums, edges)
-        prs = pr["member_profiles"] if s.batched else [pr["profiles"]]
-        mmt = np.array([bulk(x, margin, phi_min)["mu"] - tan for x in prs])
-        return tr, pr, mmt if s.batched else mmt[0]
+    def stats(s, w, with_profiles=True):
+        tr = trailing_steady(s, w, steady_tol, u_flow)
+        ws = tr["window_s"][1] - float(w)
+        inside = [(t, x) for t, x in snaps if t > ws * (1 + 1e-12)]
+        nan = np.full(np.shape(tr["u_top_m_s"]), np.nan)
+        if len(inside) < 2:
+            return tr, None, dict(mu_minus_tan=nan, mu_minus_tan_se=nan, accel_over_g_cos=nan)
+        t = np.array([x[0] for x in inside]) / tu  # internal time: g = 1
+        u = np.array([np.sum(np.asarray(x.mom)[..., 0], -1) / np.sum(np.asarray(x.mass), -1) for _, x in inside])
+        accel = np.polyfit(t - t.mean(), u.reshape(len(t), -1), 1)[0] / np.cos(theta)
+        one = (lambda v: v) if s.batched else (lambda v: v[0])  # noqa: E731
+        if not with_profiles:
+            return tr, None, dict(accel_over_g_cos=one(accel))
+
+        def mu_tan(xs):
+            pr = window_profiles(s, functools.reduce(add_sums, xs), edges)
+            return pr, np.array([bulk(p, margin, phi_min)["mu"] - tan
+                                 for p in (pr["member_profiles"] if s.batched else [pr["profiles"]])])
+
+        xs = [x for _, x in inside]
+        pr, mmt = mu_tan(xs)
+        parts = np.array_split(np.arange(len(xs)), 4)
+        sub = np.array([mu_tan([xs[i] for i in g])[1] for g in parts if len(g)])
+        se = sub.std(axis=0, ddof=1) / np.sqrt(len(sub)) if len(sub) > 1 else np.full(mmt.shape, np.nan)
+        return tr, pr, dict(mu_minus_tan=one(mmt), mu_minus_tan_se=one(se), accel_over_g_cos=one(accel))
 
     def cb(s, ser):
         snaps.append((s.time_s, jax.device_get(f(s.state, s.chute, s.law, edges))))
-        while len(snaps) > 1 and snaps[1][0] <= s.time_s - float(window_s):
-            snaps.pop(0)  # older than the window (one kept: the edge chunk)
+        while len(snaps) > 1 and snaps[1][0] <= s.time_s - keep_s:
+            snaps.pop(0)  # older than any window (one kept: the edge chunk)
         if on_chunk is not None:
             on_chunk(s, ser)
 
     def check(s):
         if s.time_s < min_s * (1 - 1e-9):
             return False
-        tr, _, mmt = measure(s)
-        return bool(tr["all_steady"] and np.all(np.abs(mmt) < momentum_tol))
+        tr, _, m = stats(s, window_s, with_profiles=False)
+        return bool(tr["all_steady"] and np.all(np.abs(m["accel_over_g_cos"]) < momentum_tol))
 
     remaining = float(max_s) - sim.time_s
     if remaining > 0:
         advance(sim, duration_s=remaining, on_chunk=cb, stop_when=check)
-    res, pr, mmt = measure(sim)
+    passed = bool(snaps) and check(sim)
+    passed_s = sim.time_s if passed else float("nan")
+    w = float(window_s)
+    if passed and measure_s > 0:
+        advance(sim, duration_s=measure_s, on_chunk=cb)
+        w = float(measure_s)
+    res, pr, m = stats(sim, w)
     if pr is not None:
         res.update(pr)
-    res["mu_minus_tan"] = mmt
-    long_enough = res["window_s"][1] >= 2 * float(window_s) * (1 - 1e-9)
-    res["steady_momentum"] = np.asarray(res["steady"]) & (np.abs(mmt) < momentum_tol) & long_enough
-    res["window_s"] = (res["window_s"][1] - float(window_s), res["window_s"][1])
-    res["flowed_s"] = sim.time_s
+    res.update(m)
+    long_enough = res["window_s"][1] >= 2 * w * (1 - 1e-9)
+    res["steady_balance"] = (np.asarray(res["steady"]) & (np.abs(m["accel_over_g_cos"]) < momentum_tol)
+                             & long_enough & passed)
+    res["window_s"] = (res["window_s"][1] - w, res["window_s"][1])
+    res["flowed_s"], res["passed_s"] = sim.time_s, passed_s
     return res
-
 
 class Progress:
     """A progress bar (tqdm, stderr) in simulated seconds, with theta and u_top of the first

@@ -46,7 +46,7 @@ class Settings:
     that for the top angle, from rest), or with ``until_steady_s`` > 0 each angle until it
     is steady by the drift test and the momentum balance over the trailing
     ``steady_window_s`` (:func:`granular_jax.dem.runs.flow_until_balanced`), at most
-    until_steady_s; start ramps begin at rest at ``start_theta0_deg``,
+    until_steady_s, then measured over duration_s; start ramps begin at rest at ``start_theta0_deg``,
     stop ramps from steady flow at ``theta_top_deg``. ``dem run``: at most ``run_s`` of
     simulated time; stop runs first flow at their start angle until steady (at most
     ``preflow_s``). runs.csv's ``steady_momentum``: steady, and the bulk
@@ -74,7 +74,7 @@ class Settings:
     packings: int = 2
     duration_s: float = 1.0  # per ladder step [s]
     first_factor: float = 2.0  # the top angle runs first_factor x duration_s (from rest)
-    until_steady_s: float = 0.0  # > 0: each ladder step flows until steady by drift and momentum, at most this [s]
+    until_steady_s: float = 0.0  # > 0: each ladder step flows until steady (drift, momentum), at most this [s]
     start_theta0_deg: float = 14.0  # start ramps of a campaign begin at rest here
     theta_top_deg: float = 26.0  # stop ramps of dem angles begin from steady flow here
     # ramps and dem run

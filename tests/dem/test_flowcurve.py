@@ -72,9 +72,11 @@ def test_momentum_balance_column(campaign):
 def test_flow_until_balanced_window_is_steady_measures(campaign):
     """flow_until_balanced's trailing window is the measurement steady_measure makes over the
     same window of the same run (the same state gives the same trajectory): the same profiles
-    and u_top; its mu_minus_tan is the bulk mu of its profiles - tan(theta). A momentum
-    tolerance no run meets runs it to max_s, flagged; tolerances every run meets stop it at the
-    first chunk that completes two windows."""
+    and u_top; its mu_minus_tan is the bulk mu of its profiles - tan(theta); its momentum
+    balance dU/dt / (g cos theta) is the least-squares slope of the layer's mean velocity
+    computed from the states themselves. A tolerance no run meets runs it to
+    max_s, flagged; tolerances every run meets stop it at the first chunk that completes two
+    windows, then measure_s more is measured."""
     from granular_jax.dem.runs import flow_until_balanced, restart, stack_members, steady_measure
     from granular_jax.protocol import Protocol
 
@@ -85,8 +87,13 @@ def test_flow_until_balanced_window_is_steady_measures(campaign):
         sim = dataclasses.replace(top, series={})
         return restart(sim, stack_members([Protocol.constant(theta)] * 2))
 
+    def mean_u(sim):  # mass-weighted mean downslope velocity of the mobile grains [internal]
+        m = np.where(np.asarray(sim.chute.inv_mass) > 0, np.asarray(sim.chute.radius) ** 3, 0.0)
+        return np.sum(m * np.asarray(sim.state.vel)[..., 0], -1) / np.sum(m, -1)
+
     res = flow_until_balanced(fresh(), 0.04, window_s=0.015, momentum_tol=1e-12, u_flow=0.0)
-    assert res["flowed_s"] >= 0.04 * (1 - 1e-9) and not np.any(res["steady_momentum"])
+    assert res["flowed_s"] >= 0.04 * (1 - 1e-9) and not np.any(res["steady_balance"])
+    assert np.isnan(res["passed_s"])
     ref = steady_measure(fresh(), 0.04, window_start_s=res["window_s"][0], u_flow=0.0)
     for mine, theirs in zip(res["member_profiles"], ref["member_profiles"]):
         for k in ("phi", "u", "mu", "I"):
@@ -95,9 +102,19 @@ def test_flow_until_balanced_window_is_steady_measures(campaign):
     tan = np.tan(np.deg2rad(theta))
     for i, pr in enumerate(res["member_profiles"]):
         assert res["mu_minus_tan"][i] == pytest.approx(bulk(pr)["mu"] - tan, abs=1e-12)
-    easy = flow_until_balanced(fresh(), 0.04, window_s=0.006, momentum_tol=10.0, steady_tol=10.0, u_flow=0.0)
-    assert np.all(easy["steady_momentum"]) and 0.012 <= easy["flowed_s"] < 0.04
-
+    assert np.all(np.isfinite(res["mu_minus_tan_se"])) and np.all(res["mu_minus_tan_se"] > 0)
+    rec = []
+    whole = flow_until_balanced(fresh(), 0.04, window_s=0.04, momentum_tol=1e-12, u_flow=0.0,
+                                on_chunk=lambda sim, ser: rec.append((sim.time_s / sim.units.time, mean_u(sim))))
+    t, u = np.array([r[0] for r in rec]), np.array([r[1] for r in rec])
+    slope = np.polyfit(t, u, 1)[0] / np.cos(np.deg2rad(theta))
+    assert np.all(slope > 0.05)  # a layer at 30 deg accelerates
+    np.testing.assert_allclose(whole["accel_over_g_cos"], slope, rtol=1e-6)
+    easy = flow_until_balanced(fresh(), 0.2, window_s=0.03, measure_s=0.03, momentum_tol=10.0, steady_tol=10.0,
+                               u_flow=0.0)  # chunks of about 0.01 s here
+    assert np.all(easy["steady_balance"]) and 0.06 <= easy["passed_s"] < 0.09
+    assert easy["flowed_s"] >= easy["passed_s"] + 0.03 * (1 - 1e-9)
+    assert easy["window_s"][1] - easy["window_s"][0] == pytest.approx(0.03)
 
 def test_flags(campaign):
     _, runs, _, _ = campaign
