@@ -448,10 +448,11 @@ def flow_until_balanced(sim: Sim, max_s: float, *, window_s: float, measure_s: f
     trailing window_s). It does not raise: a run not steady by ``max_s`` is returned flagged
     (a flow curve keeps it).
 
-    Why not the bulk |<mu> - tan theta| < momentum_tol as the test: the bulk mean mu of one
-    member fluctuates by 0.023 over 0.5 s and 0.009 over 2 s at h = 10 d, L_x = 40 d
-    (measured), so that test passes or fails by chance; dU/dt resolves the balance to 1e-4.
-    The bulk mu is reported with its standard error.
+    Why not the bulk |<mu> - tan theta| < momentum_tol as the test: at h = 10 d, L_x = 40 d
+    (``benchmarks/dem_mu_noise.py``, docs/dem_calibration/mu_noise_h10.txt) the bulk mean mu of
+    one member fluctuates by 0.024 over 0.5 s windows and 0.010 over 2 s, so that test would
+    pass or fail by chance; dU/dt / (g cos theta) fluctuates by 0.0015 and 0.00013. The bulk
+    mu is reported with its standard error.
 
     Returns the window's u_top statistics (:func:`trailing_steady`), ``profiles`` /
     ``member_profiles`` (:func:`window_profiles`), per member for a batch: ``mu_minus_tan``
