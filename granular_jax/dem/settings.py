@@ -7,7 +7,7 @@ default (float32 needs >= 100, see :mod:`granular_jax.dem.system`). From the tab
 ``docs/dem_stiffness`` (benchmarks/dem_stiffness.py), against / 10: the angles, u_top(24 deg)
 and the fitted (mu_s, beta) within 3 % or their errors; u_top(22 deg) 8.7 % high (2.5
 standard errors of 2 packings), so / 100 is a cost compromise (/ 10: 3.5 x the CPU, float64);
-the calibration of ``docs/dem_calibration`` ran at 1e4 and passes it explicitly.
+the calibration of ``docs/dem_calibration`` runs at this default.
 """
 
 from __future__ import annotations
