@@ -204,6 +204,9 @@ def test_start_stop_angles(campaign, tmp_path):
     (["--h", "2"], "h must be >= 4"),
     (["--packings", "0"], "packings must be >= 1"),
     (["--duration", "-1"], "duration-s must be > 0"),
+    (["--until-steady", "-1"], "until-steady-s must be >= 0"),
+    (["--until-steady", "5", "--steady-window", "0"], "until-steady needs a steady window"),
+    (["--until-steady", "5", "--engine", "lammps"], "until-steady: only with --engine ours"),
 ])
 def test_cli_bad_input(argv, msg, tmp_path, capsys):
     from granular_jax.cli import main
