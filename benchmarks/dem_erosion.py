@@ -8,9 +8,10 @@ the gate closed, settle at 14.3 deg) as one vmapped batch at the default stiffne
 erosion run (:func:`granular_jax.dem.open_chute.erosion`: the gate opens, tilt, hold at detection
 of the camera's windowed u_top >= u_t, until it falls to u_stop). Beside each, the continuum
 open chute (:func:`granular_jax.continuum.open_chute.erosion_run`) on the same chute length,
-camera window, h_start, rate and thresholds, with Table II's rheology and the local fit of the
-DEM at / 100 (``--fit``), for both outlets (``lip``: grains fall off the end, as the DEM's open
-end; ``free``). Stage states are pickled in ``OUT/state/`` (resumable, ``_stages.Stages``).
+camera window, h_start, rate and thresholds, with Table II's rheology and the DEM's calibration
+at / 100 (``--fit``, docs/dem_calibration: steady loss), for both outlets (``lip``: grains
+fall off the end, as the DEM's open end; ``free``). Stage states are pickled in
+``OUT/state/`` (resumable, ``_stages.Stages``).
 Prints ``key: value`` lines; writes ``OUT/erosion_dem.csv`` (one row per packing and rate) and
 ``OUT/compare.csv`` (the continuum beside the DEM means).
 """
@@ -38,7 +39,8 @@ def _args(argv):
     ap.add_argument("--u-stop", type=float, default=0.005, help="u_stop [m/s]")
     ap.add_argument("--hold-s", type=float, default=4.0, help="the run goes on at most this after the ramp's "
                     "time to 30 deg [s]")
-    ap.add_argument("--fit", default="0.3303,0.5147", help="mu_s,beta of the DEM's local fit at / 100")
+    ap.add_argument("--fit", default="0.3018,0.6919",
+                    help="mu_s,beta of the DEM at / 100 (docs/dem_calibration, steady loss)")
     ap.add_argument("--float32", action="store_true")
     ap.add_argument("--out", default="docs/dem_erosion")
     ap.add_argument("--continuum-ut", default=None, help="the continuum's thresholds u_t [m/s] beside the DEM's "
