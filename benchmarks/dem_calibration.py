@@ -23,7 +23,6 @@ runs.csv (``steady_balance`` false) and is left out of the calibrations. Stages 
 from __future__ import annotations
 
 import argparse
-import csv
 import glob
 import os
 import pickle
@@ -95,52 +94,52 @@ def assemble(out, st, units):
     return runs, local
 
 
-def fits(runs, local, kv):
-    """One (mu_s, beta) fit per thickness and for all (local loss on the bulk bins, steady loss
-    on u_top; the runs steady by both tests only), and the miss of the common steady fit per thickness."""
+def fits(out, kv):
+    """Per thickness, one (mu_s, beta) fit with each loss (local: the bulk bins; steady: u_top,
+    eq 6) on the tables the common calibrations read (OUT/runs_steady_balance.csv,
+    local_steady_balance.csv), and the miss of the common steady fit (OUT/cal_steady) there;
+    the row ``all`` is the common fits of OUT/cal_local and OUT/cal_steady."""
+    import json
+
     import numpy as np
 
+    from granular_jax import tables
     from granular_jax.calibrate import calibrate, steady_model
     from granular_jax.params import Material
 
     mat = Material()
-    ok = {r["run"] for r in runs if r["steady_balance"]}
+    runs = tables.read_runs(os.path.join(out, "runs_steady_balance.csv"))
+    local = tables.read_local(os.path.join(out, "local_steady_balance.csv"))
+    sd = tables.steady_data(runs, mat.d, mat.phi)
+    h_run = runs["h_over_d"][sd["rows"]]
+    h_bin = np.array([runs["h_over_d"][np.flatnonzero(runs["run"] == r)[0]] for r in local["run"]])
+    common = {}
+    for loss in ("local", "steady"):
+        with open(os.path.join(out, f"cal_{loss}", "calibration.json")) as f:
+            common[loss] = json.load(f)
     rows = []
-    hs = sorted({r["h_over_d"] for r in runs})
-
-    def fit(sel_h):
-        rr = [r for r in runs if r["run"] in ok and r["h_over_d"] in sel_h]
-        ll = [b for b in local if b["run"] in {r["run"] for r in rr}]
-        out = {}
-        if len(rr) >= 2:
-            sd = dict(angle_deg=np.array([r["angle_deg"] for r in rr]),
-                      h_m=np.array([r["h_over_d"] * r["d_m"] for r in rr]),
-                      u_top_m_s=np.array([r["u_top_m_s"] for r in rr]), d_m=np.array([r["d_m"] for r in rr]),
-                      phi=np.array([r["phi"] for r in rr]), sigma=np.array([r["u_top_std_m_s"] for r in rr]))
-            out["steady"] = (calibrate(steady=sd, material=mat), sd)
-        if len(ll) >= 2:
-            out["local"] = (calibrate(local=dict(I=np.array([b["I"] for b in ll]), mu=np.array([b["mu"] for b in ll])),
-                                      material=mat), None)
-        return out, len(rr), len(ll)
-
-    common, n_all, nb_all = fit(hs)
-    for h in hs + ["all"]:
-        res, n, nb = (common, n_all, nb_all) if h == "all" else fit([h])
-        row = dict(h_over_d=h, runs_steady=n, runs_total=sum(1 for r in runs if h == "all" or r["h_over_d"] == h),
-                   bulk_bins=nb)
+    for h in sorted(set(h_run)) + ["all"]:
+        sel = np.ones_like(h_run, bool) if h == "all" else h_run == h
+        bins = local["valid"] & (True if h == "all" else h_bin == h)
+        row = dict(h_over_d=h, runs_steady=int(sel.sum()), bulk_bins=int(bins.sum()))
         for loss in ("local", "steady"):
-            if loss in res:
-                fr = res[loss][0]
-                row.update({f"{loss}_mu_s": fr.values["mu_s"], f"{loss}_mu_s_se": fr.stderr["mu_s"],
-                            f"{loss}_beta": fr.values["beta"], f"{loss}_beta_se": fr.stderr["beta"]})
-        if h != "all" and "steady" in common and n:
-            rr = [r for r in runs if r["run"] in ok and r["h_over_d"] == h]
-            u = np.array([r["u_top_m_s"] for r in rr])
-            pred = np.asarray(steady_model(common["steady"][0].values, np.deg2rad([r["angle_deg"] for r in rr]),
-                                           np.array([h * r["d_m"] for r in rr]), np.array([r["d_m"] for r in rr]),
-                                           np.array([r["phi"] for r in rr])))
-            row["common_fit_u_miss_rms"] = float(np.sqrt(np.mean((pred / u - 1) ** 2)))
-            row["common_fit_u_miss_mean"] = float(np.mean(pred / u - 1))
+            if h == "all":
+                v, e = common[loss], {k: common[loss][f"{k}_stderr"] for k in ("mu_s", "beta")}
+            elif (sel.sum() if loss == "steady" else bins.sum()) >= 2:
+                data = ({k: v[sel] for k, v in sd.items() if k != "rows"} if loss == "steady"
+                        else dict(I=local["I"][bins], mu=local["mu"][bins]))
+                fr = calibrate(**{loss: data}, material=mat)
+                v, e = fr.values, fr.stderr
+            else:
+                continue
+            row.update({f"{loss}_mu_s": v["mu_s"], f"{loss}_mu_s_se": e["mu_s"], f"{loss}_beta": v["beta"],
+                        f"{loss}_beta_se": e["beta"]})
+        if h != "all":
+            pred = np.asarray(steady_model(common["steady"], np.deg2rad(sd["angle_deg"][sel]), sd["h_m"][sel],
+                                           sd["d_m"][sel], sd["phi"][sel]))
+            miss = pred / sd["u_top_m_s"][sel] - 1
+            row.update(common_fit_u_miss_rms=float(np.sqrt(np.mean(miss**2))),
+                       common_fit_u_miss_mean=float(miss.mean()))
         rows.append(row)
         kv(f"fit_h{h}", ", ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in row.items()
                                   if k != "h_over_d"))
@@ -157,13 +156,12 @@ def main(argv=None):
     import numpy as np
 
     from _stages import Stages, restore
-    from granular_jax.dem.flowcurve import write_tables
-    from granular_jax.dem.runs import batch_sims, flow_until_balanced, member, restart, stack_members
+    from granular_jax.dem.flowcurve import steady_at, write_tables
+    from granular_jax.dem.runs import batch_sims, member
     from granular_jax.dem.settings import Settings
     from granular_jax.dem.system import Units
     from granular_jax.io import write_csv
     from granular_jax.params import Material
-    from granular_jax.protocol import Protocol
 
     st = Settings(lx=a.lx, float32=a.float32, packings=a.packings, until_steady_s=a.max_s, steady_window_s=a.window,
                   **({} if a.stiffness_scale is None else dict(stiffness_scale=a.stiffness_scale)))
@@ -193,11 +191,7 @@ def main(argv=None):
 
     def do_angle(angle):
         def fn(sim, cb):
-            restart(sim, stack_members([Protocol.constant(angle)] * b))
-            res = flow_until_balanced(sim, a.max_s, window_s=a.window, measure_s=a.measure,
-                                      momentum_tol=st.momentum_tol, steady_tol=st.steady_tol, u_flow=st.u_flow,
-                                      dz=st.dz, margin=st.margin,
-                                      phi_min=st.phi_min, on_chunk=cb)
+            res = steady_at(sim, angle, a.measure, st, on_chunk=cb)  # st.until_steady_s = --max-s
             keep = {k: res[k] for k in KEEP if k in res}
             keep["member_profiles"] = [{k: np.asarray(v) for k, v in p.items()} for p in keep["member_profiles"]]
             return sim, dict(res=keep)
@@ -245,12 +239,11 @@ def main(argv=None):
            else f"failed: {r.stderr.strip().splitlines()[-1]}")
     if not ok:
         kv("calibrate", "skipped: no run is steady by both tests yet")
-    rows = fits(runs, local, kv)
+        return 0
+    rows = fits(a.out, kv)
     cols = list(dict.fromkeys(k for r in rows for k in r))
     write_csv(os.path.join(a.out, "fits.csv"), [{k: r.get(k, float("nan")) for k in cols} for r in rows])
     kv("table_II", f"mu_s {TABLE_II['mu_s']}, beta {TABLE_II['beta']}")
-    with open(os.path.join(a.out, "fits.csv")) as f:
-        kv("fits_csv_rows", len(list(csv.DictReader(f))))
     return 0
 
 

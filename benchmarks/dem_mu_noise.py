@@ -33,7 +33,7 @@ def main(argv=None):
     import numpy as np
 
     from _stages import restore
-    from granular_jax.dem.measure import add_sums, bulk, profile_sums_batch_jit
+    from granular_jax.dem.measure import accel_over_g_cos, add_sums, bulk, mean_velocity, profile_sums_batch_jit
     from granular_jax.dem.runs import (advance, batch_sims, member, profile_edges, restart, stack_members,
                                        window_profiles)
     from granular_jax.protocol import Protocol
@@ -52,7 +52,7 @@ def main(argv=None):
         (s.time_s, jax.device_get(profile_sums_batch_jit(s.state, s.chute, s.law, edges)))))
     theta = np.deg2rad(24.0)
     t = np.array([x[0] for x in snaps])
-    u = np.array([np.sum(np.asarray(x.mom)[..., 0], -1) / np.sum(np.asarray(x.mass), -1) for _, x in snaps])
+    u = np.array([mean_velocity(x) for _, x in snaps])
     kv = lambda k, v: print(f"{k}: {v}", flush=True)  # noqa: E731
     kv("setup", f"h = {a.h:g} d, {a.packings} packings, {a.duration:g} s at 24 deg, {len(t)} chunks of "
        f"{np.median(np.diff(t)):.4f} s")
@@ -64,8 +64,9 @@ def main(argv=None):
                 continue
             pr = window_profiles(sim, functools.reduce(add_sums, [x for (_, x), s in zip(snaps, sel) if s]), edges)
             mm.append([bulk(p)["mu"] - np.tan(theta) for p in pr["member_profiles"]])
-            tt = t[sel] / sim.units.time
-            acc.append(np.polyfit(tt - tt.mean(), u[sel], 1)[0] / np.cos(theta))
+            acc.append(accel_over_g_cos(t[sel] / sim.units.time, u[sel], theta))
+        if len(mm) < 2:  # no spread from fewer than two windows
+            continue
         mm, acc = np.array(mm), np.array(acc)
         kv(f"window_{w:g}s", f"{len(mm)} windows: bulk mu - tan mean {mm.mean():+.4f}, spread {mm.std(ddof=1):.4f}; "
            f"dU/dt/(g cos) mean {acc.mean():+.5f}, spread {acc.std(ddof=1):.5f}")

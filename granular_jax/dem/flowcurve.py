@@ -68,12 +68,11 @@ from ..tables import LOCAL_COLUMNS, write_local, write_runs
 from .measure import Z_BASE, bulk
 from .prepare import check_geometry, prepare_packings
 from .runs import (Progress, Sim, advance, batch_sims, flow_until_balanced, flow_until_steady, member, ramp, restart,
-                   series_si,
-                   stack_members, steady_measure)
+                   series_si, stack_members, steady_measure)
 from .settings import Settings
 
 
-def _steady_at(batched: Sim, angle_deg: float, duration_s: float, st: Settings, on_chunk=None) -> dict:
+def steady_at(batched: Sim, angle_deg: float, duration_s: float, st: Settings, on_chunk=None) -> dict:
     """One steady run of a batch at a fixed angle from t = 0: :func:`steady_measure` over
     ``duration_s``, or with ``st.until_steady_s`` > 0 :func:`flow_until_balanced` (until steady
     by the drift test and the momentum balance over the trailing ``st.steady_window_s``, at
@@ -99,7 +98,7 @@ def ladder(batched: Sim, h_over_d: float, angles_deg, st: Settings, *, first_run
         dur = st.duration_s * (st.first_factor if j == 0 else 1.0)
         cb = pbar
         t0 = time.perf_counter()
-        res = _steady_at(batched, a, dur, st, on_chunk=cb)
+        res = steady_at(batched, a, dur, st, on_chunk=cb)
         wall = time.perf_counter() - t0
         if j == 0 and keep_top:
             top = dataclasses.replace(batched, series={})

@@ -158,6 +158,22 @@ profile_sums_batch_jit = jax.jit(jax.vmap(profile_sums, in_axes=(0, 0, 0, None))
 members (:func:`ensemble_sums`) they give the ensemble average."""
 
 
+def mean_velocity(s: ProfileSums):
+    """The mass-weighted mean downslope velocity of the layer in a snapshot's profile sums
+    (internal units; per member, (B,), for a batch's sums)."""
+    return np.sum(np.asarray(s.mom)[..., 0], -1) / np.sum(np.asarray(s.mass), -1)
+
+
+def accel_over_g_cos(t, u, theta):
+    """The layer's momentum balance dU/dt / (g cos theta) = tan theta - mu_base: the
+    least-squares slope of the mean velocities ``u`` ((n,) or (n, B)) against the times ``t``
+    ((n,), internal units, g = 1); theta [rad]. Returns () or (B,)."""
+    t = np.asarray(t, float)
+    u = np.asarray(u, float)
+    slope = np.polyfit(t - t.mean(), u.reshape(len(t), -1), 1)[0] / np.cos(theta)
+    return slope if u.ndim > 1 else slope[0]
+
+
 def ensemble_sums(s: ProfileSums) -> ProfileSums:
     """Sums of a batch's members added up (an ensemble average once :func:`profiles` divides
     by the snapshot count ``n``)."""

@@ -37,9 +37,11 @@ from .measure import (
     PHI_MIN,
     STEADY_TOL,
     U_FLOW,
+    accel_over_g_cos,
     add_sums,
     bulk,
     ensemble_sums,
+    mean_velocity,
     observe,
     profile_sums_batch_jit,
     profile_sums_jit,
@@ -474,12 +476,10 @@ def flow_until_balanced(sim: Sim, max_s: float, *, window_s: float, measure_s: f
         nan = np.full(np.shape(tr["u_top_m_s"]), np.nan)
         if len(inside) < 2:
             return tr, None, dict(mu_minus_tan=nan, mu_minus_tan_se=nan, accel_over_g_cos=nan)
-        t = np.array([x[0] for x in inside]) / tu  # internal time: g = 1
-        u = np.array([np.sum(np.asarray(x.mom)[..., 0], -1) / np.sum(np.asarray(x.mass), -1) for _, x in inside])
-        accel = np.polyfit(t - t.mean(), u.reshape(len(t), -1), 1)[0] / np.cos(theta)
-        one = (lambda v: v) if s.batched else (lambda v: v[0])  # noqa: E731
+        accel = accel_over_g_cos([t / tu for t, _ in inside], [mean_velocity(x) for _, x in inside], theta)
         if not with_profiles:
-            return tr, None, dict(accel_over_g_cos=one(accel))
+            return tr, None, dict(accel_over_g_cos=accel)
+        one = (lambda v: v) if s.batched else (lambda v: v[0])  # noqa: E731
 
         def mu_tan(xs):
             pr = window_profiles(s, functools.reduce(add_sums, xs), edges)
@@ -491,7 +491,7 @@ def flow_until_balanced(sim: Sim, max_s: float, *, window_s: float, measure_s: f
         parts = np.array_split(np.arange(len(xs)), 4)
         sub = np.array([mu_tan([xs[i] for i in g])[1] for g in parts if len(g)])
         se = sub.std(axis=0, ddof=1) / np.sqrt(len(sub)) if len(sub) > 1 else np.full(mmt.shape, np.nan)
-        return tr, pr, dict(mu_minus_tan=one(mmt), mu_minus_tan_se=one(se), accel_over_g_cos=one(accel))
+        return tr, pr, dict(mu_minus_tan=one(mmt), mu_minus_tan_se=one(se), accel_over_g_cos=accel)
 
     def cb(s, ser):
         snaps.append((s.time_s, jax.device_get(f(s.state, s.chute, s.law, edges))))
@@ -525,6 +525,7 @@ def flow_until_balanced(sim: Sim, max_s: float, *, window_s: float, measure_s: f
     res["window_s"] = (res["window_s"][1] - w, res["window_s"][1])
     res["flowed_s"], res["passed_s"] = sim.time_s, passed_s
     return res
+
 
 class Progress:
     """A progress bar (tqdm, stderr) in simulated seconds, with theta and u_top of the first
