@@ -2,15 +2,15 @@
 # The recalibration campaign of docs/dem_calibration (issue 10, section 3; resumable: rerun the same
 # command; stage states are pickled in docs/dem_calibration/state/ and committed). Each ladder starts
 # from the steady flow at 24 deg of the Fig. 3 campaign (docs/dem_fig3/state, its s24 stage).
-# Pinned to core ${CORE:-0} with one XLA thread. FROZEN=dir: run the code of a `git archive` of one
+# HS="30 40": only those thicknesses (default all four; done stages load). Pinned to core ${CORE:-0} with one XLA thread. FROZEN=dir: run the code of a `git archive` of one
 # commit (FROZEN/COMMIT names it), so that every stage is made by the same code while the tree changes.
 set -e
 cd "$(dirname "$0")/../.."
 SRC=.
 [ -n "$FROZEN" ] && export PYTHONPATH="$FROZEN" && SRC="$FROZEN"
-for job in ${JOBS:-"--h 10" "--h 20" "--h 30" "--h 40"}; do
-  echo "== $job  $(date -u +%FT%TZ)  code: $(cat "$SRC/COMMIT" 2>/dev/null || git rev-parse --short HEAD)"
+for h in ${HS:-10 20 30 40}; do
+  echo "== --h $h  $(date -u +%FT%TZ)  code: $(cat "$SRC/COMMIT" 2>/dev/null || git rev-parse --short HEAD)"
   taskset -c "${CORE:-0}" env XLA_FLAGS="--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1" \
-    python "$SRC/benchmarks/dem_calibration.py" --out docs/dem_calibration --packings 2 --lx 40 --float32 $job
+    python "$SRC/benchmarks/dem_calibration.py" --out docs/dem_calibration --packings 2 --lx 40 --float32 --h "$h"
 done
 echo "== done $(date -u +%FT%TZ)"
