@@ -12,8 +12,11 @@ camera window, h_start, rate and thresholds, with Table II's rheology and the DE
 at / 100 (``--fit``, docs/dem_calibration: steady loss), for both outlets (``lip``: grains
 fall off the end, as the DEM's open end; ``free``). Stage states are pickled in
 ``OUT/state/`` (resumable, ``_stages.Stages``).
-Prints ``key: value`` lines; writes ``OUT/erosion_dem.csv`` (one row per packing and rate) and
-``OUT/compare.csv`` (the continuum beside the DEM means).
+Prints ``key: value`` lines; writes ``OUT/erosion_dem.csv`` (one row per packing and rate),
+``OUT/dem_thresholds.csv`` (the angle at which each DEM run's windowed camera u_top first reached
+each u_t of ``--continuum-ut``: the run is the same up to that sample, so this is the theta_start
+that threshold detects) and ``OUT/compare.csv`` (the continuum beside the DEM means: the DEM's
+theta_start at the row's u_t, its h_stop only at the u_t it held at).
 """
 
 from __future__ import annotations
@@ -25,6 +28,13 @@ import os
 import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+
+def _mean_or_none(v):
+    """The mean of the members that detected (None where none did)."""
+    import numpy as np
+    v = np.asarray(v, float)
+    return float(np.nanmean(v)) if np.any(np.isfinite(v)) else None
 
 
 def _args(argv):
@@ -183,9 +193,11 @@ def main(argv=None):
     from granular_jax.continuum.open_chute import ChuteGeometry, chute_protocol, erosion_run
 
     mu_fit, beta_fit = (float(x) for x in a.fit.split(","))
-    rheos = {"table2": Rheology(), "fit100": Rheology(mu_s=mu_fit, beta=beta_fit)}
+    rheos = {"table2": Rheology(), "dem_fit": Rheology(mu_s=mu_fit, beta=beta_fit)}
+    uts = [a.ut] if a.continuum_ut is None else [float(x) for x in a.continuum_ut.split(",")]
+    from granular_jax.protocol import DETECT_WINDOW_S, running_mean
     d = mat.d
-    rows, comp, todo = [], [], []
+    rows, comp, todo, first = [], [], [], []
     for r in rates:
         for h, sg in campaigns.items():
             name = f"erosion_{r:g}"
@@ -208,13 +220,24 @@ def main(argv=None):
                f"h_start {np.mean(res['h_start_over_d']):.2f} d, h_stop {np.nanmean(hst):.2f} d (members "
                f"{hst.round(2).tolist()}), removed {res['n_removed']} of {res['n_initial'][0]}, motion began at "
                f"x = {res['onset_x_m']} m")
-            todo.append((h, r, float(np.mean(res["h_start_over_d"])), th, hst))
+            ser = np.load(os.path.join(a.out, f"series_{sg.tag}_erosion_{r:g}.npz"))
+            u_win = running_mean(ser["u_top_m_s"].astype(float), ser["t_s"][:, 0].astype(float), DETECT_WINDOW_S)
+            th_at = {}
+            for ut in uts:  # a threshold above the run's own: the run held at a.ut, its later record is not that
+                hit = [np.flatnonzero(u_win[:, k] >= ut) if ut <= a.ut else [] for k in range(b)]
+                th_at[ut] = np.array([ser["theta_deg"][i[0], k] if len(i) else np.nan for k, i in enumerate(hit)],
+                                     float)
+                first += [dict(h_start_nominal_over_d=h, rate_deg_s=r, packing=k, u_t_m_s=ut,
+                               theta_first_deg=None if np.isnan(v) else float(v)) for k, v in enumerate(th_at[ut])]
+                kv(f"dem_first_h{h:g}_rate{r:g}_ut{ut:g}", f"theta {th_at[ut].round(2).tolist()} deg")
+            todo.append((h, r, float(np.mean(res["h_start_over_d"])), th_at, hst))
             os.makedirs(a.out, exist_ok=True)
             write_csv(os.path.join(a.out, "erosion_dem.csv"), rows)
     # the continuum in float64 (the DEM ran in its own precision): after every DEM stage
     jax.config.update("jax_enable_x64", True)
-    for h, r, h0, th, hst in todo:
-        uts = [a.ut] if a.continuum_ut is None else [float(x) for x in a.continuum_ut.split(",")]
+    if first:
+        write_csv(os.path.join(a.out, "dem_thresholds.csv"), first)
+    for h, r, h0, th_at, hst in todo:
         for rname, rh in rheos.items():
             for outlet, ut in itertools.product(("lip", "free"), uts):
                 geo = ChuteGeometry(length_m=a.length * d, camera_m=cam * d, window_m=win * d,
@@ -227,8 +250,9 @@ def main(argv=None):
                 comp.append(dict(h_start_over_d=h0, rate_deg_s=r, rheology=rname, outlet=outlet, u_t_m_s=ut,
                                  drained_fraction=float(c.mass_out_over_d2) / float(c.mass_in_over_d2),
                                  mu_s=rh.mu_s, beta=rh.beta, theta_start_deg=ct, h_stop_over_d=ch,
-                                 dem_theta_start_deg=float(np.nanmean(th)),
-                                 dem_h_stop_over_d=float(np.nanmean(hst))))
+                                 dem_theta_start_deg=_mean_or_none(th_at[ut]),
+                                 dem_detected=int(np.sum(np.isfinite(th_at[ut]))),
+                                 dem_h_stop_over_d=_mean_or_none(hst) if ut == a.ut else None))
     if comp:
         write_csv(os.path.join(a.out, "compare.csv"), comp)
     for h, sg in campaigns.items():

@@ -87,7 +87,10 @@ def _erosion_figure(plt, xt, ts, res, d):
     for key, style in (("t_start_s", "C1--"), ("t_stop_s", "C3--")):
         if res.get(key) is not None:
             ax[0].axvline(res[key], color=style[:2], ls="--", label=key)
-    ax[0].legend(loc="lower right")
+    if any(res.get(k) is not None for k in ("t_start_s", "t_stop_s")):
+        ax[0].legend(loc="lower right")
+    else:
+        ax[0].set_title("not detected (u_t not reached)", fontsize=9)
     dx = x[1] - x[0] if n > 1 else 1.0
     im = ax[1].pcolormesh(np.concatenate([x - dx / 2, [x[-1] + dx / 2]]), t, u[:-1], shading="flat", cmap="viridis")
     fig.colorbar(im, ax=ax[1], label="surface velocity [m/s]")
