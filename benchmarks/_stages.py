@@ -6,6 +6,13 @@ state and ``info`` (wall and CPU seconds, simulated seconds added) to ``STATE/<t
 A rerun loads the pickles it finds, so an interrupted campaign restarts at its first missing
 stage; the pickles are plain numpy (no jax objects) and small enough to commit, so a campaign
 can go on in a later session or on another machine.
+
+A stage can also be resumed in the middle: a function marked :func:`resumable` is called as
+``fn(sim, on_chunk, resumed)``, and every ``checkpoint_s`` of wall time (after a chunk) its sim
+with the series so far is pickled to ``STATE/<tag>_<name>.part.pkl``; a rerun then calls it with
+that sim and ``resumed=True`` (the function skips its set-up and runs what is left), and the
+stage ends as the uninterrupted one would (the same chunks from the same state). The part file
+is removed when the stage's pickle is written; its CPU time is added to the stage's.
 """
 
 from __future__ import annotations
@@ -51,6 +58,13 @@ def restore(d: dict):
     return sim
 
 
+def resumable(fn):
+    """Mark a stage function ``fn(sim, on_chunk, resumed) -> (sim, info)`` as resumable from
+    a mid-stage checkpoint (see the module docstring)."""
+    fn.resumable = True
+    return fn
+
+
 class Stages:
     """``stages[name]`` -> (sim, info): loaded from its pickle or computed from its parent.
 
@@ -58,8 +72,10 @@ class Stages:
     ``stage_<tag>_<name>: simulated ..., wall ..., cpu ...`` line printed by ``kv``.
     """
 
-    def __init__(self, state_dir: str, tag: str, tree: dict, kv, quiet: bool = False, total_s=None):
+    def __init__(self, state_dir: str, tag: str, tree: dict, kv, quiet: bool = False, total_s=None,
+                 checkpoint_s: float = 900.0):
         self.dir, self.tag, self.tree, self.kv, self.quiet = state_dir, tag, tree, kv, quiet
+        self.checkpoint_s = float(checkpoint_s)  # wall seconds between mid-stage checkpoints
         self.total_s = total_s or {}  # name -> the simulated seconds a stage runs at most (the bar's total)
         self.cache = {}
         os.makedirs(state_dir, exist_ok=True)
@@ -82,12 +98,40 @@ class Stages:
         from granular_jax.dem.runs import Progress, series_si
 
         parent, fn = self.tree[name]
-        src = restore(snapshot(self[parent][0])) if parent is not None else None  # a copy of the parent's end
+        part = p[:-len(".pkl")] + ".part.pkl"
+        can_resume = getattr(fn, "resumable", False)
+        done, resumed = dict(cpu_s=0.0, wall_s=0.0), False
+        if can_resume and os.path.isfile(part):
+            with open(part, "rb") as f:
+                snap, series, done = pickle.load(f)
+            src = restore(snap)
+            src.series = series
+            src.chunk, resumed = len(series.get("step", [])), True
+            self.kv(f"stage_{self.tag}_{name}_resumed", f"at {src.time_s:.4f} s simulated (from {part})")
+        else:
+            src = restore(snapshot(self[parent][0])) if parent is not None else None  # a copy of the parent's end
         pbar = Progress(f"{self.tag} {name}", self.total_s.get(name), disable=self.quiet)
         t0, c0 = time.perf_counter(), time.process_time()
-        sim, info = fn(src, pbar)
+        if can_resume:
+            last = [time.perf_counter()]
+
+            def on_chunk(s, ser):
+                pbar(s, ser)
+                if time.perf_counter() - last[0] >= self.checkpoint_s:
+                    import jax
+                    spent = dict(cpu_s=done["cpu_s"] + time.process_time() - c0,
+                                 wall_s=done["wall_s"] + time.perf_counter() - t0)
+                    with open(part + ".tmp", "wb") as f:
+                        pickle.dump((snapshot(s), jax.device_get(s.series), spent), f)
+                    os.replace(part + ".tmp", part)
+                    last[0] = time.perf_counter()
+
+            sim, info = fn(src, on_chunk, resumed)
+        else:
+            sim, info = fn(src, pbar)
         pbar.close()
-        info["wall_s"], info["cpu_s"] = time.perf_counter() - t0, time.process_time() - c0
+        info["wall_s"] = done["wall_s"] + time.perf_counter() - t0
+        info["cpu_s"] = done["cpu_s"] + time.process_time() - c0
         ser = series_si(sim)
         info["simulated_s"] = float(ser["t_s"].reshape(len(ser["t_s"]), -1)[-1, 0]) if sim.series else 0.0
         self.kv(f"stage_{self.tag}_{name}", f"simulated {info['simulated_s']:.3f} s, wall {info['wall_s']:.1f} s, "
@@ -96,6 +140,8 @@ class Stages:
         with open(p + ".tmp", "wb") as f:
             pickle.dump((snapshot(keep), info), f)
         os.replace(p + ".tmp", p)
+        if os.path.isfile(part):
+            os.remove(part)
         self.cache[name] = (keep, info)
         return self.cache[name]
 

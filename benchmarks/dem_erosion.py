@@ -135,7 +135,7 @@ def main(argv=None):
     import jax.numpy as jnp
     import numpy as np
 
-    from _stages import Stages
+    from _stages import Stages, resumable
     from granular_jax.dem.open_chute import erosion, erosion_protocol, open_series_si, prepare_open
     from granular_jax.dem.runs import batch_sims, stack_members
     from granular_jax.dem.settings import Settings
@@ -171,9 +171,11 @@ def main(argv=None):
         return fn
 
     def do_erosion(rate, tag):
-        def fn(sim, cb):
+        @resumable
+        def fn(sim, cb, resumed):  # resumed: a mid-stage checkpoint of this run, with its series
             ramp = stack_members([erosion_protocol(rate, a.ut)] * b)
-            res = erosion(sim, ramp, a.u_stop, (30.0 - 14.3) / rate + a.hold_s, on_chunk=cb)
+            res = erosion(sim, ramp, a.u_stop, (30.0 - 14.3) / rate + a.hold_s, on_chunk=cb,
+                          resume=dict(series=sim.series) if resumed else None)
             s = open_series_si(sim)  # the stage pickle keeps no series: the spatio-temporal record here
             np.savez_compressed(os.path.join(a.out, f"series_{tag}_erosion_{rate:g}.npz"),
                                 **{k: np.asarray(s[k], np.float32) for k in SERIES})

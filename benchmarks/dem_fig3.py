@@ -88,7 +88,7 @@ def main(argv=None):
     import jax.numpy as jnp
     import numpy as np
 
-    from _stages import Stages
+    from _stages import Stages, resumable
     from granular_jax.dem.prepare import at_rest, pour
     from granular_jax.dem.runs import advance, batch_sims, flow_until_steady, ramp, restart, series_si, stack_members
     from granular_jax.dem.settings import Settings
@@ -127,13 +127,15 @@ def main(argv=None):
                          drift=[float(x) for x in np.atleast_1d(r["drift"])])
 
     def do_ramp(kind, rate):
-        def fn(sim, cb):
+        @resumable
+        def fn(sim, cb, resumed):
             if kind == "stop":
                 p, span = Protocol.stop(rate, STOP_U_DEM, 24.0), 24.0
             else:
                 p, span = Protocol.start(rate, START_U_T, 8.0), 90.0 - 8.0
-            restart(sim, stack_members([p] * b))
-            r = ramp(sim, window_s=st.window_s, max_duration_s=span / rate, on_chunk=cb)
+            if not resumed:  # else: a mid-stage checkpoint of this ramp (t = its time since the start)
+                restart(sim, stack_members([p] * b))
+            r = ramp(sim, window_s=st.window_s, max_duration_s=span / rate - sim.time_s, on_chunk=cb)
             return sim, dict(theta=[float(x) for x in r["theta_detect_deg"]],
                              detected=[bool(x) for x in r["detected"]])
         return fn
