@@ -30,11 +30,11 @@ import sys
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 
-def _mean_or_none(v):
-    """The mean of the members that detected (None where none did)."""
+def _mean_detected(v):
+    """The mean of the members that detected (NaN, an empty cell, where none did)."""
     import numpy as np
     v = np.asarray(v, float)
-    return float(np.nanmean(v)) if np.any(np.isfinite(v)) else None
+    return float(np.nanmean(v)) if np.any(np.isfinite(v)) else float("nan")
 
 
 def _args(argv):
@@ -230,7 +230,7 @@ def main(argv=None):
                 th_at[ut] = np.array([ser["theta_deg"][i[0], k] if len(i) else np.nan for k, i in enumerate(hit)],
                                      float)
                 first += [dict(h_start_nominal_over_d=h, rate_deg_s=r, packing=k, u_t_m_s=ut,
-                               theta_first_deg=None if np.isnan(v) else float(v)) for k, v in enumerate(th_at[ut])]
+                               theta_first_deg=float(v)) for k, v in enumerate(th_at[ut])]
                 kv(f"dem_first_h{h:g}_rate{r:g}_ut{ut:g}", f"theta {th_at[ut].round(2).tolist()} deg")
             todo.append((h, r, float(np.mean(res["h_start_over_d"])), th_at, hst))
             os.makedirs(a.out, exist_ok=True)
@@ -252,9 +252,9 @@ def main(argv=None):
                 comp.append(dict(h_start_over_d=h0, rate_deg_s=r, rheology=rname, outlet=outlet, u_t_m_s=ut,
                                  drained_fraction=float(c.mass_out_over_d2) / float(c.mass_in_over_d2),
                                  mu_s=rh.mu_s, beta=rh.beta, theta_start_deg=ct, h_stop_over_d=ch,
-                                 dem_theta_start_deg=_mean_or_none(th_at[ut]),
+                                 dem_theta_start_deg=_mean_detected(th_at[ut]),
                                  dem_detected=int(np.sum(np.isfinite(th_at[ut]))),
-                                 dem_h_stop_over_d=_mean_or_none(hst) if ut == a.ut else None))
+                                 dem_h_stop_over_d=_mean_detected(hst) if ut == a.ut else float("nan")))
     if comp:
         write_csv(os.path.join(a.out, "compare.csv"), comp)
     for h, sg in campaigns.items():
