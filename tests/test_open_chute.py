@@ -235,3 +235,14 @@ def test_gradients_match_finite_differences():
     (tp, sp), (tm, sm) = ff(0.274 + eps), ff(0.274 - eps)
     assert float(g_th) == pytest.approx(float(tp - tm) / (2 * eps), rel=0.01)
     assert float(g_t) == pytest.approx(float(sp - sm) / (2 * eps), rel=0.02)
+
+
+def test_float32_is_refused_with_a_message():
+    """In float32 the open chute's runs end 'not detected' (measured), silently: the API refuses
+    it, naming the setting, before any work."""
+    jax.config.update("jax_enable_x64", False)
+    try:
+        with pytest.raises(RuntimeError, match="jax_enable_x64"):
+            erosion_run(0.0075, chute_protocol(1.0, 0.1), 0.005)
+    finally:
+        jax.config.update("jax_enable_x64", True)

@@ -283,7 +283,11 @@ def chute_protocol(rate_deg_s=1.0, u_t=0.1, theta0_deg=LAB_THETA0_DEG) -> Protoc
 
 def open_chute_args(h_start, protocol: Protocol, rheology: Rheology, material: Material,
                     geometry: ChuteGeometry) -> OpenChuteArgs:
-    """Dimensionless, checked :class:`OpenChuteArgs` from SI inputs (h_start [m])."""
+    """Dimensionless, checked :class:`OpenChuteArgs` from SI inputs (h_start [m]). Needs float64
+    (``jax_enable_x64``; the CLI sets it): in float32 the runs end "not detected" (measured)."""
+    if not jax.config.jax_enable_x64:
+        raise RuntimeError("the open chute needs float64: call jax.config.update('jax_enable_x64', True) "
+                           "before using it (in float32 its runs end 'not detected')")
     h_start = check_positive("h_start", h_start, "m")
     mu_s = check_positive("mu_s", rheology.mu_s)
     beta = check_positive("beta", rheology.beta)
