@@ -8,8 +8,10 @@ set -e
 cd "$(dirname "$0")/../.."
 SRC=.
 [ -n "$FROZEN" ] && export PYTHONPATH="$FROZEN" && SRC="$FROZEN"
-# Jobs in order (done: "--rates 10 --h 10,20"); each job's rows join angles.csv beside the others.
-for job in "--rates 1 --h 10" "--rates 10 --h 30" "--rates 10 --h 40" "--rates 1 --h 20"; do
+# Jobs in order (done: "--rates 10 --h 10,20", "--rates 1 --h 10", "--rates 10 --h 30"; done stages
+# load from state/, a ramp cut off mid-stage resumes from its .part.pkl); each job's rows join
+# angles.csv beside the others.
+for job in "--rates 10 --h 40" "--rates 1 --h 20" "--rates 1 --h 30" "--rates 1 --h 40" "--rates 0.1 --h 10"; do
   echo "== $job  $(date -u +%FT%TZ)  code: $(cat "$SRC/COMMIT" 2>/dev/null || git rev-parse --short HEAD)"
   taskset -c "${CORE:-1}" env XLA_FLAGS="--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1" \
     python "$SRC/benchmarks/dem_fig3.py" --out docs/dem_fig3 --packings 4 --lx 40 --float32 $job
