@@ -58,6 +58,13 @@ def restore(d: dict):
     return sim
 
 
+def _dump(path: str, obj) -> None:
+    """Pickle ``obj`` to ``path`` through a temporary file (never a half-written pickle)."""
+    with open(path + ".tmp", "wb") as f:
+        pickle.dump(obj, f)
+    os.replace(path + ".tmp", path)
+
+
 def resumable(fn):
     """Mark a stage function ``fn(sim, on_chunk, resumed) -> (sim, info)`` as resumable from
     a mid-stage checkpoint (see the module docstring)."""
@@ -95,6 +102,8 @@ class Stages:
                 snap, info = pickle.load(f)
             self.cache[name] = (restore(snap), info)
             return self.cache[name]
+        import jax
+
         from granular_jax.dem.runs import Progress, series_si
 
         parent, fn = self.tree[name]
@@ -118,12 +127,9 @@ class Stages:
             def on_chunk(s, ser):
                 pbar(s, ser)
                 if time.perf_counter() - last[0] >= self.checkpoint_s:
-                    import jax
                     spent = dict(cpu_s=done["cpu_s"] + time.process_time() - c0,
                                  wall_s=done["wall_s"] + time.perf_counter() - t0)
-                    with open(part + ".tmp", "wb") as f:
-                        pickle.dump((snapshot(s), jax.device_get(s.series), spent), f)
-                    os.replace(part + ".tmp", part)
+                    _dump(part, (snapshot(s), jax.device_get(s.series), spent))
                     last[0] = time.perf_counter()
 
             sim, info = fn(src, on_chunk, resumed)
@@ -137,9 +143,7 @@ class Stages:
         self.kv(f"stage_{self.tag}_{name}", f"simulated {info['simulated_s']:.3f} s, wall {info['wall_s']:.1f} s, "
                 f"cpu {info['cpu_s']:.1f} s")
         keep = dataclasses.replace(sim, series={}, profile_sums=None)
-        with open(p + ".tmp", "wb") as f:
-            pickle.dump((snapshot(keep), info), f)
-        os.replace(p + ".tmp", p)
+        _dump(p, (snapshot(keep), info))
         if os.path.isfile(part):
             os.remove(part)
         self.cache[name] = (keep, info)

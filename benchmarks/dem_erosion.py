@@ -197,7 +197,7 @@ def main(argv=None):
     mu_fit, beta_fit = (float(x) for x in a.fit.split(","))
     rheos = {"table2": Rheology(), "dem_fit": Rheology(mu_s=mu_fit, beta=beta_fit)}
     uts = [a.ut] if a.continuum_ut is None else [float(x) for x in a.continuum_ut.split(",")]
-    from granular_jax.protocol import DETECT_WINDOW_S, running_mean
+    from granular_jax.protocol import first_detection
     d = mat.d
     rows, comp, todo, first = [], [], [], []
     for r in rates:
@@ -223,12 +223,12 @@ def main(argv=None):
                f"{hst.round(2).tolist()}), removed {res['n_removed']} of {res['n_initial'][0]}, motion began at "
                f"x = {res['onset_x_m']} m")
             ser = np.load(os.path.join(a.out, f"series_{sg.tag}_erosion_{r:g}.npz"))
-            u_win = running_mean(ser["u_top_m_s"].astype(float), ser["t_s"][:, 0].astype(float), DETECT_WINDOW_S)
             th_at = {}
             for ut in uts:  # a threshold above the run's own: the run held at a.ut, its later record is not that
-                hit = [np.flatnonzero(u_win[:, k] >= ut) if ut <= a.ut else [] for k in range(b)]
-                th_at[ut] = np.array([ser["theta_deg"][i[0], k] if len(i) else np.nan for k, i in enumerate(hit)],
-                                     float)
+                hit, _ = first_detection(stack_members([erosion_protocol(r, ut)] * b), ser["t_s"][:, 0].astype(float),
+                                         ser["u_top_m_s"].astype(float))
+                th_at[ut] = np.where((hit >= 0) & (ut <= a.ut),
+                                     ser["theta_deg"][np.maximum(hit, 0), np.arange(b)].astype(float), np.nan)
                 first += [dict(h_start_nominal_over_d=h, rate_deg_s=r, packing=k, u_t_m_s=ut,
                                theta_first_deg=float(v)) for k, v in enumerate(th_at[ut])]
                 kv(f"dem_first_h{h:g}_rate{r:g}_ut{ut:g}", f"theta {th_at[ut].round(2).tolist()} deg")
