@@ -9,7 +9,10 @@ Start configuration: a jittered lattice (no overlaps) over the rough base at the
 stiffness used by the CLI (k / 100), moving with the steady 24 deg Bagnold profile
 u(z) = u_top (1 - (1 - z/h)^{3/2}) (u_top = 0.76 m/s, benchmarks/dem_steady.py at h = 20 d),
 so that the grains move as far per step as in the flow (that, through the skin, sets how
-often the tables are rebuilt); warmed up (tables reallocated as needed), then timed.
+often the tables are rebuilt); warmed up for --warmup steps (default 30000, 43 ms: the
+lattice has compacted into a dense sheared layer, whose contact tables are those of a
+chute flow; figures before 2026-12-17 used 3000 steps, a still lattice-like layer with
+fewer near pairs per grain; tables reallocated as needed), then timed.
 --schedule-study also times the "cond" rebuild schedule (rebuild inside the step when the
 motion bound is exceeded) single and vmapped. --only LABEL[,LABEL] runs just those cases.
 --split prints, for each single case, the time per step of the neighbour rebuild (amortised
@@ -112,7 +115,7 @@ def steps_done(sim):
     return int(np.asarray(sim.state.step).reshape(-1)[0])
 
 
-def timed(sim, n_mobile, label, *, steps=2000, warmup=3000, out=print):
+def timed(sim, n_mobile, label, *, steps=2000, warmup=30000, out=print):
     """Particle-steps/s of ``sim`` after a warm-up (compile, compaction, reallocations)."""
     from granular_jax.dem.runs import advance
 
@@ -129,7 +132,8 @@ def timed(sim, n_mobile, label, *, steps=2000, warmup=3000, out=print):
             break
     rate = n_mobile * (steps_done(sim) - s0) / wall  # steps counted: blocks may have changed length
     out(f"particle_steps_per_s_{label}: {rate:.4g}")
-    print(f"#   {label}: K={sim.state.contacts.capacity} block_steps={sim.block_steps} "
+    from granular_jax.dem.neighbors import capacities
+    print(f"#   {label}: (K, P, cell, W)={capacities(sim.state.contacts)} block_steps={sim.block_steps} "
           f"reallocs={sim.n_realloc} stale_redos_in_window={sim.n_stale - stale_before} wall={wall:.2f}s",
           file=sys.stderr, flush=True)
     return rate
@@ -162,8 +166,10 @@ def step_split(sim, n_mobile, label, reps=400):
     st, ch, law, skin = sim.state, sim.chute, sim.law, sim.skin
     tu = sim.units.time
 
-    def k_rebuild(c):
-        return rebuild(c, st.pos, ch, skin)
+    def k_rebuild(carry):  # positions nudged each time: fixed ones let XLA hoist the build out of the loop
+        c, pos = carry  # (measured: 1.8 ms a rebuild at N = 4000 hoisted, 5.4 ms not)
+        c = rebuild(c, pos, ch, skin)
+        return c, pos + jnp.asarray(1e-9, pos.dtype) * jnp.tanh(jnp.sum(c.hshear)).astype(pos.dtype)
 
     # the loops carry the history and the positions (nudged by 1e-12 of the force, so that
     # nothing is loop-invariant) and accumulate every output, so that nothing is dead code
@@ -194,7 +200,7 @@ def step_split(sim, n_mobile, label, reps=400):
     def k_step(s):
         return ig.verlet_step(s, ch, law, sim.protocol, tu)
 
-    t_reb = _loop_time(k_rebuild, st.contacts, max(4, reps // 20)) / sim.block_steps
+    t_reb = _loop_time(k_rebuild, (st.contacts, st.pos), max(4, reps // 20)) / sim.block_steps
     zero = jnp.zeros(st.pos.shape[:1], st.pos.dtype)
     if hasattr(ig, "grain_forces"):
         t_grain = _loop_time(k_grain, (st.contacts, st.pos, zero), reps)
@@ -271,7 +277,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--steps", type=int, default=2000)
-    ap.add_argument("--warmup", type=int, default=3000)
+    ap.add_argument("--warmup", type=int, default=30000)
     ap.add_argument("--schedule-study", action="store_true")
     ap.add_argument("--only", default=None, help="comma-separated labels, e.g. N4000_f32")
     ap.add_argument("--stiffness-scale", type=float, default=100.0)

@@ -134,7 +134,7 @@ def case_speed(a):
         dt_s = float(sim.law.dt) * sim.units.time
         d, wall, loops = lammps_run(sim, Protocol.constant(24.0), steps * dt_s * (1 - 1e-9), sample_every=1000)
         lmp_rate = n_mob * steps / loops[-1]
-        ours = timed(sim, n_mob, f"ours_{label}_float64", steps=steps, out=lambda s: None)
+        ours = timed(sim, n_mob, f"ours_{label}_float64", steps=steps, warmup=3000, out=lambda s: None)
         out(f"particle_steps_per_s_{label}_ours_float64", f"{ours:.4g}")
         out(f"particle_steps_per_s_{label}_lammps", f"{lmp_rate:.4g}")
         out(f"lammps_over_ours_{label}", f"{lmp_rate / ours:.3g}")

@@ -40,9 +40,9 @@ def save_state(path: str, sim: Sim, meta: dict, kind: str = "packing", extra: di
     if sim.batched:
         raise ValueError("save_state takes a single system; save batch members one by one")
     st, c = sim.state, sim.state.contacts
-    k, p, cc = capacities(c)
+    k, p, cc, w = capacities(c)
     meta = dict(meta, format=FORMAT, kind=kind, version=_version(), n_base=sim.chute.n_base, lx=sim.chute.lx,
-                lz=sim.chute.lz, capacities=[k, p, cc], block_steps=sim.block_steps, skin=sim.skin,
+                lz=sim.chute.lz, capacities=[k, p, cc, w], block_steps=sim.block_steps, skin=sim.skin,
                 max_block_steps=sim.max_block_steps,
                 blocks_per_chunk=sim.blocks_per_chunk, chunk=sim.chunk)
     arrays = dict(pos=st.pos, vel=st.vel, omega=st.omega, force=st.force, torque=st.torque, step=st.step,

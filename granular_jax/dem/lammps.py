@@ -599,8 +599,8 @@ def _profiles(directory: str, desc: dict, theta: float, atoms_file: str = "snap.
     for step, a in frames:
         sim = sim_from_frame(desc, a, cons[step], min_capacity=caps, pad=pad)
         if caps is None:
-            k, p, c = capacities(sim.state.contacts)
-            caps = (2 * k, max(p + 8, pmax), 2 * c)
+            k, p, c, w = capacities(sim.state.contacts)
+            caps = (2 * k, max(p + 8, pmax), 2 * c, w + 2)
             sim = sim_from_frame(desc, a, cons[step], min_capacity=caps, pad=pad)
         sums = add_sums(sums, profile_sums_jit(sim.state, sim.chute, sim.law, edges))
     if sums is None:

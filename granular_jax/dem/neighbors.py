@@ -17,7 +17,12 @@ Two tables, both rebuilt together at the start of every block of steps:
   its owner (i < j owns (i, j) when i + j is odd, j owns it when even: balanced rows whatever
   the numbering); ``rev`` (W, N) lists for every grain the flat half slots (q N + owner) whose
   partner it is, so that it gathers its share (-F, the same f_t) instead of a scatter. One
-  spring per contact (``hshear``), as in LAMMPS. W = :func:`half_width` (K).
+  spring per contact (``hshear``), as in LAMMPS. The work of the force kernel is linear in
+  W, which must hold the fullest row of either table: ownership starts from the parity rule
+  and is then balanced (:func:`half_tables`: pairs move from grains that own more than they
+  are partner of to grains that own fewer), so that W is about half the most near pairs of
+  any grain rather than the binomial tail of a coin toss per pair; W is a capacity of its
+  own, grown by one slot when a rebuild needs more.
 
 History (the tangential spring s of eq A5) is stored per slot and carried to the new table
 by matching the pair (i, j), never the slot position. The stored layout (``Contacts.shear``,
@@ -114,12 +119,6 @@ class History(eqx.Module):
     bshear: jnp.ndarray
 
 
-def half_width(k: int) -> int:
-    """Slots W of the half table and of the reverse table for a jax-md table of K slots (a
-    function of K, so that the capacities (K, P, cell) saved with a checkpoint fix every shape)."""
-    return max(2, int(math.ceil(0.5 * k)))
-
-
 class Contacts(eqx.Module):
     """Neighbour tables with their history.
 
@@ -131,8 +130,8 @@ class Contacts(eqx.Module):
     ``shear`` (N, K) is the history in the full layout;
     bi, bk: (P,) base pairs (mobile i, base k), pad N; bshear: (P,); ref_pos: (N, 2)
     positions at the last rebuild; overflow: sticky flag; base_need: the most base pairs any
-    rebuild found (int32, running max), half_need: the smallest K whose half width holds the
-    most half or reverse slots any row needed (running max), so that an overflow grows only
+    rebuild found (int32, running max), half_need: the most half or reverse slots any row
+    needed (running max, the W it needs), so that an overflow grows only
     what is needed (jax-md's error code says which of its buffers overflowed: see
     :func:`grown_capacities`).
     """
@@ -172,8 +171,19 @@ class Contacts(eqx.Module):
         return int(self.nbrs.idx.shape[-1]), int(self.bi.shape[-1])
 
 
+BALANCE_ROUNDS = 2  # rounds of ownership balancing in half_tables
+
+
 def half_tables(chute: Chute, idx, pos, skin: float, width: int):
     """Half table of a full Dense table ``idx`` (N, K) at ``pos`` (see the module docstring).
+
+    Ownership of a near pair (|r_ij| < R_i + R_j + skin): the parity rule (i < j owns when
+    i + j is odd, j when even), then balanced towards T = ceil(max_i near_i / 2), the least
+    W any ownership can have: in each of ``BALANCE_ROUNDS`` rounds a grain owning o > T
+    pairs gives up to o - T of them to partners owning fewer than T (each takes up to T
+    minus what it owns), then a grain partner of p > T pairs takes up to p - T of them from
+    owners partner of fewer than T (each gives up to T minus that). Both rows of a pair
+    decide from the same numbers (the twin slot's), so each pair keeps exactly one owner.
 
     Returns (hidx (W, N), rev (W, N), full_slot (N, K), need): need is the most half or
     reverse slots any row needs (> W: overflow)."""
@@ -185,54 +195,60 @@ def half_tables(chute: Chute, idx, pos, skin: float, width: int):
     d = pos[jj] - pos[:, None, :]
     dx = wrap_x(d[..., 0], chute.lx)
     reach = rad[:, None] + rad[jj] + skin
-    near = real & (dx * dx + d[..., 1] ** 2 < reach * reach)
+    near = real & (dx * dx + d[..., 1] ** 2 < reach * reach)  # symmetric, bit for bit
+    # twin: the slot of row j = idx[i, s] that holds i, as a flat index j K + s'
+    twin = (jj * k + jnp.argmax(idx[jj] == i[:, :, None], axis=2).astype(idx.dtype)).reshape(-1)
+
+    def at_twin(a):  # (N, K) -> the value of each slot's twin
+        return a.reshape(-1)[twin].reshape(n, k)
+
+    def first(mask, count):  # the first `count` (per row, (N, 1)) slots of mask
+        return mask & (jnp.cumsum(mask, axis=1, dtype=idx.dtype) <= count)
+
     own = near & ((((i + idx) % 2) == 1) == (i < idx))
+    t = (jnp.max(jnp.sum(near, axis=1, dtype=idx.dtype)) + 1) // 2
+    for _ in range(BALANCE_ROUNDS):
+        o = jnp.sum(own, axis=1, dtype=idx.dtype)  # owned, (N,)
+        # givers: o > T offer to partners owning < T; each partner takes at most T - o_j
+        offer = first(own & (o[:, None] > t) & (o[jj] < t), o[:, None] - t)
+        take = first(near & ~own & at_twin(offer), t - o[:, None])
+        own = (own & ~at_twin(take)) | take
+        p = jnp.sum(near & ~own, axis=1, dtype=idx.dtype)  # partnered, (N,)
+        # takers: p > T ask the owners partnered in < T; each owner gives at most T - p_i
+        ask = first(near & ~own & (p[:, None] > t) & (p[jj] < t), p[:, None] - t)
+        give = first(own & at_twin(ask), t - p[:, None])
+        own = (own & ~give) | (near & at_twin(give))
     rank = jnp.cumsum(own, axis=1, dtype=idx.dtype) - 1  # slot of an owned pair in its owner's half row
     q = jnp.arange(width, dtype=idx.dtype)
     hit = own[None, :, :] & (rank[None, :, :] == q[:, None, None])  # (W, N, K)
     hidx = jnp.where(jnp.any(hit, axis=2), jnp.sum(jnp.where(hit, idx[None], 0), axis=2), n).astype(idx.dtype)
     pad = width * n
-    # a pair owned by the partner j: its slot is q N + j where hidx[q, j] == i
-    hj = hidx.T[jj]  # (N, K, W)
-    other = near & ~own & jnp.any(hj == i[:, :, None], axis=2)
-    q_other = jnp.argmax(hj == i[:, :, None], axis=2).astype(idx.dtype)
+    other = near & ~own  # owned by the partner j: its slot is q N + j, q its rank in row j
+    q_other = at_twin(rank)
     slot_own = jnp.where(rank < width, rank * n + i, pad)
-    full_slot = jnp.where(own, slot_own, jnp.where(other, q_other * n + jj, pad)).astype(idx.dtype)
+    slot_other = jnp.where(q_other < width, q_other * n + jj, pad)
+    full_slot = jnp.where(own, slot_own, jnp.where(other, slot_other, pad)).astype(idx.dtype)
     rrank = jnp.cumsum(other, axis=1, dtype=idx.dtype) - 1
     rhit = other[None, :, :] & (rrank[None, :, :] == q[:, None, None])
     rev = jnp.where(jnp.any(rhit, axis=2), jnp.sum(jnp.where(rhit, full_slot[None], 0), axis=2), pad)
-    need = jnp.maximum(jnp.max(jnp.sum(own, axis=1)), jnp.max(jnp.sum(near & ~own, axis=1)))
+    need = jnp.maximum(jnp.max(jnp.sum(own, axis=1)), jnp.max(jnp.sum(other, axis=1)))
     return hidx, rev.astype(idx.dtype), full_slot, need.astype(jnp.int32)
 
 
 @functools.partial(jax.jit, static_argnames=("skin",))
-def _k_need_jit(chute, idx, pos, skin):
-    """The smallest K whose half width holds what ``pos`` needs."""
-    return _k_for(half_tables(chute, idx, pos, skin, 1)[3], half_width)
+def _half_need_jit(chute, idx, pos, skin):
+    """The half width W that ``pos`` needs."""
+    return half_tables(chute, idx, pos, skin, 1)[3]
 
 
-def _assemble(chute: Chute, nbrs, full_shear, pos, skin, bi, bk, bshear, overflow, base_need, half_need):
-    """Contacts from a fresh jax-md table and its history in the full layout."""
-    n = chute.n
-    width = half_width(nbrs.idx.shape[-1])
+def _assemble(chute: Chute, nbrs, full_shear, pos, skin, width, bi, bk, bshear, overflow, base_need, half_need):
+    """Contacts of half width ``width`` from a fresh jax-md table and its history in the full layout."""
     hidx, rev, full_slot, need = half_tables(chute, nbrs.idx, pos, skin, width)
     hshear = match_dense(nbrs.idx, full_shear, hidx.T).T
     r_sum, m_eff, r_j = slot_constants(chute, nbrs.idx)
     hr_sum, hm_eff, hr_j = (a.T for a in slot_constants(chute, hidx.T))
-    k_need = _k_for(need, half_width)
-    overflow = overflow | (k_need > nbrs.idx.shape[-1])
-    del n
     return Contacts(nbrs, r_sum, m_eff, r_j, hidx, hshear, hr_sum, hm_eff, hr_j, rev, full_slot, bi, bk, bshear,
-                    pos, overflow, base_need, jnp.maximum(half_need, k_need))
-
-
-_K_MAX = 256
-
-
-def _k_for(need, width_fn):
-    """The smallest K (traced) whose width_fn(K) >= need."""
-    table = jnp.asarray([width_fn(k) for k in range(_K_MAX)], jnp.int32)
-    return jnp.searchsorted(table, need.astype(jnp.int32), side="left").astype(jnp.int32)
+                    pos, overflow | (need > width), base_need, jnp.maximum(half_need, need))
 
 
 def match_dense(old_idx, old_shear, new_idx):
@@ -312,7 +328,8 @@ def rebuild(contacts: Contacts, pos, chute: Chute, skin: float) -> Contacts:
     bshear = match_sparse(contacts.bi, contacts.bk, contacts.bshear, bi, bk, chute.n)
     overflow = contacts.overflow | (nbrs.did_buffer_overflow != 0) | (count > contacts.bi.shape[0])
     need = jnp.maximum(contacts.base_need, count.astype(jnp.int32))
-    return _assemble(chute, nbrs, shear, pos, skin, bi, bk, bshear, overflow, need, contacts.half_need)
+    return _assemble(chute, nbrs, shear, pos, skin, contacts.hidx.shape[-2], bi, bk, bshear, overflow, need,
+                     contacts.half_need)
 
 
 _CELL_FNS: dict = {}
@@ -320,12 +337,14 @@ _BUILD_FNS: dict = {}
 
 
 def allocate(pos, chute: Chute, skin: float, capacity_multiplier: float = 1.25, old: Contacts | None = None,
-             min_capacity: tuple[int, int, int] | None = None, exact: bool = False, check: bool = True):
+             min_capacity: tuple[int, ...] | None = None, exact: bool = False, check: bool = True):
     """Allocate tables for ``pos`` (N, 2) or a batch (B, N, 2) (Python, not jit-able).
 
-    Capacities: the max over the batch of the occupancy found now, times capacity_multiplier,
-    and at least ``min_capacity`` = (K, P, cell capacity) when given (used to resume
-    exactly). History is carried over from ``old`` by pair matching.
+    Capacities: the max over the batch of the occupancy found now, times capacity_multiplier
+    (the half width W: what the fullest row needs now), and at least
+    ``min_capacity`` = (K, P, cell capacity, W) when given (used to resume exactly; a 3-tuple,
+    from before W was a capacity, leaves W to the need). History is carried over from ``old``
+    by pair matching.
     Returns (contacts, fns): fns are the jax-md functions (static).
     """
     batched = pos.ndim == 3
@@ -340,17 +359,19 @@ def allocate(pos, chute: Chute, skin: float, capacity_multiplier: float = 1.25, 
         cells.append(nb_.cell_list_capacity)
         ch = jax.tree_util.tree_map(lambda a, b=b: a[b], cb)
         bcount.append(int(base_candidates(posb[b], ch, skin, 1)[2]))
-        half.append(int(_k_need_jit(ch, nb_.idx, posb[b], float(skin))))
+        half.append(int(_half_need_jit(ch, nb_.idx, posb[b], float(skin))))
     k = max(occ)
-    k = max(k, int(math.ceil(capacity_multiplier * max(half))))  # the half table's need
+    w = max(1, max(half))  # no margin: balanced, the need is set by geometry (ceil(most near pairs / 2))
     # the base table is small (a few pairs per base grain): size it for a dense first layer
     # from the start, so that a layer compacting onto the base never reallocates (recompiles)
     p = max(int(max(bcount) * capacity_multiplier) + 4, base_capacity(chute))
     c = max(cells)
     if min_capacity is not None:
-        k, p, c = max(k, min_capacity[0]), max(p, min_capacity[1]), max(c, min_capacity[2])
+        mk, mp, mc, *mw = min_capacity
+        mw = mw[0] if mw else w
+        k, p, c, w = max(k, mk), max(p, mp), max(c, mc), max(w, mw)
         if exact:  # resume: the very shapes of the checkpoint (so sums run in the same order)
-            k, p, c = min_capacity
+            k, p, c, w = mk, mp, mc, mw
     k = min(k, chute.n - 1)
     first = _jax_md(fns.allocate, posb[0])
     # jax-md makes a new cell-list closure per allocation; reuse one so that shapes, not
@@ -370,12 +391,12 @@ def allocate(pos, chute: Chute, skin: float, capacity_multiplier: float = 1.25, 
             shear = match_dense(old_idx, old_c.shear, nbrs.idx)
             bshear = match_sparse(old_c.bi, old_c.bk, old_c.bshear, bi, bk, ch.n)
         ovf = (nbrs.did_buffer_overflow != 0) | (cnt > p)
-        return _assemble(ch, nbrs, shear, p_, skin, bi, bk, bshear, ovf, cnt.astype(jnp.int32),
+        return _assemble(ch, nbrs, shear, p_, skin, w, bi, bk, bshear, ovf, cnt.astype(jnp.int32),
                          jnp.zeros((), jnp.int32))
 
     # jitted (one compile per shape, not hundreds of eager op compiles); the template's
     # static fields (capacities, cell-list function) are closed over, cached by key
-    key = (id(fns), int(k), int(c), int(p), float(skin), batched, old is None,
+    key = (id(fns), int(k), int(c), int(p), int(w), float(skin), batched, old is None,
            None if old is None else type(old).__name__)
     run = _BUILD_FNS.get(key)
     if run is None:
@@ -387,32 +408,34 @@ def allocate(pos, chute: Chute, skin: float, capacity_multiplier: float = 1.25, 
     out = run(pos, chute) if old is None else run(pos, chute, old)
     if check and bool(jnp.any(out.overflow)):
         raise RuntimeError("neighbour list allocation overflowed: this is a bug (capacities "
-                           f"K={k}, cell={c})")
+                           f"K={k}, cell={c}, W={w})")
     return out, fns
 
 
-def grown_capacities(contacts: Contacts) -> tuple[int, int, int]:
-    """Capacities after an overflowed chunk (``contacts`` at its end): only the tables
-    that overflowed grow, the grain table and cell list by 1.25x (jax-md's error code bits
-    say which), the base table to 1.25x the most pairs any rebuild needed, K until the half
-    table's width (:func:`half_width`) holds 1.25x the most half slots a row needed."""
-    k, p, c = capacities(contacts)
+def grown_capacities(contacts: Contacts) -> tuple[int, int, int, int]:
+    """Capacities (K, P, cell, W) after an overflowed chunk (``contacts`` at its end): only
+    the tables that overflowed grow, the grain table and cell list by 1.25x (jax-md's error
+    code bits say which), the base table to 1.25x the most pairs any rebuild needed, the half
+    width W to the fullest row any rebuild needed (balanced, it is set by geometry: see
+    :func:`half_tables`)."""
+    k, p, c, w = capacities(contacts)
     code = np.asarray(jax.device_get(contacts.nbrs.error.code))
     need = int(np.max(np.asarray(jax.device_get(contacts.base_need))))
-    k_need = int(np.max(np.asarray(jax.device_get(contacts.half_need))))
+    w_need = int(np.max(np.asarray(jax.device_get(contacts.half_need))))
     pec = _partition().PEC
     if np.any(code & pec.NEIGHBOR_LIST_OVERFLOW):
         k = int(math.ceil(1.25 * k)) + 1
-    if k_need > k:  # the half or reverse table: a K whose width holds 1.25x
-        k = max(k, int(math.ceil(1.25 * k_need)))
+    if w_need > w:
+        w = w_need
     if np.any(code & pec.CELL_LIST_OVERFLOW):
         c = int(math.ceil(1.25 * c)) + 1
     if need > p:
         p = int(math.ceil(1.25 * need)) + 4
-    return k, p, c
+    return k, p, c, w
 
 
 DENSE_NUMBER_DENSITY = 1.0  # grains per d^2 in a dense +-20 % layer (measured: 7 neighbours in r < 1.5 d)
+DENSE_HALF_WIDTH = 4  # W of a dense flowing layer, balanced (measured: the Fig. 3 campaign's flows need 4)
 
 
 def base_capacity(chute: Chute) -> int:
@@ -421,8 +444,8 @@ def base_capacity(chute: Chute) -> int:
     return int(math.ceil(2.5 * chute.n_base)) + 4
 
 
-def dense_capacities(chute: Chute, skin: float) -> tuple[int, int, int]:
-    """(K, P, cell capacity) that a dense layer needs, with jax-md's 1.25 margin: a floor
+def dense_capacities(chute: Chute, skin: float) -> tuple[int, int, int, int]:
+    """(K, P, cell capacity, W) that a dense layer needs, with jax-md's 1.25 margin: a floor
     for runs that start loose (a pour), so that the compaction does not overflow and
     reallocate (each new shape is a recompile)."""
     r_cut = grain_cutoff(chute, skin)
@@ -430,15 +453,15 @@ def dense_capacities(chute: Chute, skin: float) -> tuple[int, int, int]:
     p = base_capacity(chute)
     cell = max(chute.lx / max(1, int(chute.lx // r_cut)), r_cut)
     c = int(math.ceil(1.25 * cell * cell * DENSE_NUMBER_DENSITY)) + 1
-    return min(k, chute.n - 1), p, c
+    return min(k, chute.n - 1), p, c, DENSE_HALF_WIDTH
 
 
-def capacities(contacts: Contacts) -> tuple[int, int, int]:
-    """(K, P, cell-list capacity) of a table, to allocate the same shapes again."""
+def capacities(contacts: Contacts) -> tuple[int, int, int, int]:
+    """(K, P, cell-list capacity, W) of a table, to allocate the same shapes again."""
     return (int(contacts.nbrs.idx.shape[-1]), int(contacts.bi.shape[-1]),
-            int(contacts.nbrs.cell_list_capacity))
+            int(contacts.nbrs.cell_list_capacity), int(contacts.hidx.shape[-2]))
 
 
-__all__ = ["Contacts", "allocate", "half_tables", "half_width", "rebuild", "match_dense", "match_sparse",
+__all__ = ["Contacts", "allocate", "half_tables", "rebuild", "match_dense", "match_sparse",
            "base_candidates", "displacement_periodic_x", "grain_neighbor_fns", "capacities", "grown_capacities",
            "dense_capacities"]

@@ -179,8 +179,9 @@ def advance(sim: Sim, n_chunks: int | None = None, *, duration_s: float | None =
             if np.any(flags["overflow"]):  # checked first: an overflowed chunk is not physics
                 grow = grown_capacities(new.contacts)
                 if grow == capacities(sim.state.contacts):  # flagged but no bit set: grow all
-                    k, p, c = grow
-                    grow = (int(math.ceil(1.25 * k)) + 1, int(math.ceil(1.25 * p)) + 2, int(math.ceil(1.25 * c)) + 1)
+                    k, p, c, w = grow
+                    grow = (int(math.ceil(1.25 * k)) + 1, int(math.ceil(1.25 * p)) + 2, int(math.ceil(1.25 * c)) + 1,
+                            w + 1)
                 contacts, _ = allocate(sim.state.pos, sim.chute, sim.skin, old=sim.state.contacts,
                                        min_capacity=grow)
                 sim.state = eqx.tree_at(lambda s: s.contacts, sim.state, contacts)
@@ -618,7 +619,7 @@ def batch_sims(sims, protocols=None) -> Sim:
     out = new_sim(pos, vel, omega, chute, law, prot, s0.units, skin=s0.skin,
                   block_steps=min(s.block_steps for s in sims), blocks_per_chunk=s0.blocks_per_chunk,
                   schedule=s0.schedule, history=hist, max_block_steps=s0.max_block_steps,
-                  min_capacity=(k, p, max(c[2] for c in caps)))
+                  min_capacity=(k, p, max(c[2] for c in caps), max(c[3] for c in caps)))
     out.open_end = s0.open_end
     return out
 

@@ -1,7 +1,7 @@
 """Flow curves from the DEM: tables, flags, bulk bins, the calibrate round trip, CLI input.
 
 One tiny live campaign (h = 6 d, L_x = 6 d, 2 packings, angles 30 and 4 deg, stiffness / 3e4,
-a few hundredths of a second) is shared by the tests; the physics check (mu rising with I)
+0.06 s at 30 deg, then 0.1 s at 4 deg) is shared by the tests; the physics check (mu rising with I)
 uses the small table shipped in tests/data/flowcurve_small (made by the package, see the
 README there), which is long enough to carry it.
 """
@@ -21,8 +21,13 @@ from granular_jax.io import read_csv
 from granular_jax.tables import LOCAL_COLUMNS, RUNS_COLUMNS, read_local, read_runs
 
 DATA = pathlib.Path(__file__).resolve().parents[1] / "data" / "flowcurve_small"
-SETTINGS = Settings(lx=6.0, packings=2, stiffness_scale=3e4, duration_s=0.06, first_factor=1.0, steady_tol=1.0,
-                    pour_s=0.05, flow_s=0.03, settle_s=0.03, steady_window_s=0.0)  # stages of fixed length
+# stages of fixed length: the top angle (30 deg, from rest: the state the momentum tests go on
+# from, still accelerating) 0.06 s, the 4 deg run (from the 30 deg flow) 0.1 s, so that it has
+# arrested by its last quarter: at 0.06 s its u_late was 1e-4 to 8e-3 m/s depending only on the
+# summation order of the contact forces (rounding), on both sides of U_FLOW; at 0.1 s it is below
+# 2e-3 m/s in each of three orders tried
+SETTINGS = Settings(lx=6.0, packings=2, stiffness_scale=3e4, duration_s=0.1, first_factor=0.6, steady_tol=1.0,
+                    pour_s=0.05, flow_s=0.03, settle_s=0.03, steady_window_s=0.0)
 
 
 @pytest.fixture(scope="module")

@@ -10,7 +10,7 @@ import pytest
 from granular_jax.dem.contact import contact_forces
 from granular_jax.dem.integrate import forces, gravity_vector, motion_ratio
 from granular_jax.dem.io import load_sim
-from granular_jax.dem.neighbors import allocate, half_width
+from granular_jax.dem.neighbors import allocate, capacities
 from granular_jax.dem.runs import advance
 from granular_jax.dem.system import wrap_x
 from granular_jax.protocol import Protocol
@@ -90,8 +90,8 @@ def test_half_tables_hold_each_near_pair_once(sheared):
     c, ch = sheared.state.contacts, sheared.chute
     n = ch.n
     h, rev = np.asarray(c.hidx), np.asarray(c.rev)
-    w = half_width(c.nbrs.idx.shape[1])
-    assert h.shape == rev.shape == (w, n) and int(c.half_need) <= c.nbrs.idx.shape[1]  # K needed <= K
+    w = capacities(c)[3]
+    assert h.shape == rev.shape == (w, n) and int(c.half_need) <= w
     owners = np.broadcast_to(np.arange(n), h.shape)
     pairs = [(min(i, j), max(i, j)) for i, j in zip(owners[h < n], h[h < n])]
     assert len(pairs) == len(set(pairs))  # once
@@ -106,6 +106,15 @@ def test_half_tables_hold_each_near_pair_once(sheared):
         if np.hypot(*d) < r[i] + r[j] + SKIN:
             near.add((i, j))
     assert near == set(pairs)
+    # balanced ownership: no row of either table holds more than the least possible,
+    # ceil(max near pairs of a grain / 2) (the parity rule alone needs more here)
+    count = np.bincount(np.array([q for pr in near for q in pr]), minlength=n)
+    bound = (int(count.max()) + 1) // 2
+    assert int(np.max(np.sum(h < n, axis=0))) <= bound and int(np.max(np.sum(rev < w * n, axis=0))) <= bound
+    parity = np.zeros(n, int)
+    for i, j in near:
+        parity[(i if ((i + j) % 2 == 1) else j)] += 1
+    assert max(parity.max(), (count - parity).max()) > bound
     # the reverse table lists, for each partner, exactly the flat slots naming it
     flat_owner = owners.reshape(-1)
     flat_j = h.reshape(-1)

@@ -7,8 +7,9 @@ from our own round-off growth: the same run started from positions perturbed by 
 (relative) diverges as e_self(k); the LAMMPS difference e_L(k) grows at the same rate from
 a seed about 5e3 times larger (measured: 6.6e3 at step 300, 6.7e3 at step 1000), which is
 gran/hooke/history's projection of the spring (module docstring of
-:mod:`granular_jax.dem.lammps`). Hence e_L(k) <= 1e5 e_self(k) over the run, and the growth
-between steps 300 and 1000 matches to a factor e.
+:mod:`granular_jax.dem.lammps`). Hence e_L(k) <= 1e5 e_self(k), and the growth from step 300
+on matches to a factor e, up to the first step at which a contact forms or ends in one engine
+only (a near-tie met 1e-7 d apart; beyond step 1000 on the packing above, step 801 on another).
 
 The statistics, protocol and MPI checks are slow (``--runslow``; benchmarks/bench_lammps.py
 runs the same cases).
@@ -189,8 +190,9 @@ def test_export_is_the_same_system(trajectories):
 
 
 def test_same_trajectory(trajectories):
-    """Positions agree to the round-off-growth tolerance; contacts, kinetic energy and sliding
-    contacts step by step over the first COUNT_STEPS steps."""
+    """Positions agree to the round-off-growth tolerance while the engines' contacts agree (at
+    least COUNT_STEPS steps); contacts, kinetic energy and sliding contacts step by step over
+    the first COUNT_STEPS steps."""
     t = trajectories
     lx, desc = t["sim"].chute.lx, t["desc"]
     frames = t["frames"]
@@ -198,14 +200,21 @@ def test_same_trajectory(trajectories):
     lmp_pos = np.stack([L.frames_to_state(desc, f, None)[0] for _, f in frames[1:]])
     e_l = _max_dev(lmp_pos, t["ours"]["pos"], lx)
     e_self = np.maximum(_max_dev(t["self"]["pos"], t["ours"]["pos"], lx), 1e-15)
+    s = t["series"]
+    # the smooth-growth claim holds while both engines have the same contacts: once a contact
+    # forms or ends one step apart (positions 1e-7 d apart meet a near-tie), the difference
+    # jumps (measured on one packing: first differing count at step 801, then e_L grew 870x
+    # by step 999 against 35x for e_self); the comparison runs to that step, at least 300
+    split = np.nonzero(np.asarray(s["n_contacts"][1:STEPS + 1]) != np.asarray(t["ours"]["n_contacts"][:STEPS]))[0]
+    end = int(split[0]) if split.size else STEPS
+    assert end > COUNT_STEPS
     assert e_l[0] < 1e-14  # the first step: round-off only
-    assert np.all(e_l <= 1e5 * e_self), np.max(e_l / e_self)
-    growth_l = np.log(e_l[999] / e_l[299])
-    growth_self = np.log(e_self[999] / e_self[299])
+    assert np.all(e_l[:end] <= 1e5 * e_self[:end]), np.max(e_l[:end] / e_self[:end])
+    growth_l = np.log(e_l[end - 1] / e_l[299])
+    growth_self = np.log(e_self[end - 1] / e_self[299])
     assert abs(growth_l - growth_self) < 1.0, (growth_l, growth_self)
     assert e_l[COUNT_STEPS - 1] < 1e-7  # d, after 300 steps
     # contacts (LAMMPS: compute contact/atom, summed / 2) and kinetic energy, step by step
-    s = t["series"]
     n = COUNT_STEPS
     np.testing.assert_array_equal(s["n_contacts"][1:n + 1], t["ours"]["n_contacts"][:n])
     np.testing.assert_allclose(s["ke"][1:n + 1] + s["erot"][1:n + 1], t["ours"]["ke"][:n], rtol=1e-6)
