@@ -22,7 +22,7 @@ Two tables, both rebuilt together at the start of every block of steps:
   and is then balanced (:func:`half_tables`: pairs move from grains that own more than they
   are partner of to grains that own fewer), so that W is about half the most near pairs of
   any grain rather than the binomial tail of a coin toss per pair; W is a capacity of its
-  own, grown by one slot when a rebuild needs more.
+  own, grown to what a rebuild needed when it overflows (:func:`grown_capacities`).
 
 History (the tangential spring s of eq A5) is stored per slot and carried to the new table
 by matching the pair (i, j), never the slot position. The stored layout (``Contacts.shear``,
