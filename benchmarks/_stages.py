@@ -8,9 +8,10 @@ stage; the pickles are plain numpy (no jax objects) and small enough to commit, 
 can go on in a later session or on another machine.
 
 A stage can also be resumed in the middle: a function marked :func:`resumable` is called as
-``fn(sim, on_chunk, resumed)``, and every ``checkpoint_s`` of wall time (after a chunk) its sim
-with the series so far is pickled to ``STATE/<tag>_<name>.part.pkl``; a rerun then calls it with
-that sim and ``resumed=True`` (the function skips its set-up and runs what is left), and the
+``fn(sim, on_chunk, resumed, carry)``, and every ``checkpoint_s`` of wall time (after a chunk)
+its sim with the series so far and ``carry`` (a dict the function keeps its own mid-way state
+in, picklable) is pickled to ``STATE/<tag>_<name>.part.pkl``; a rerun then calls it with that
+sim and carry and ``resumed=True`` (the function skips its set-up and runs what is left), and the
 stage ends as the uninterrupted one would (the same chunks from the same state). The part file
 is removed when the stage's pickle is written; its CPU time is added to the stage's.
 """
@@ -66,7 +67,7 @@ def _dump(path: str, obj) -> None:
 
 
 def resumable(fn):
-    """Mark a stage function ``fn(sim, on_chunk, resumed) -> (sim, info)`` as resumable from
+    """Mark a stage function ``fn(sim, on_chunk, resumed, carry) -> (sim, info)`` as resumable from
     a mid-stage checkpoint (see the module docstring)."""
     fn.resumable = True
     return fn
@@ -109,10 +110,11 @@ class Stages:
         parent, fn = self.tree[name]
         part = p[:-len(".pkl")] + ".part.pkl"
         can_resume = getattr(fn, "resumable", False)
-        done, resumed = dict(cpu_s=0.0, wall_s=0.0), False
+        done, resumed, carry = dict(cpu_s=0.0, wall_s=0.0), False, {}
         if can_resume and os.path.isfile(part):
             with open(part, "rb") as f:
-                snap, series, done = pickle.load(f)
+                snap, series, done, *rest = pickle.load(f)  # (part files before carry: 3 items)
+            carry = rest[0] if rest else {}
             src = restore(snap)
             src.series = series
             src.chunk, resumed = len(series.get("step", [])), True
@@ -129,10 +131,10 @@ class Stages:
                 if time.perf_counter() - last[0] >= self.checkpoint_s:
                     spent = dict(cpu_s=done["cpu_s"] + time.process_time() - c0,
                                  wall_s=done["wall_s"] + time.perf_counter() - t0)
-                    _dump(part, (snapshot(s), jax.device_get(s.series), spent))
+                    _dump(part, (snapshot(s), jax.device_get(s.series), spent, carry))
                     last[0] = time.perf_counter()
 
-            sim, info = fn(src, on_chunk, resumed)
+            sim, info = fn(src, on_chunk, resumed, carry)
         else:
             sim, info = fn(src, pbar)
         pbar.close()

@@ -17,7 +17,8 @@ theta) < 0.005, both over the trailing ``--window`` (:func:`granular_jax.dem.run
 which says why the bulk |mu - tan theta| is reported with its standard error rather than tested),
 at most ``--max-s``; then it is measured over ``--measure``. A run not steady by then stays in
 runs.csv (``steady_balance`` false) and is left out of the calibrations. Stages are resumable
-(pickles in OUT/state, committed), like dem_fig3.py.
+(pickles in OUT/state, committed), like dem_fig3.py, an angle cut off mid-way from its last
+checkpoint (every 15 min of wall time, OUT/state/*.part.pkl, with the window's snapshots).
 """
 
 from __future__ import annotations
@@ -155,7 +156,7 @@ def main(argv=None):
 
     import numpy as np
 
-    from _stages import Stages, restore
+    from _stages import Stages, restore, resumable
     from granular_jax.dem.flowcurve import steady_at, write_tables
     from granular_jax.dem.runs import batch_sims, member
     from granular_jax.dem.settings import Settings
@@ -190,8 +191,9 @@ def main(argv=None):
         return fn
 
     def do_angle(angle):
-        def fn(sim, cb):
-            res = steady_at(sim, angle, a.measure, st, on_chunk=cb)  # st.until_steady_s = --max-s
+        @resumable
+        def fn(sim, cb, resumed, carry):  # carry: flow_until_balanced's window (resumed: from a checkpoint)
+            res = steady_at(sim, angle, a.measure, st, on_chunk=cb, carry=carry)  # st.until_steady_s = --max-s
             keep = {k: res[k] for k in KEEP if k in res}
             keep["member_profiles"] = [{k: np.asarray(v) for k, v in p.items()} for p in keep["member_profiles"]]
             return sim, dict(res=keep)

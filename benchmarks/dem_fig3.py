@@ -128,7 +128,7 @@ def main(argv=None):
 
     def do_ramp(kind, rate):
         @resumable
-        def fn(sim, cb, resumed):
+        def fn(sim, cb, resumed, carry):
             if kind == "stop":
                 p, span = Protocol.stop(rate, STOP_U_DEM, 24.0), 24.0
             else:

@@ -72,17 +72,23 @@ from .runs import (Progress, Sim, advance, batch_sims, flow_until_balanced, flow
 from .settings import Settings
 
 
-def steady_at(batched: Sim, angle_deg: float, duration_s: float, st: Settings, on_chunk=None) -> dict:
+def steady_at(batched: Sim, angle_deg: float, duration_s: float, st: Settings, on_chunk=None,
+              carry: dict | None = None) -> dict:
     """One steady run of a batch at a fixed angle from t = 0: :func:`steady_measure` over
     ``duration_s``, or with ``st.until_steady_s`` > 0 :func:`flow_until_balanced` (until steady
     by the drift test and the momentum balance over the trailing ``st.steady_window_s``, at
-    most until_steady_s; then measured over ``duration_s``)."""
+    most until_steady_s; then measured over ``duration_s``; ``carry`` as there: a non-empty
+    one resumes a checkpointed ``batched`` where it stood)."""
     b = int(np.asarray(batched.state.step).shape[0])
-    restart(batched, stack_members([Protocol.constant(angle_deg)] * b))
     if st.until_steady_s > 0:
+        if not carry:
+            restart(batched, stack_members([Protocol.constant(angle_deg)] * b))
         return flow_until_balanced(batched, st.until_steady_s, window_s=st.steady_window_s, measure_s=duration_s,
                                    momentum_tol=st.momentum_tol, steady_tol=st.steady_tol, u_flow=st.u_flow,
-                                   dz=st.dz, margin=st.margin, phi_min=st.phi_min, on_chunk=on_chunk)
+                                   dz=st.dz, margin=st.margin, phi_min=st.phi_min, on_chunk=on_chunk, carry=carry)
+    if carry:
+        raise ValueError("carry: only a run until steady (until_steady_s > 0) resumes mid-way")
+    restart(batched, stack_members([Protocol.constant(angle_deg)] * b))
     return steady_measure(batched, duration_s, transient_fraction=st.transient_fraction, steady_tol=st.steady_tol,
                           u_flow=st.u_flow, dz=st.dz, on_chunk=on_chunk)
 

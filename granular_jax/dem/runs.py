@@ -440,7 +440,7 @@ def flow_until_steady(sim: Sim, max_s: float, *, window_s: float, steady_tol=STE
 
 def flow_until_balanced(sim: Sim, max_s: float, *, window_s: float, measure_s: float = 0.0,
                         momentum_tol=MOMENTUM_TOL, steady_tol=STEADY_TOL, u_flow=U_FLOW, dz=1.0, margin=2.0,
-                        phi_min=PHI_MIN, min_s: float = 0.0, on_chunk=None) -> dict:
+                        phi_min=PHI_MIN, min_s: float = 0.0, on_chunk=None, carry: dict | None = None) -> dict:
     """Advance ``sim`` (at its protocol, from its current time) until every member is steady
     by the drift test of :func:`trailing_steady` over the trailing ``window_s`` *and* by the
     layer's momentum balance over the same window, |dU/dt| / (g cos theta) < momentum_tol,
@@ -450,6 +450,11 @@ def flow_until_balanced(sim: Sim, max_s: float, *, window_s: float, measure_s: f
     ``measure_s`` > 0, it flows on for ``measure_s`` and measures over that (else over the
     trailing window_s). It does not raise: a run not steady by ``max_s`` is returned flagged
     (a flow curve keeps it).
+
+    ``carry``: a dict that holds the run's state besides ``sim`` (the profile snapshots of the
+    trailing window; once the test has passed, the stage time it passed at): keep it with a
+    checkpoint of ``sim`` taken in ``on_chunk`` and pass both back to resume the run there; the
+    resumed run ends as the uninterrupted one (the same chunks from the same state).
 
     Why not the bulk |<mu> - tan theta| < momentum_tol as the test: at h = 10 d, L_x = 40 d
     (``benchmarks/dem_mu_noise.py``, docs/dem_calibration/mu_noise_h10.txt) the bulk mean mu of
@@ -465,7 +470,8 @@ def flow_until_balanced(sim: Sim, max_s: float, *, window_s: float, measure_s: f
     ``flowed_s``, ``passed_s`` (stage time at which the test passed, NaN if it did not)."""
     edges = profile_edges(sim, dz)
     f = profile_sums_batch_jit if sim.batched else profile_sums_jit
-    snaps = []  # (chunk end time [s], profile sums of the state there)
+    carry = {} if carry is None else carry
+    snaps = carry.setdefault("snaps", [])  # (chunk end time [s], profile sums of the state there)
     theta = np.deg2rad(sim.theta_deg())
     tan, tu = float(np.tan(theta)), sim.units.time
     keep_s = max(float(window_s), float(measure_s))
@@ -507,14 +513,21 @@ def flow_until_balanced(sim: Sim, max_s: float, *, window_s: float, measure_s: f
         tr, _, m = stats(s, window_s, with_profiles=False)
         return bool(tr["all_steady"] and np.all(np.abs(m["accel_over_g_cos"]) < momentum_tol))
 
-    remaining = float(max_s) - sim.time_s
-    if remaining > 0:
-        advance(sim, duration_s=remaining, on_chunk=cb, stop_when=check)
-    passed = bool(snaps) and check(sim)
-    passed_s = sim.time_s if passed else float("nan")
+    if "passed_s" not in carry:  # else resumed in the measurement
+        remaining = float(max_s) - sim.time_s
+        if remaining > 0 and not (snaps and check(sim)):  # (resumed at the chunk that passed: no more)
+            advance(sim, duration_s=remaining, on_chunk=cb, stop_when=check)
+        passed = bool(snaps) and check(sim)
+        carry["passed_s"] = sim.time_s if passed else float("nan")
+        carry["measure_end_step"] = _step0(sim) + steps_for(sim, measure_s)
+    passed_s = carry["passed_s"]
+    passed = not np.isnan(passed_s)
     w = float(window_s)
     if passed and measure_s > 0:
-        advance(sim, duration_s=measure_s, on_chunk=cb)
+        left = carry["measure_end_step"] - _step0(sim)
+        if left > 0:
+            dt_s = float(np.asarray(sim.law.dt).reshape(-1)[0]) * sim.units.time
+            advance(sim, duration_s=(left - 0.5) * dt_s, on_chunk=cb)  # (ceil: exactly `left` steps)
         w = float(measure_s)
     res, pr, m = stats(sim, w)
     if pr is not None:

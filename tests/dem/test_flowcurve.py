@@ -121,6 +121,50 @@ def test_flow_until_balanced_window_is_steady_measures(campaign):
     assert easy["flowed_s"] >= easy["passed_s"] + 0.03 * (1 - 1e-9)
     assert easy["window_s"][1] - easy["window_s"][0] == pytest.approx(0.03)
 
+def test_flow_until_balanced_resumes_where_it_stood(campaign):
+    """A run until steady cut off after a chunk and resumed from a copy of its sim and carry
+    (what a checkpoint keeps) ends as the uninterrupted run: before the test passes, at the very
+    chunk that passes it, and in the measurement after it; the same pass time, flowed time,
+    u_top, bulk mu and momentum balance."""
+    import copy
+
+    from granular_jax.dem.runs import flow_until_balanced, restart, stack_members
+    from granular_jax.protocol import Protocol
+
+    _, _, _, kept = campaign
+    _, top, theta = kept[6.0]
+    kw = dict(window_s=0.03, measure_s=0.03, momentum_tol=10.0, steady_tol=10.0, u_flow=0.0)
+
+    def fresh():
+        return restart(dataclasses.replace(top, series={}), stack_members([Protocol.constant(theta)] * 2))
+
+    times = []
+    whole = flow_until_balanced(fresh(), 0.2, **kw, on_chunk=lambda sim, ser: times.append(sim.time_s))
+    n_pass = int(np.argmin(np.abs(np.array(times) - whole["passed_s"]))) + 1  # chunks up to the pass
+    assert times[n_pass - 1] == whole["passed_s"] and len(times) > n_pass + 1
+
+    class Cut(Exception):
+        pass
+
+    for n_cut in (2, n_pass, n_pass + 1):
+        sim, carry, saved = fresh(), {}, {}
+
+        def on_chunk(s, ser, n_cut=n_cut, saved=saved, carry=carry):
+            if s.chunk == n_cut:
+                saved["sim"] = dataclasses.replace(s, series={k: list(v) for k, v in s.series.items()})
+                saved["carry"] = copy.deepcopy(carry)
+                raise Cut
+
+        with pytest.raises(Cut):
+            flow_until_balanced(sim, 0.2, **kw, on_chunk=on_chunk, carry=carry)
+        assert bool(saved["carry"]) and ("passed_s" in saved["carry"]) == (n_cut > n_pass)
+        res = flow_until_balanced(saved["sim"], 0.2, **kw, carry=saved["carry"])
+        assert res["passed_s"] == whole["passed_s"] and res["flowed_s"] == whole["flowed_s"]
+        for k in ("u_top_m_s", "mu_minus_tan", "accel_over_g_cos"):
+            np.testing.assert_allclose(res[k], whole[k], rtol=1e-12, atol=1e-15)
+        assert np.all(res["steady_balance"])
+
+
 def test_flags(campaign):
     _, runs, _, _ = campaign
     by_angle = {a: [r for r in runs if r["angle_deg"] == a] for a in (4.0, 30.0)}

@@ -1,6 +1,6 @@
 """Mid-stage checkpoints of the campaign stages (benchmarks/_stages.py): a resumable stage
-interrupted after a checkpoint and rerun ends bit for bit as the uninterrupted stage, and its
-part file is gone once the stage's pickle is written."""
+interrupted after a checkpoint and rerun ends bit for bit as the uninterrupted stage, with the
+stage's own carry restored, and its part file is gone once the stage's pickle is written."""
 
 import os
 import pathlib
@@ -25,17 +25,18 @@ class Interrupted(Exception):
 
 def tree(packing, series, stop_after=None):
     """base: the packing; ramp: a 10 deg/s stop ramp from 24 deg for DURATION_S, resumable; the
-    series of every ramp that ends is appended to ``series``."""
+    series of every ramp that ends is appended to ``series``; it counts its chunks in its carry."""
     def base(_, cb):
         return load_sim(packing, protocol=Protocol.constant(24.0))[0], {}
 
     @resumable
-    def stop_ramp(sim, cb, resumed):
+    def stop_ramp(sim, cb, resumed, carry):
         if not resumed:
             restart(sim, Protocol.stop(10.0, 7e-4, 24.0))
         seen = [0]
 
         def on_chunk(s, ser):
+            carry["chunks"] = carry.get("chunks", 0) + 1
             cb(s, ser)  # the stage's bookkeeping first: the checkpoint is written there
             seen[0] += 1
             if stop_after is not None and seen[0] == stop_after:
@@ -43,7 +44,7 @@ def tree(packing, series, stop_after=None):
 
         r = ramp(sim, max_duration_s=DURATION_S - sim.time_s, on_chunk=on_chunk)
         series.append(series_si(sim))  # from the stage's start: a ramp's detection reads it whole
-        return sim, dict(detected=[bool(x) for x in np.atleast_1d(r["detected"])])
+        return sim, dict(detected=[bool(x) for x in np.atleast_1d(r["detected"])], chunks=carry["chunks"])
 
     return {"base": (None, base), "ramp": ("base", stop_ramp)}
 
@@ -52,7 +53,7 @@ def test_interrupted_stage_resumes_bit_for_bit(small_packing, tmp_path):
     packing = small_packing[0]
     kv = lambda *a: None  # noqa: E731
     series = []
-    ref = Stages(str(tmp_path / "ref"), "t", tree(packing, series), kv, quiet=True)["ramp"][0]
+    ref, ref_info = Stages(str(tmp_path / "ref"), "t", tree(packing, series), kv, quiet=True)["ramp"]
 
     d = str(tmp_path / "cut")
     with pytest.raises(Interrupted):
@@ -73,3 +74,4 @@ def test_interrupted_stage_resumes_bit_for_bit(small_packing, tmp_path):
     for key in ("t_s", "u_top_m_s", "theta_deg"):
         np.testing.assert_array_equal(series[1][key], series[0][key])
     assert info["cpu_s"] > 0
+    assert info["chunks"] == ref_info["chunks"] == len(series[0]["t_s"]) // sim.blocks_per_chunk
