@@ -20,6 +20,8 @@ over the block), the grain-grain pair forces, the base forces and the rest of th
 (integration, gravity, sums), each timed in its own jitted loop. --hlo-dump DIR dumps the
 optimised HLO of the jitted chunk (XLA_FLAGS=--xla_dump_to=DIR) and prints its op counts
 (fusions, gathers, scatters, while loops); --hlo-count prints those counts of a dump already made.
+--devices 2 runs on two host devices (one per core, one XLA thread each) and spreads the batch
+case over them by member (``granular_jax.dem.runs.new_sim``): the figure for a whole 2-core CPU.
 The lattice, case and timing helpers are shared with benchmarks/gpu_check.py.
 """
 
@@ -286,7 +288,11 @@ def main(argv=None):
     ap.add_argument("--split", action="store_true", help="per-step split of each single case")
     ap.add_argument("--hlo-dump", default=None, help="dump the optimised HLO into DIR and print op counts")
     ap.add_argument("--hlo-count", default=None, help="print op counts of a dumped module (file or dir) and exit")
+    ap.add_argument("--devices", type=int, default=1, help="host devices (CPU: one per core, one XLA thread each); "
+                    "the batch case is spread over them by member and labelled _<n>dev")
     a = ap.parse_args(argv)
+    if a.devices < 1:
+        ap.error(f"devices must be >= 1, got {a.devices}")
     if a.hlo_count:
         hlo_counts(a.hlo_count)
         return
@@ -294,6 +300,10 @@ def main(argv=None):
         # prepended: XLA stops parsing XLA_FLAGS at a token without "--"
         os.environ["XLA_FLAGS"] = (f"--xla_dump_to={a.hlo_dump} --xla_dump_hlo_module_re=.*run_blocks.* "
                                    + os.environ.get("XLA_FLAGS", "")).strip()
+    if a.devices > 1:  # before the backend starts (appended: XLA stops parsing at the token without "--")
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false "
+                                   "intra_op_parallelism_threads=1").strip()
+        jax.config.update("jax_num_cpu_devices", a.devices)
     jax.config.update("jax_enable_x64", True)  # float32 runs cast their arrays explicitly
     import jax.numpy as jnp
 
@@ -322,7 +332,7 @@ def main(argv=None):
     for dt_name, dtype in (("f32", jnp.float32), ("f64", jnp.float64)):
         for name, h, lx in sizes:
             single(h, lx, dtype, f"{name}_{dt_name}")
-    batch(8, 20, 20, jnp.float32, "batch8x400_f32")
+    batch(8, 20, 20, jnp.float32, "batch8x400_f32" + (f"_{a.devices}dev" if a.devices > 1 else ""))
     if a.schedule_study:
         single(20, 20, jnp.float32, "N400_f32_cond", schedule="cond")
         batch(8, 20, 20, jnp.float32, "batch8x400_f32_cond", schedule="cond")

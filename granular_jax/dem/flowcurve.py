@@ -5,8 +5,8 @@ Flow curves (the input of :mod:`granular_jax.calibrate`):
 - per thickness h, ``packings`` packings are prepared
   (:func:`granular_jax.dem.prepare.prepare_packings`: pour, flow at 24 deg, settle at 8 deg);
   they share the grain count (it is fixed by h), so they run as one vmapped batch
-  (:func:`granular_jax.dem.runs.batch_sims`, sharded over the batch axis when there are
-  several devices);
+  (:func:`granular_jax.dem.runs.batch_sims`, spread over the devices by member when there
+  are several: :func:`granular_jax.dem.runs.new_sim`);
 - the batch descends an angle ladder: the highest angle first (from rest, for
   ``first_factor`` x ``duration_s``), then every lower angle from the state of the one above
   (``duration_s`` each). A descending ladder starts every run from a flow close to its own

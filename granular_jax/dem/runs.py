@@ -110,8 +110,18 @@ def new_sim(pos, vel, omega, chute: Chute, law: Law, protocol: Protocol, units: 
             max_block_steps=MAX_BLOCK_STEPS, min_capacity=None, exact_capacity=False, force=None, torque=None,
             n_sliding=None) -> Sim:
     """Allocate the tables and evaluate forces. history: an old Contacts to carry springs
-    from (pair-matched). force/torque/n_sliding: restore exactly (checkpoints)."""
+    from (pair-matched). force/torque/n_sliding: restore exactly (checkpoints).
+
+    A batch (``pos`` (B, N, 2)) is spread over the devices (``jax.devices()``) by member when
+    there are several and their count divides B, each device running its members' chunks (no
+    communication). On a CPU, ``XLA_FLAGS=--xla_force_host_platform_device_count=2`` (with
+    ``--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1``) gives one device per
+    core: a batch of 8 x 400 grains then runs 1.7x faster than on one core
+    (``benchmarks/bench_dem.py --devices 2``), where XLA's own threads are slower than one."""
     batched = pos.ndim == 3
+    if batched:
+        pos, vel, omega, chute, law, protocol, history = over_devices(
+            (pos, vel, omega, chute, law, protocol, history), pos.shape[0])
     contacts, _ = allocate(pos, chute, skin, old=history, min_capacity=min_capacity, exact=exact_capacity)
     tu = units.time
     stp = jnp.asarray(step, jnp.int32)
@@ -125,6 +135,16 @@ def new_sim(pos, vel, omega, chute: Chute, law: Law, protocol: Protocol, units: 
                           jnp.asarray(n_sliding, jnp.int32)))
     return Sim(st, chute, law, protocol, units, skin=skin, block_steps=block_steps, blocks_per_chunk=blocks_per_chunk,
                max_block_steps=max(block_steps, max_block_steps), schedule=schedule, batched=batched)
+
+
+def over_devices(tree, batch: int):
+    """``tree`` (leaves with a leading member axis of length ``batch``) placed member-wise over
+    ``jax.devices()`` when there are several and their count divides ``batch``; else as it is."""
+    n = jax.device_count()
+    if n < 2 or batch % n:
+        return tree
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+    return jax.device_put(tree, NamedSharding(Mesh(np.array(jax.devices()), ("b",)), PartitionSpec("b")))
 
 
 @functools.partial(jax.jit, static_argnames=("tu",))
@@ -554,7 +574,10 @@ class Progress:
 
         from tqdm import tqdm
 
+        # miniters fixed (tqdm's dynamic miniters would, after the jump of a resumed stage, wait for as
+        # many simulated seconds again before the next refresh): a refresh every mininterval of wall time
         self.bar = tqdm(total=total_s, desc=desc, unit="s", disable=disable, file=sys.stderr, mininterval=1.0,
+                        miniters=1e-12,
                         bar_format="{l_bar}{bar}| {n:.3f}/{total_fmt} s simulated [{elapsed}<{remaining}{postfix}]")
         self.offset, self.last, self.postfix = 0.0, 0.0, postfix and not disable
 
@@ -601,7 +624,7 @@ def batch_sims(sims, protocols=None) -> Sim:
     reallocated for the batch at the widest member's capacities, each member's contact
     history is carried over by pair, and the batch runs with the shortest member's blocks.
     ``protocols``: one per member, or one Protocol for all (default: each member's own).
-    Sharded over the batch axis when there are several devices and they divide the batch.
+    Its members are spread over the devices as :func:`new_sim` says.
     """
     sims = list(sims)
     key = {(s.chute.n, s.chute.n_base, s.chute.lx) for s in sims}
@@ -622,9 +645,6 @@ def batch_sims(sims, protocols=None) -> Sim:
               stack_members([x.omega for x in st]), stack_members([dataclasses.replace(s.chute, lz=lz) for s in sims]),
               stack_members([s.law for s in sims]), stack_members(protocols),
               stack_members([_history(s, k, p) for s in sims]))
-    if jax.device_count() > 1 and len(sims) % jax.device_count() == 0:
-        from jax.sharding import Mesh, NamedSharding, PartitionSpec
-        arrays = jax.device_put(arrays, NamedSharding(Mesh(np.array(jax.devices()), ("b",)), PartitionSpec("b")))
     pos, vel, omega, chute, law, prot, hist = arrays
     s0 = sims[0]
     if any(s.open_end != s0.open_end for s in sims):
