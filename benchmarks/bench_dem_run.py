@@ -9,7 +9,9 @@ the CPU time is what a layer costs, the wall time also counts the others' load; 
 pinned to one core with one XLA thread so that CPU and wall agree when the core is free;
 ``wall_*`` lines give the wall rates) and the overhead of each layer against the kernel:
 
-- ``kernel``: the jitted chunk (``run_blocks_jit``) called back to back, nothing else;
+- ``kernel``: the jitted chunk (``run_blocks_jit``) called back to back, nothing else, timed
+  before each phase at that phase's state, block length and tables (``kernel_at_<phase>``):
+  each overhead is the phase against its own kernel;
 - ``advance``: :func:`granular_jax.dem.runs.advance` (flags, series, Python per chunk);
 - ``steady``: :func:`~granular_jax.dem.runs.steady_measure` (profile snapshots per chunk);
 - ``ramp``: :func:`~granular_jax.dem.runs.ramp` with a stop ramp that never detects
@@ -18,8 +20,11 @@ pinned to one core with one XLA thread so that CPU and wall agree when the core 
   recorded series would show here);
 - ``cli``: ``granular-jax dem run PACKING --protocol steady --angle 24 --duration D`` as a
   subprocess, wall time from start to exit (import, compile, progress, checkpoints, files),
-  for D = --cli-s and 2 x --cli-s (CPU time of the child): ``cli_total``, the rate of the longer run with
-  everything, ``cli_marginal`` the rate of the extra D (without the fixed start-up cost).
+  for D = --cli-s with a cold compilation cache (``GRANULAR_JAX_CACHE`` in a fresh directory),
+  then D and 2 x D with it warm (CPU time of the child): ``cli_total``, the rate of the longer
+  warm run with everything, ``cli_marginal`` the rate of the extra D (without the fixed
+  start-up cost), ``cli_start_up_cpu_s_cold/warm`` the fixed cost (imports, tracing,
+  compiling or loading from the cache, files).
 
 Prints ``key: value`` lines.
 """
@@ -44,6 +49,7 @@ def main(argv=None):
     ap.add_argument("--lx", type=float, default=20.0)
     ap.add_argument("--float64", action="store_true")
     ap.add_argument("--chunks", type=int, default=40, help="chunks per timed phase")
+    ap.add_argument("--rounds", type=int, default=4, help="alternations of kernel and phase per phase")
     ap.add_argument("--ramp-history", type=int, default=400, help="chunks a ramp has recorded before it is timed")
     ap.add_argument("--cli-s", type=float, default=0.3, help="simulated seconds of the shorter CLI run")
     ap.add_argument("--no-cli", action="store_true")
@@ -59,6 +65,7 @@ def main(argv=None):
     from granular_jax.dem.integrate import run_blocks_jit
     from granular_jax.dem.io import packing_meta, save_state
     from granular_jax.dem.measure import observe
+    from granular_jax.dem.neighbors import capacities
     from granular_jax.dem.prepare import pour
     from granular_jax.dem.runs import advance, ramp, restart, steady_measure
     from granular_jax.dem.system import Law, Units
@@ -80,11 +87,8 @@ def main(argv=None):
     dt_s = float(sim.law.dt) * sim.units.time
     chunk_s = sim.steps_per_chunk * dt_s
 
-    def rate(fn, warm=None):
-        """(particle-steps per CPU s, wall s, CPU s, per wall s) of fn(), after warm() (or
-        fn itself) ran once: every phase times compiled code (steady_measure compiles its
-        profile sums on first use), and is redone if a reallocation (a recompile) fell in it."""
-        (warm or fn)()
+    def timed(fn):
+        """(CPU s, wall s, particle-steps) of fn(), redone if a reallocation (a recompile) fell in it."""
         for _ in range(3):
             jax.block_until_ready(sim.state.pos)
             n0, s0, t0, c0 = sim.n_realloc, steps_done(sim), time.perf_counter(), time.process_time()
@@ -93,49 +97,58 @@ def main(argv=None):
             wall, cpu = time.perf_counter() - t0, time.process_time() - c0
             if sim.n_realloc == n0:
                 break
-        ps = n_mob * (steps_done(sim) - s0)
-        return ps / cpu, wall, cpu, ps / wall
+        return cpu, wall, n_mob * (steps_done(sim) - s0)
 
-    # kernel: the chunk alone
-    kw = dict(observe=observe, n_blocks=sim.blocks_per_chunk, block_steps=sim.block_steps, skin=sim.skin,
-              schedule=sim.schedule)
-
-    def kernel():
-        """The chunks back to back on a copy of the state, discarded: this loop checks no flags
-        (a stale table is not redone here), so its end state is not one to go on from."""
+    # kernel: the chunk alone, at the state, block length and table capacities of the phase it is
+    # compared with, alternating with it (--rounds times a share of --chunks each): the layer
+    # accelerates from rest, so later phases rebuild more often (shorter blocks) and carry wider
+    # tables, and the load of a shared machine drifts; a kernel timed once would count both
+    def kernel(n):
+        """n chunks back to back on a copy of the state, discarded: this loop checks no flags
+        (a stale table is not redone here), so its end state is not one to go on from.
+        Returns (CPU s, wall s, particle-steps)."""
+        kw = dict(observe=observe, n_blocks=sim.blocks_per_chunk, block_steps=sim.block_steps, skin=sim.skin,
+                  schedule=sim.schedule)
         st = sim.state
-        for _ in range(a.chunks):
+        st = run_blocks_jit(st, sim.chute, sim.law, sim.protocol, sim.units.time, **kw)[0]  # compiled (warm)
+        jax.block_until_ready(st.pos)
+        t0, c0 = time.perf_counter(), time.process_time()
+        for _ in range(n):
             st, ser, flags = run_blocks_jit(st, sim.chute, sim.law, sim.protocol, sim.units.time, **kw)
         jax.block_until_ready(st.pos)
-        kernel_steps[0] += a.chunks * sim.steps_per_chunk
+        return time.process_time() - c0, time.perf_counter() - t0, n_mob * n * sim.steps_per_chunk
 
-    kernel_steps = [0]
-
-    t0, c0 = time.perf_counter(), time.process_time()
-    kernel()  # warm
-    kernel_steps[0] = 0
-    t0, c0 = time.perf_counter(), time.process_time()
-    kernel()
-    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
-    ps = n_mob * kernel_steps[0]
-    kernel_rate = (ps / cpu, wall, cpu, ps / wall)
-    kv("reallocations_so_far", sim.n_realloc)
-    kv("particle_steps_per_s_kernel", f"{kernel_rate[0]:.4g}")
-    kv("wall_particle_steps_per_s_kernel", f"{kernel_rate[3]:.4g}")
-    rows = {}
-    rows["advance"] = rate(lambda: advance(sim, a.chunks))
-    restart(sim, Protocol.constant(24.0))
-    rows["steady"] = rate(lambda: steady_measure(sim, a.chunks * chunk_s, transient_fraction=0.0),
-                          lambda: steady_measure(sim, 2 * chunk_s, transient_fraction=0.0))
-    restart(sim, Protocol.stop(1e-6, 1e-9, 24.0))  # never detects
-    advance(sim, a.ramp_history)  # a long recorded series first
-    rows["ramp"] = rate(lambda: ramp(sim, max_duration_s=a.chunks * chunk_s),
-                        lambda: ramp(sim, max_duration_s=2 * chunk_s))
-    for k, (r, _wall, _cpu, r_wall) in rows.items():
-        kv(f"particle_steps_per_s_{k}", f"{r:.4g}")
-        kv(f"wall_particle_steps_per_s_{k}", f"{r_wall:.4g}")
-        kv(f"overhead_{k}", f"{100 * (kernel_rate[0] / r - 1):+.1f} %")
-    kv("chunk_cpu_ms_kernel", f"{1e3 * kernel_rate[2] / a.chunks:.2f}")
+    per = max(1, a.chunks // a.rounds)
+    phases = dict(  # (set-up, fn(chunks)); each fn runs once untimed first (compiles at the phase's shapes)
+        advance=(lambda: None, lambda n: advance(sim, n)),
+        steady=(lambda: restart(sim, Protocol.constant(24.0)),
+                lambda n: steady_measure(sim, n * chunk_s, transient_fraction=0.0)),
+        ramp=(lambda: (restart(sim, Protocol.stop(1e-6, 1e-9, 24.0)), advance(sim, a.ramp_history)),  # never detects
+              lambda n: ramp(sim, max_duration_s=n * chunk_s)))  # after a long recorded series
+    rows, kernels = {}, {}
+    for k, (setup, fn) in phases.items():
+        setup()
+        fn(2)
+        b0, st0 = sim.block_steps, sim.n_stale
+        tk, tp = np.zeros(3), np.zeros(3)
+        for _ in range(a.rounds):
+            tk += kernel(per)
+            tp += timed(lambda fn=fn: fn(per))
+        kernels[k], rows[k] = tk, tp
+        kv(f"block_steps_{k}", f"{b0} -> {sim.block_steps} (tables (K, P, cell, W) {capacities(sim.state.contacts)}, "
+           f"reallocations so far {sim.n_realloc}, chunks redone with shorter blocks (stale tables) "
+           f"{sim.n_stale - st0})")
+    k_cpu, k_wall, k_ps = kernels["advance"]
+    kernel_ps = k_ps / k_cpu  # the reference of the CLI lines
+    kv("particle_steps_per_s_kernel", f"{kernel_ps:.4g}")
+    kv("wall_particle_steps_per_s_kernel", f"{k_ps / k_wall:.4g}")
+    for k, (cpu, wall, ps) in rows.items():
+        kc, _, kps = kernels[k]
+        kv(f"particle_steps_per_s_kernel_at_{k}", f"{kps / kc:.4g}")
+        kv(f"particle_steps_per_s_{k}", f"{ps / cpu:.4g}")
+        kv(f"wall_particle_steps_per_s_{k}", f"{ps / wall:.4g}")
+        kv(f"overhead_{k}", f"{100 * (kps / kc * cpu / ps - 1):+.1f} %")
+    kv("chunk_cpu_ms_kernel", f"{1e3 * k_cpu / (a.rounds * per):.2f}")
 
     if a.no_cli:
         return 0
@@ -145,24 +158,34 @@ def main(argv=None):
         pk = os.path.join(tmp, "packing.npz")
         save_state(pk, sim, packing_meta(info, Material(), Contact(), 100.0, 0.1))
         walls = {}
-        for d in (a.cli_s, 2 * a.cli_s):
-            out = os.path.join(tmp, f"run_{d:g}")
+        env = dict(os.environ, GRANULAR_JAX_CACHE=os.path.join(tmp, "cache"))  # a cold compilation cache first
+        env.pop("JAX_COMPILATION_CACHE_DIR", None)
+        for key, d in (("cold", a.cli_s), ("warm", a.cli_s), ("warm", 2 * a.cli_s)):
+            out = os.path.join(tmp, f"run_{key}_{d:g}")
             cmd = [sys.executable, "-m", "granular_jax.cli", "dem", "run", pk, "--protocol", "steady", "--angle", "24",
                    "--duration", f"{d:g}", "--out", out, "--quiet"] + ([] if a.float64 else ["--float32"])
             t0, c0 = time.perf_counter(), resource.getrusage(resource.RUSAGE_CHILDREN)
-            subprocess.run(cmd, check=True)
+            subprocess.run(cmd, check=True, env=env)
             c1 = resource.getrusage(resource.RUSAGE_CHILDREN)
-            kv(f"cli_wall_s_{d:g}", f"{time.perf_counter() - t0:.2f}")
-            walls[d] = (c1.ru_utime + c1.ru_stime) - (c0.ru_utime + c0.ru_stime)  # the child's CPU time
+            kv(f"cli_wall_s_{key}_{d:g}", f"{time.perf_counter() - t0:.2f}")
+            walls[key, d] = (c1.ru_utime + c1.ru_stime) - (c0.ru_utime + c0.ru_stime)  # the child's CPU time
             with open(os.path.join(out, "result.json")) as f:
                 steps = json.load(f)["simulated_s"] / dt_s
-            kv(f"cli_cpu_s_{d:g}", f"{walls[d]:.2f}")
-        ps_long = n_mob * 2 * a.cli_s / dt_s
-        kv("particle_steps_per_s_cli_total", f"{ps_long / walls[2 * a.cli_s]:.4g}")
-        marginal = n_mob * a.cli_s / dt_s / (walls[2 * a.cli_s] - walls[a.cli_s])
+            kv(f"cli_cpu_s_{key}_{d:g}", f"{walls[key, d]:.2f}")
+        ps_long, long_s = n_mob * 2 * a.cli_s / dt_s, walls["warm", 2 * a.cli_s]
+        marginal = n_mob * a.cli_s / dt_s / (long_s - walls["warm", a.cli_s])
+        start_up = {k: walls[k, a.cli_s] - n_mob * a.cli_s / dt_s / marginal for k in ("cold", "warm")}
+        for k in ("cold", "warm"):
+            kv(f"cli_start_up_cpu_s_{k}", f"{start_up[k]:.2f}")
+        kv("particle_steps_per_s_cli_total", f"{ps_long / long_s:.4g}")
         kv("particle_steps_per_s_cli_marginal", f"{marginal:.4g}")
-        kv("overhead_cli_total", f"{100 * (kernel_rate[0] * walls[2 * a.cli_s] / ps_long - 1):+.1f} %")
-        kv("overhead_cli_marginal", f"{100 * (kernel_rate[0] / marginal - 1):+.1f} %")
+        kv("overhead_cli_total", f"{100 * (kernel_ps * long_s / ps_long - 1):+.1f} %")
+        kv("overhead_cli_marginal", f"{100 * (kernel_ps / marginal - 1):+.1f} %")
+        for ratio in (1.5, 1.1):  # whole warm runs within ratio x the kernel from this simulated time on
+            # CPU(T) = S + P / marginal against P / kernel, P = n_mob T / dt: T >= S k dt / (n_mob (r - k / m))
+            excess = ratio - kernel_ps / marginal
+            t_from = start_up["warm"] * kernel_ps * dt_s / (n_mob * excess) if excess > 0 else float("inf")
+            kv(f"cli_within_{ratio:g}x_kernel_from_s", f"{t_from:.3g}")
         kv("cli_steps_check", f"{steps:.0f}")
     _ = np
     return 0

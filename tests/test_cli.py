@@ -80,12 +80,21 @@ def test_missing_dependency_and_blow_up_exit_with_one_line(monkeypatch, capsys):
 
 
 def test_python_m_granular_jax_cli(tmp_path):
-    p = subprocess.run([sys.executable, "-m", "granular_jax.cli", "quasi-static", "--h", "10", "--rate", "10"],
-                       capture_output=True, text=True, timeout=300)
-    assert p.returncode == 0, p.stderr[-2000:]
-    assert "15.323" in p.stdout and "89.4" in p.stdout
+    """As a program the command keeps its compiled programs in $GRANULAR_JAX_CACHE (none with
+    ``off``); the numbers are the same either way."""
+    cache = tmp_path / "cache"
+    env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
+    for where in (str(cache), "off"):
+        p = subprocess.run([sys.executable, "-m", "granular_jax.cli", "quasi-static", "--h", "10", "--rate", "10"],
+                           capture_output=True, text=True, timeout=300, env=dict(env, GRANULAR_JAX_CACHE=where))
+        assert p.returncode == 0, p.stderr[-2000:]
+        assert "15.323" in p.stdout and "89.4" in p.stdout
+        if where != "off":
+            n_cached = len(list(cache.iterdir()))
+            assert n_cached > 0
+    assert len(list(cache.iterdir())) == n_cached  # "off" wrote nothing there
     p = subprocess.run([sys.executable, "-m", "granular_jax.cli", "sweep", "--h", "0"], capture_output=True,
-                       text=True, timeout=300)
+                       text=True, timeout=300, env=dict(env, GRANULAR_JAX_CACHE="off"))
     assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1 and "h must be > 0" in p.stderr
 
 

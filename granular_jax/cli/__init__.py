@@ -12,7 +12,7 @@ from __future__ import annotations
 import sys
 
 from . import calibrate, continuum, debias, dem, erosion
-from .common import EXIT_BLOWUP, EXIT_USAGE, Parser
+from .common import EXIT_BLOWUP, EXIT_USAGE, Parser, compile_cache
 
 
 def build_parser() -> Parser:
@@ -29,7 +29,11 @@ def build_parser() -> Parser:
 
 def main(argv=None) -> int:
     """Run one command; every user error is one line on stderr and exit status 2 (a DEM
-    blow-up: exit status 3)."""
+    blow-up: exit status 3). Run as a program (``argv`` None: the console script, ``python -m
+    granular_jax.cli``) it keeps compiled programs in a persistent cache
+    (:func:`.common.compile_cache`)."""
+    if argv is None:
+        compile_cache()
     argv = list(sys.argv[1:] if argv is None else argv)
     try:
         args = build_parser().parse_args(argv)
