@@ -139,7 +139,7 @@ def main(argv=None):
            f"reallocations so far {sim.n_realloc}, chunks redone with shorter blocks (stale tables) "
            f"{sim.n_stale - st0})")
     k_cpu, k_wall, k_ps = kernels["advance"]
-    kernel_ps = k_ps / k_cpu  # the reference of the CLI lines
+    kernel_ps = kernels["ramp"][2] / kernels["ramp"][0]  # the CLI's reference: its packing is the state after the ramp
     kv("particle_steps_per_s_kernel", f"{kernel_ps:.4g}")
     kv("wall_particle_steps_per_s_kernel", f"{k_ps / k_wall:.4g}")
     for k, (cpu, wall, ps) in rows.items():
@@ -179,13 +179,15 @@ def main(argv=None):
             kv(f"cli_start_up_cpu_s_{k}", f"{start_up[k]:.2f}")
         kv("particle_steps_per_s_cli_total", f"{ps_long / long_s:.4g}")
         kv("particle_steps_per_s_cli_marginal", f"{marginal:.4g}")
+        kv("particle_steps_per_s_kernel_at_cli", f"{kernel_ps:.4g} (the kernel at the ramp's state, the packing's)")
         kv("overhead_cli_total", f"{100 * (kernel_ps * long_s / ps_long - 1):+.1f} %")
         kv("overhead_cli_marginal", f"{100 * (kernel_ps / marginal - 1):+.1f} %")
-        for ratio in (1.5, 1.1):  # whole warm runs within ratio x the kernel from this simulated time on
+        for ratio in (1.5, 1.1):  # whole runs within ratio x the kernel from this simulated time on
             # CPU(T) = S + P / marginal against P / kernel, P = n_mob T / dt: T >= S k dt / (n_mob (r - k / m))
             excess = ratio - kernel_ps / marginal
-            t_from = start_up["warm"] * kernel_ps * dt_s / (n_mob * excess) if excess > 0 else float("inf")
-            kv(f"cli_within_{ratio:g}x_kernel_from_s", f"{t_from:.3g}")
+            for k in ("cold", "warm"):
+                t_from = start_up[k] * kernel_ps * dt_s / (n_mob * excess) if excess > 0 else float("inf")
+                kv(f"cli_within_{ratio:g}x_kernel_from_s_{k}", f"{t_from:.3g}")
         kv("cli_steps_check", f"{steps:.0f}")
     _ = np
     return 0
