@@ -21,7 +21,8 @@ over the block), the grain-grain pair forces, the base forces and the rest of th
 optimised HLO of the jitted chunk (XLA_FLAGS=--xla_dump_to=DIR) and prints its op counts
 (fusions, gathers, scatters, while loops); --hlo-count prints those counts of a dump already made.
 --devices 2 runs on two host devices (one per core, one XLA thread each) and spreads the batch
-case over them by member (``granular_jax.dem.runs.new_sim``): the figure for a whole 2-core CPU.
+case over them by member (``granular_jax.dem.runs.new_sim``): the figure for a whole 2-core CPU;
+then it checks that the spread batch runs its members bit for bit as one device does.
 The lattice, case and timing helpers are shared with benchmarks/gpu_check.py.
 """
 
@@ -110,6 +111,42 @@ def batch_sim(b, h, lx, dtype, *, schedule="fixed", skin=0.3, stiffness_scale=10
     sim = new_sim(pos, vel, jnp.zeros(pos.shape[:2], dtype), chute, law, prot, Units.of(Material()),
                   schedule=schedule, skin=skin)
     return sim, b * items[0][0].n_mobile
+
+
+def devices_check(n_dev, dtype, chunks=3, out=print):
+    """The members of a batch spread over ``n_dev`` devices against the same members on one
+    device: a batch of m = n_dev + 1 members (24, 25, 26, ... deg; m is not a multiple of
+    n_dev, so it stays on one device) and the same m repeated n_dev times, spread (m per
+    device: the same local shape, so the same compiled program); prints the largest
+    difference of positions and velocities after ``chunks`` chunks (0: bit for bit) and
+    raises unless it is 0. tests/dem/test_batch_devices.py (slow) checks the same against a
+    one-device process."""
+    import jax.numpy as jnp
+    import numpy as np
+
+    from granular_jax.dem.runs import advance, new_sim, stack_members
+    from granular_jax.dem.system import Units
+    from granular_jax.params import Material
+    from granular_jax.protocol import Protocol
+
+    chute, pos, vel, law = make_case(20, 20, 0, dtype)
+    m = n_dev + 1
+    res = {}
+    for label, reps, where in (("one", 1, 1), ("spread", n_dev, n_dev)):
+        b = m * reps
+        sim = new_sim(stack_members([pos] * b), stack_members([vel] * b), jnp.zeros((b, chute.n), dtype),
+                      stack_members([chute] * b), stack_members([law] * b),
+                      stack_members([Protocol.constant(24.0 + k) for k in range(m)] * reps), Units.of(Material()))
+        held = len(sim.state.pos.sharding.device_set)
+        if held != where:
+            raise SystemExit(f"devices check: the {label} batch of {b} is on {held} devices, not {where}")
+        sim.blocks_per_chunk, sim.max_block_steps = 2, sim.block_steps
+        advance(sim, chunks)
+        res[label] = np.concatenate([np.asarray(sim.state.pos), np.asarray(sim.state.vel)], axis=-1)
+    diff = max(float(np.max(np.abs(res["spread"][m * k:m * (k + 1)] - res["one"]))) for k in range(n_dev))
+    out(f"devices_check_max_abs_diff: {diff:.3g} ({n_dev} devices against one, {chunks} chunks, 0 = bit for bit)")
+    if diff != 0.0:
+        raise SystemExit("devices check: the spread batch differs from the one-device batch")
 
 
 def steps_done(sim):
@@ -333,6 +370,8 @@ def main(argv=None):
         for name, h, lx in sizes:
             single(h, lx, dtype, f"{name}_{dt_name}")
     batch(8, 20, 20, jnp.float32, "batch8x400_f32" + (f"_{a.devices}dev" if a.devices > 1 else ""))
+    if a.devices > 1:
+        devices_check(a.devices, jnp.float32, out=emit)
     if a.schedule_study:
         single(20, 20, jnp.float32, "N400_f32_cond", schedule="cond")
         batch(8, 20, 20, jnp.float32, "batch8x400_f32_cond", schedule="cond")
