@@ -115,9 +115,9 @@ def new_sim(pos, vel, omega, chute: Chute, law: Law, protocol: Protocol, units: 
     A batch (``pos`` (B, N, 2)) is spread over the devices (``jax.devices()``) by member when
     there are several and their count divides B, each device running its members' chunks (no
     communication). On a CPU, ``XLA_FLAGS=--xla_force_host_platform_device_count=2`` (with
-    ``--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1``) gives one device per
-    core: a batch of 8 x 400 grains then runs 1.7x faster than on one core
-    (``benchmarks/bench_dem.py --devices 2``), where XLA's own threads are slower than one."""
+    ``--xla_cpu_multi_thread_eigen=false``) gives one device per core: a batch of 8 x 400
+    grains then runs 1.2-1.7x faster than on one core (``benchmarks/bench_dem.py --devices
+    2``, the same members bit for bit), where XLA's own threads are slower than one."""
     batched = pos.ndim == 3
     if batched:
         pos, vel, omega, chute, law, protocol, history = over_devices(
