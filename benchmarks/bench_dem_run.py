@@ -140,7 +140,7 @@ def main(argv=None):
            f"{sim.n_stale - st0})")
     k_cpu, k_wall, k_ps = kernels["advance"]
     kernel_ps = kernels["ramp"][2] / kernels["ramp"][0]  # the CLI's reference: its packing is the state after the ramp
-    kv("particle_steps_per_s_kernel", f"{kernel_ps:.4g}")
+    kv("particle_steps_per_s_kernel", f"{k_ps / k_cpu:.4g}")
     kv("wall_particle_steps_per_s_kernel", f"{k_ps / k_wall:.4g}")
     for k, (cpu, wall, ps) in rows.items():
         kc, _, kps = kernels[k]
