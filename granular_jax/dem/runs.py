@@ -576,7 +576,9 @@ class Progress:
 
         # miniters fixed (tqdm's dynamic miniters would, after the jump of a resumed stage, wait for as
         # many simulated seconds again before the next refresh): a refresh every mininterval of wall time
-        self.bar = tqdm(total=total_s, desc=desc, unit="s", disable=disable, file=sys.stderr, mininterval=1.0,
+        # to a terminal every second; to a log file (a background campaign) every minute, so logs stay small
+        every_s = 1.0 if sys.stderr.isatty() else 60.0
+        self.bar = tqdm(total=total_s, desc=desc, unit="s", disable=disable, file=sys.stderr, mininterval=every_s,
                         miniters=1e-12,
                         bar_format="{l_bar}{bar}| {n:.3f}/{total_fmt} s simulated [{elapsed}<{remaining}{postfix}]")
         self.offset, self.last, self.postfix = 0.0, 0.0, postfix and not disable
