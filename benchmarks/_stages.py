@@ -54,7 +54,7 @@ def restore(d: dict):
                   j(d["law"]), j(d["protocol"]), d["units"], skin=d["skin"], block_steps=d["block_steps"],
                   blocks_per_chunk=d["blocks_per_chunk"], schedule=d["schedule"], history=j(d["history"]),
                   step=d["step"], max_block_steps=d["max_block_steps"], min_capacity=d["capacities"],
-                  force=d["force"], torque=d["torque"], n_sliding=d["n_sliding"])
+                  exact_capacity=True, force=d["force"], torque=d["torque"], n_sliding=d["n_sliding"])
     sim.open_end = d.get("open_end")
     return sim
 

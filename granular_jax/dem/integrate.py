@@ -158,14 +158,22 @@ def verlet_step(state: State, chute: Chute, law: Law, protocol, time_unit) -> St
 def motion_ratio(pos, ref_pos, chute: Chute, skin: float):
     """How much of the skin the motion since the last rebuild used (> 1: tables stale).
 
-    Grain-grain (cutoff 2 R_max + skin): a pair missing from the table was >= 2 R_max + skin
-    apart, so it cannot touch while every grain stays within skin/2 of its rebuild position
-    shifted by one common displacement s (|dr_i - dr_j| <= |dr_i - s| + |dr_j - s| < skin).
-    s is the mid-range of the mobile displacements, which in a shear flow halves the bound of
-    the usual s = 0. Grain-base (reach R_i + R_k + skin, base fixed): a grain that can reach
-    the base must move less than skin; a grain whose rebuild height is 4 skin + R_max above
-    the base top would have to move 4 skin. Returns
-    max(max_i |dr_i - s| / (skin/2), max_i |dr_i| / (skin or 4 skin)) over mobile grains.
+    Grain-grain: a pair missing from the half table was >= R_i + R_j + skin apart at the
+    rebuild, so it can touch only once |d_i - d_j| > skin (d: displacements since the rebuild).
+    Two bounds on |d_i - d_j|, the smaller is used:
+    - one common shift s (the mid-range of the mobile displacements, which in a shear flow
+      halves the bound of the usual s = 0): |d_i - d_j| <= 2 max_i |d_i - s|;
+    - an affine field s(z) = a + b z of the rebuild heights (least squares over the mobile
+      grains; the shear of a chute flow): with e = max_i |d_i - s(z_i)|,
+      |d_i - d_j| <= |b| |z_i - z_j| + 2 e, and a touching pair has |z_i - z_j| < 2 R_max +
+      |d_i - d_j| at the rebuild, so |d_i - d_j| <= 2 (|b| R_max + e) / (1 - |b|). In a
+      steady chute flow this is 2.2x below the first (benchmarks/bench_dem.py, h = 20 d), so
+      the tables last twice as many steps. Any (a, b) gives a valid bound: the fit only
+      makes it tight.
+    Grain-base (reach R_i + R_k + skin, base fixed): a grain that can reach the base must move
+    less than skin; a grain whose rebuild height is 4 skin + R_max above the base top would
+    have to move 4 skin. Returns max(min(max_i |d_i - s| / (skin/2), (|b| R_max + e) /
+    ((1 - |b|) skin/2)), max_i |d_i| / (skin or 4 skin)) over mobile grains.
     """
     mob = chute.inv_mass > 0
     d = pos - ref_pos
@@ -176,13 +184,26 @@ def motion_ratio(pos, ref_pos, chute: Chute, skin: float):
         return 0.5 * (jnp.max(jnp.where(mob, v, -jnp.inf)) + jnp.min(jnp.where(mob, v, jnp.inf)))
 
     sx, sz = mid(dx), mid(dz)
-    rel = jnp.max(jnp.where(mob, (dx - sx) ** 2 + (dz - sz) ** 2, 0.0))
-    base_top = jnp.max(jnp.where(mob, -jnp.inf, ref_pos[:, 1] + chute.radius))
+    rel = jnp.sqrt(jnp.max(jnp.where(mob, (dx - sx) ** 2 + (dz - sz) ** 2, 0.0)))
     r_max = jnp.max(jnp.where(mob, chute.radius, 0.0))
+    # affine field: least squares of (dx, dz) on the rebuild height z0 over the mobile grains
+    z0 = ref_pos[:, 1]
+    w = mob.astype(pos.dtype)
+    zm = jnp.sum(w * z0) / jnp.maximum(jnp.sum(w), 1.0)
+    zc = jnp.where(mob, z0 - zm, 0.0)
+    var = jnp.sum(zc * zc)
+    safe = jnp.where(var > 0, var, 1.0)
+    bx, bz = jnp.sum(zc * dx) / safe, jnp.sum(zc * dz) / safe
+    ax, az = mid(dx - bx * zc), mid(dz - bz * zc)  # mid-range of the residual: the least max
+    e = jnp.sqrt(jnp.max(jnp.where(mob, (dx - ax - bx * zc) ** 2 + (dz - az - bz * zc) ** 2, 0.0)))
+    b = jnp.sqrt(bx * bx + bz * bz)
+    aff = jnp.where(b < 0.5, (b * r_max + e) / (1.0 - jnp.minimum(b, 0.5)), jnp.inf)
+    grain = jnp.minimum(rel, aff) / (0.5 * skin)
+    base_top = jnp.max(jnp.where(mob, -jnp.inf, ref_pos[:, 1] + chute.radius))
     near = ref_pos[:, 1] < base_top + r_max + 4.0 * skin
     lim = jnp.where(near, skin, 4.0 * skin)
     absr = jnp.max(jnp.where(mob, (dx * dx + dz * dz) / (lim * lim), 0.0))
-    return jnp.maximum(jnp.sqrt(rel) / (0.5 * skin), jnp.sqrt(absr))
+    return jnp.maximum(grain, jnp.sqrt(absr))
 
 
 def _rebuild_state(state: State, chute: Chute, skin: float) -> State:

@@ -5,9 +5,10 @@ The driver advances a :class:`Sim` chunk by chunk (a chunk = ``blocks_per_chunk`
 - overflow of any neighbour table -> reallocate with 1.25x capacity from the state at the
   chunk start, carrying history by pair, and redo the chunk;
 - stale tables (motion since the rebuild beyond what the skin covers, see
-  :func:`granular_jax.dem.integrate.motion_ratio`) -> halve block_steps, redo; a chunk whose
-  blocks used less than ``GROW_BELOW`` of the skin doubles block_steps for the next chunk
-  (up to ``max_block_steps``), so a flow that slows down rebuilds less often again;
+  :func:`granular_jax.dem.integrate.motion_ratio`) -> halve block_steps, redo; after a good
+  chunk the next one's blocks are sized for a motion ratio of ``BLOCK_TARGET``
+  (:func:`next_block_steps`: the motion grows about linearly with the steps; at most twice
+  as long, up to ``max_block_steps``), so a flow that slows down rebuilds less often again;
 - NaN/inf or grains leaving the domain -> :class:`BlowUpError` naming the likely cause; the
   state of the last good chunk is kept (``sim`` is not advanced) for the checkpoint.
 
@@ -52,8 +53,22 @@ from .neighbors import History, allocate, capacities, grown_capacities
 from .system import Chute, Law, Units
 
 
-GROW_BELOW = 0.4  # motion ratio under which the next chunk runs blocks twice as long
-MAX_BLOCK_STEPS = 200  # default cap on block_steps: bounds the spacing of the recorded series
+BLOCK_TARGET = 0.75  # the motion ratio the next chunk's blocks are sized for (1: stale)
+MAX_BLOCK_STEPS = 200  # default cap on block_steps: bounds the spacing of the recorded series (and of the chunks)
+
+
+def next_block_steps(steps: int, motion: float, cap: int) -> int:
+    """Block length for the next chunk after a good one of ``steps``-step blocks whose largest
+    motion ratio was ``motion``: ``steps * BLOCK_TARGET / motion`` (the motion grows about
+    linearly with the steps), changed only when that is 1.25x longer (at most 2x, up to
+    ``cap``) or 1.2x shorter (motion > 0.9: at most halved), so block lengths stay put in a
+    steady flow."""
+    want = steps * BLOCK_TARGET / motion if motion > 0 else math.inf
+    if want >= 1.25 * steps and steps < cap:
+        return int(min(cap, 2 * steps, want))
+    if motion > 0.9:
+        return max(1, int(max(steps // 2, want)))
+    return steps
 
 
 class BlowUpError(RuntimeError):
@@ -220,8 +235,7 @@ def advance(sim: Sim, n_chunks: int | None = None, *, duration_s: float | None =
         sim.chunk += 1
         if sim.open_end is not None:  # the grains past the open end leave the dynamics
             sim.open_end.remove_outflow(sim)
-        if float(np.max(flags["motion"])) < GROW_BELOW and sim.block_steps < sim.max_block_steps:
-            sim.block_steps = min(2 * sim.block_steps, sim.max_block_steps)
+        sim.block_steps = next_block_steps(sim.block_steps, float(np.max(flags["motion"])), sim.max_block_steps)
         ser = jax.device_get(ser)
         for key, val in ser.items():
             val = np.asarray(val)

@@ -245,7 +245,7 @@ def test_preflow_that_does_not_steady_fails_naming_the_limit_and_drift(small_pac
         run_protocol(sim, Protocol.stop(10.0, 7e-4, 8.0), 1.0, preflow_s=0.05, steady_window_s=0.02)
 
 
-STOP_CASE = dict(h=8.0, lx=8.0, stiffness=1e4, seed=0, theta0=25.0, rate=10.0, window_s=1.0, extra_s=0.6)
+STOP_CASE = dict(h=8.0, lx=16.0, stiffness=1e4, seed=0, theta0=25.0, rate=10.0, window_s=1.0, extra_s=0.6)
 STOP_TOL_DEG = 3.5  # |theta_stop(steady pre-flow) - theta_stop(pre-flow forced longer)|
 START_U_RTOL = 0.15  # the ramps start from the same measured steady u_top
 
@@ -254,7 +254,8 @@ def test_stop_angle_does_not_depend_on_the_preflow_once_steady():
     """``dem run --protocol stop`` flows at its start angle until the steadiness test passes
     (drift of u_top between the halves of the trailing 1 s < 5 %, the default window), then ramps. Two runs
     from one poured packing (h = 8 d, L_x = 8 d, stiffness / 1e4, float64), 25 deg, -10
-    deg/s: A stops its pre-flow when steady (after T), B is forced to flow T + 0.6 s. Both
+    deg/s (L_x = 16 d since 2026-12-18, see below): A stops its pre-flow when steady (after T), B
+    is forced to flow T + 0.6 s. Both
     ramps start from the measured steady u_top (within 15 %) and their stop angles agree
     within 3.5 deg.
 
@@ -269,7 +270,11 @@ def test_stop_angle_does_not_depend_on_the_preflow_once_steady():
     kernel (ddc2bb1) it passed at 1.05 s at 0.158 m/s while B went on to 0.251 m/s: the
     steadiness test now also compares the last two windows' means (trailing_steady), and
     the window is 1 s, as the default. (The angles above were measured with the one-window
-    test.)"""
+    test.) L_x = 8 d was too narrow for the test to be decided by the physics: its u_top
+    fluctuates by 5-40 % between 0.5 s halves (2026-12-18, two rebuild schedules, seed 0), so
+    whether the test passed within the 5 s limit was luck (with the affine motion bound, a
+    different realisation, it did not); at L_x = 16 d it passes after 2.5-3 s in both. The
+    tolerance stays the scatter measured at 8 d (twice as many grains scatter less)."""
     import dataclasses
     from granular_jax.dem.prepare import pour
     from granular_jax.dem.runs import run_protocol

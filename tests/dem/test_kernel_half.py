@@ -53,10 +53,11 @@ def reference_forces(pos, vel, omega, c, chute, law, gvec):
 
 @pytest.fixture(scope="module")
 def sheared(small_packing):
-    """The settled packing after 0.1 s at 24 deg (springs loaded, many sliding contacts)."""
+    """The settled packing after 0.05 s at 24 deg (springs loaded, many sliding contacts: this
+    8 d layer flows, then stops after about 0.09 s)."""
     sim = load_sim(small_packing[0], protocol=Protocol.constant(24.0))[0]
-    sim.block_steps = 50
-    advance(sim, duration_s=0.1)
+    sim.block_steps = sim.max_block_steps = 50  # short chunks: stop close to 0.05 s
+    advance(sim, duration_s=0.05)
     return sim
 
 

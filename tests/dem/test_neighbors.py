@@ -38,9 +38,9 @@ def _layer(path):
 
 
 def test_fresh_tables_hold_every_contact_under_shear_and_drift(small_packing):
-    """Shear (displacement growing with height, up to 0.5 d: twice the usual skin/2 bound's
-    allowance at the top), a common drift, and random jitter: the bound stays <= 1 and no
-    contact is missed; scaled until the bound exceeds 1, it reports stale."""
+    """Shear (displacement growing with height, up to 0.85 d: 5.7 times the usual skin/2
+    bound's allowance at the top), a common drift, and random jitter: wherever the bound
+    stays <= 1 no contact is missed; scaled until it exceeds 1, it reports stale."""
     chute, pos = _layer(small_packing[0])
     c, _ = allocate(pos, chute, SKIN)
     assert len(_touching(pos, chute)) > 50
@@ -50,7 +50,7 @@ def test_fresh_tables_hold_every_contact_under_shear_and_drift(small_packing):
     base = np.stack([0.5 * SKIN * 0.95 * 2 * (z - z[mob].min()) / np.ptp(z[mob]), np.zeros_like(z)], 1)
     jitter = rng.normal(0, 0.02, pos.shape)
     checked = 0
-    for scale in np.linspace(0.1, 1.6, 16):
+    for scale in np.linspace(0.1, 3.0, 16):
         disp = np.where(mob[:, None], scale * (base + jitter), 0.0)
         new = pos + jnp.asarray(disp)
         new = new.at[:, 0].set(jnp.mod(new[:, 0], chute.lx))
@@ -70,3 +70,66 @@ def test_rigid_drift_near_the_base_is_stale(small_packing):
     assert float(motion_ratio(new, pos, chute, SKIN)) > 1.0
     small = pos + jnp.asarray(np.where(mob[:, None], [0.9 * SKIN, 0.0], 0.0))
     assert float(motion_ratio(small, pos, chute, SKIN)) < 1.0
+
+
+def test_affine_shear_bound_is_exact_and_holds_every_contact(small_packing):
+    """The affine-field bound: a pure shear d = b (z - z_lo) x of the rebuild heights gives the
+    grain-grain ratio (b R_max) / ((1 - b) skin/2) exactly, whatever the top's displacement
+    (here up to 2.4 skin relative to the bottom, which the common-shift bound rejects); with
+    jitter added, every accepted configuration keeps every contact in the tables."""
+    chute, pos = _layer(small_packing[0])
+    c, _ = allocate(pos, chute, SKIN)
+    table = _table_pairs(c, chute.n)
+    mob = np.arange(chute.n) >= chute.n_base
+    z = np.asarray(pos[:, 1])
+    r_max = float(np.asarray(chute.radius)[mob].max())
+    base_top = float((z + np.asarray(chute.radius))[~mob].max())
+    near = mob & (z < base_top + r_max + 4 * SKIN)
+    zlo = z[mob].min()
+    rng = np.random.default_rng(3)
+    jitter = rng.normal(0, 1.0, pos.shape)
+    accepted_far = 0
+    for b in (0.02, 0.05, 0.08, 0.1):
+        shear = np.where(mob[:, None], np.stack([b * (z - zlo), np.zeros_like(z)], 1), 0.0)
+        new = pos + jnp.asarray(shear)
+        new = new.at[:, 0].set(jnp.mod(new[:, 0], chute.lx))
+        base_term = max(float(np.max(np.abs(shear[near, 0]))) / SKIN,
+                        float(np.max(np.abs(shear[mob & ~near, 0]), initial=0.0)) / (4 * SKIN))
+        expect = max(b * r_max / ((1 - b) * 0.5 * SKIN), base_term)
+        np.testing.assert_allclose(float(motion_ratio(new, pos, chute, SKIN)), expect, rtol=1e-4)
+        for amp in (0.002, 0.01, 0.03):
+            disp = shear + np.where(mob[:, None], amp * jitter, 0.0)
+            new = pos + jnp.asarray(disp)
+            new = new.at[:, 0].set(jnp.mod(new[:, 0], chute.lx))
+            if float(motion_ratio(new, pos, chute, SKIN)) <= 1.0:
+                assert _touching(new, chute) <= table
+                accepted_far += np.ptp(disp[mob, 0]) > 1.5 * SKIN
+    assert accepted_far >= 3
+
+
+def test_flowing_layer_keeps_every_contact_with_the_driver_schedule(small_packing):
+    """Real dynamics: the settled layer flowing at 30 deg under the driver's block schedule
+    (blocks sized by the motion bound). At the end of every chunk (its last block's tables, the
+    positions block_steps after their rebuild) every touching pair is in the tables, including
+    chunks whose motion the common-shift bound alone would call stale."""
+    from granular_jax.dem.integrate import motion_ratio
+    from granular_jax.dem.runs import advance
+    from granular_jax.dem.system import wrap_x
+    from granular_jax.protocol import Protocol
+
+    sim = load_sim(small_packing[0], protocol=Protocol.constant(30.0))[0]
+    mob = np.asarray(sim.chute.inv_mass) > 0
+    seen = dict(chunks=0, beyond_shift=0)
+
+    def check(s, _):
+        c, pos, ch = s.state.contacts, s.state.pos, s.chute
+        assert float(motion_ratio(pos, c.ref_pos, ch, s.skin)) <= 1.0
+        assert _touching(pos, ch) <= _table_pairs(c, ch.n)
+        d = np.array(pos - c.ref_pos)
+        d[:, 0] = np.asarray(wrap_x(jnp.asarray(d[:, 0]), ch.lx))
+        shift = 0.5 * (d[mob].max(0) + d[mob].min(0))
+        seen["beyond_shift"] += np.sqrt(((d[mob] - shift) ** 2).sum(1)).max() / (0.5 * s.skin) > 1.0
+        seen["chunks"] += 1
+
+    advance(sim, 12, on_chunk=check)
+    assert seen["chunks"] == 12 and seen["beyond_shift"] >= 3, seen
