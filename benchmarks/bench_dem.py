@@ -20,6 +20,8 @@ over the block), the grain-grain pair forces, the base forces and the rest of th
 (integration, gravity, sums), each timed in its own jitted loop. --hlo-dump DIR dumps the
 optimised HLO of the jitted chunk (XLA_FLAGS=--xla_dump_to=DIR) and prints its op counts
 (fusions, gathers, scatters, while loops); --hlo-count prints those counts of a dump already made.
+--state PKL (repeatable) also times a campaign stage's end state as it was pickled (its batch,
+tables and block length: what the campaigns run), after min(--warmup, 7000) steps.
 --devices 2 runs on two host devices (one per core, one XLA thread each) and spreads the batch
 case over them by member (``granular_jax.dem.runs.new_sim``): the figure for a whole 2-core CPU;
 then it checks that the spread batch runs its members bit for bit as one device does.
@@ -147,6 +149,23 @@ def devices_check(n_dev, dtype, chunks=3, out=print):
     out(f"devices_check_max_abs_diff: {diff:.3g} ({n_dev} devices against one, {chunks} chunks, 0 = bit for bit)")
     if diff != 0.0:
         raise SystemExit("devices check: the spread batch differs from the one-device batch")
+
+
+def state_case(path, steps, warmup, out=print):
+    """Particle-steps/s of a campaign stage's end state (its own batch, capacities and block
+    length: the campaigns' case), after ``warmup`` steps on from it."""
+    import pickle
+
+    import numpy as np
+
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    from _stages import restore
+
+    with open(path, "rb") as f:
+        sim = restore(pickle.load(f)[0])
+    n = int(np.sum(np.asarray(sim.chute.inv_mass) > 0))
+    label = "campaign_" + os.path.basename(path).removesuffix(".pkl")
+    return timed(sim, n, label, steps=steps, warmup=warmup, out=out)
 
 
 def steps_done(sim):
@@ -325,6 +344,9 @@ def main(argv=None):
     ap.add_argument("--split", action="store_true", help="per-step split of each single case")
     ap.add_argument("--hlo-dump", default=None, help="dump the optimised HLO into DIR and print op counts")
     ap.add_argument("--hlo-count", default=None, help="print op counts of a dumped module (file or dir) and exit")
+    ap.add_argument("--state", action="append", default=[], metavar="PKL",
+                    help="also time a committed campaign stage state (benchmarks/_stages.py pickle, e.g. "
+                         "docs/dem_fig3/state/h40_100_float32_s24.pkl), labelled campaign_<name>; repeatable")
     ap.add_argument("--devices", type=int, default=1, help="host devices (CPU: one per core, one XLA thread each); "
                     "the batch case is spread over them by member and labelled _<n>dev")
     a = ap.parse_args(argv)
@@ -370,6 +392,8 @@ def main(argv=None):
         for name, h, lx in sizes:
             single(h, lx, dtype, f"{name}_{dt_name}")
     batch(8, 20, 20, jnp.float32, "batch8x400_f32" + (f"_{a.devices}dev" if a.devices > 1 else ""))
+    for path in a.state:
+        state_case(path, a.steps, min(a.warmup, 7000), emit)
     if a.devices > 1:
         devices_check(a.devices, jnp.float32, out=emit)
     if a.schedule_study:
