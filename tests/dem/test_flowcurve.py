@@ -88,9 +88,9 @@ def test_flow_until_balanced_window_is_steady_measures(campaign):
     _, _, _, kept = campaign
     _, top, theta = kept[6.0]
 
-    def fresh():  # chunks of 5 blocks: several snapshots in the 0.015 s window at this stiffness (dt 2.5e-5 s)
+    def fresh(angle=theta):  # chunks of 5 blocks: several snapshots in the 0.015 s window (dt 2.5e-5 s)
         sim = dataclasses.replace(top, series={}, blocks_per_chunk=5)
-        return restart(sim, stack_members([Protocol.constant(theta)] * 2))
+        return restart(sim, stack_members([Protocol.constant(angle)] * 2))
 
     def mean_u(sim):  # mass-weighted mean downslope velocity of the mobile grains [internal]
         m = np.where(np.asarray(sim.chute.inv_mass) > 0, np.asarray(sim.chute.radius) ** 3, 0.0)
@@ -109,14 +109,15 @@ def test_flow_until_balanced_window_is_steady_measures(campaign):
         assert res["mu_minus_tan"][i] == pytest.approx(bulk(pr)["mu"] - tan, abs=1e-12)
     assert np.all(np.isfinite(res["mu_minus_tan_se"])) and np.all(res["mu_minus_tan_se"] > 0)
     rec = []
-    whole = flow_until_balanced(fresh(), 0.04, window_s=0.04, momentum_tol=1e-12, u_flow=0.0,
+    # tilted on to 40 deg (tan 40 = 0.84, far above any mu of the layer), so that it accelerates
+    # whatever the 30 deg state was (its mean velocity after 0.06 s from rest ranged 0.05-0.7
+    # sqrt(g d) over rebuild schedules and members: this 6 x 6 d layer unjams at a random time)
+    steep = 40.0
+    whole = flow_until_balanced(fresh(steep), 0.04, window_s=0.04, momentum_tol=1e-12, u_flow=0.0,
                                 on_chunk=lambda sim, ser: rec.append((sim.time_s / sim.units.time, mean_u(sim))))
     t, u = np.array([r[0] for r in rec]), np.array([r[1] for r in rec])
-    slope = np.polyfit(t, u, 1)[0] / np.cos(np.deg2rad(theta))
-    # a measurable acceleration (its sign and size depend on the realisation: this 6 x 6 d layer
-    # unjams at a random time after its start from rest, so after 0.06 s at 30 deg its mean
-    # velocity was 0.05-0.7 sqrt(g d) over codes and members, dU/dt / (g cos theta) -0.04 to +0.14)
-    assert np.all(np.abs(slope) > 0.01)
+    slope = np.polyfit(t, u, 1)[0] / np.cos(np.deg2rad(steep))
+    assert np.all(slope > 0.05)  # a layer at 40 deg accelerates
     np.testing.assert_allclose(whole["accel_over_g_cos"], slope, rtol=1e-6)
     easy = flow_until_balanced(fresh(), 0.2, window_s=0.03, measure_s=0.03, momentum_tol=10.0, steady_tol=10.0,
                                u_flow=0.0)  # chunks of about 0.01 s here
@@ -187,8 +188,10 @@ def test_local_bulk_bins(campaign):
     assert np.all(z >= 2.0 - 1e-9)  # 2 d above the base
     assert all(b["z_over_d"] <= hs[b["run"]] - 2.0 + 1e-9 for b in local)  # 2 d below the surface
     assert np.all(np.array([b["phi"] for b in local]) >= 0.3)
-    # the 30 deg layer accelerates from rest over its 0.06 s: its bulk friction is positive and below
-    # tan(30 deg) on average (one bin of a few grains over 0.06 s is noise: -0.03 to 0.72 measured)
+    # the sign of mu bin by bin is checked on the shipped table (test_shipped_table_mu_rises_with_I:
+    # long enough to carry it); one bin of a few grains over these 0.06 s is noise (-0.03 to 0.72
+    # measured). Here: the 30 deg layer, accelerating from rest, has a positive bulk friction
+    # below tan(30 deg) on average (the momentum balance of an accelerating layer)
     assert 0.0 < np.mean(mu) < np.tan(np.deg2rad(30.0))
 
 
