@@ -25,6 +25,7 @@ Conventions (2D, x-z plane, rotation omega about +y):
 from __future__ import annotations
 
 import jax.numpy as jnp
+from jax import lax
 
 
 def contact_forces(dx, dz, dux, duz, w_sum, r_sum, m_eff, shear, valid, law):
@@ -44,16 +45,17 @@ def contact_forces(dx, dz, dux, duz, w_sum, r_sum, m_eff, shear, valid, law):
     nz = dz / r
     vn = dux * nx + duz * nz
     vt = (dux * nz - duz * nx) - w_sum
-    fn = law.k_n * delta - law.gamma_n * m_eff * vn
+    fn = jnp.where(touch, law.k_n * delta - law.gamma_n * m_eff * vn, 0.0)
+    # materialised once (XLA on CPU has no multi-output fusion: each of ft, s, fx, fz would
+    # recompute the chain); ft = clip(ft_trial) and the sliding test ft != ft_trial are exact
+    fn = lax.optimization_barrier(fn)
     s = jnp.where(touch, shear + vt * law.dt, 0.0)
     damp_t = law.gamma_t * m_eff * vt
     ft_trial = law.k_t * s + damp_t
     fmax = law.mu_p * jnp.abs(fn)
-    sliding = touch & (jnp.abs(ft_trial) > fmax)
-    ft = jnp.where(sliding, jnp.sign(ft_trial) * fmax, ft_trial)
+    ft = jnp.where(touch, jnp.clip(ft_trial, -fmax, fmax), 0.0)
+    sliding = touch & (ft != ft_trial)
     s = jnp.where(sliding, (ft - damp_t) / law.k_t, s)
-    fn = jnp.where(touch, fn, 0.0)
-    ft = jnp.where(touch, ft, 0.0)
     fx = -fn * nx + ft * nz
     fz = -fn * nz - ft * nx
     return fx, fz, ft, s, touch, sliding

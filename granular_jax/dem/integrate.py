@@ -73,7 +73,7 @@ def grain_forces(pos, vel, omega, contacts: Contacts, chute: Chute, law: Law):
     rev = contacts.rev
 
     def partner(f):  # (W, N) per owner slot -> the partner's (W, N) share via the reverse table
-        return jnp.concatenate([f.reshape(-1), jnp.zeros((1,), f.dtype)])[rev]
+        return jnp.take(f.reshape(-1), rev, mode="fill", fill_value=0)  # rev = W N: no partner
 
     fxs = jnp.sum(fx, axis=0) - jnp.sum(partner(fx), axis=0)
     fzs = jnp.sum(fz, axis=0) - jnp.sum(partner(fz), axis=0)
@@ -98,9 +98,9 @@ def base_forces(pos, vel, omega, contacts: Contacts, chute: Chute, law: Law):
     return bx, bz, bt, bshear, bslide
 
 
-def forces(pos, vel, omega, contacts: Contacts, chute: Chute, law: Law, gvec):
+def forces(pos, vel, omega, contacts: Contacts, chute: Chute, law: Law, gvec, count=True, n_before=None):
     """Total force (N, 2), torque (N,), new history (W, N) (half table), (P,) and number of
-    sliding contacts."""
+    sliding contacts: counted when ``count`` (a bool, may be traced), else ``n_before``."""
     rad = chute.radius
     fxs, fzs, fts, shear, slide = grain_forces(pos, vel, omega, contacts, chute, law)
     bx, bz, bt, bshear, bslide = base_forces(pos, vel, omega, contacts, chute, law)
@@ -115,7 +115,12 @@ def forces(pos, vel, omega, contacts: Contacts, chute: Chute, law: Law, gvec):
     f = jnp.stack([fxs + mass * gvec[0], fzs + mass * gvec[1]], axis=1)
     f = jnp.where(mob[:, None], f, 0.0)
     torque = jnp.where(mob, rad * fts, 0.0)
-    n_slide = (jnp.sum(slide) + jnp.sum(bslide)).astype(jnp.int32)
+
+    def n_at_limit():
+        return jnp.sum(slide, dtype=jnp.int32) + jnp.sum(bslide, dtype=jnp.int32)
+
+    # the count costs 5 % of a step: a block records only its last step's (lax.cond, not batched)
+    n_slide = n_at_limit() if count is True else lax.cond(count, n_at_limit, lambda: n_before)
     return f, torque, shear, bshear, n_slide
 
 
@@ -135,20 +140,23 @@ def initial_state(pos, vel, omega, contacts: Contacts, chute: Chute, law: Law, p
     return State(pos, vel, omega, f, t, contacts, stepa, ns)
 
 
-def verlet_step(state: State, chute: Chute, law: Law, protocol, time_unit) -> State:
-    """One velocity-Verlet step (see module docstring)."""
+def verlet_step(state: State, chute: Chute, law: Law, protocol, time_unit, count=True) -> State:
+    """One velocity-Verlet step (see module docstring); n_sliding is counted when ``count``
+    (a bool, may be traced) and carried over otherwise."""
     dt = law.dt
     im = chute.inv_mass[:, None]
     vh = state.vel + 0.5 * dt * state.force * im
     wh = state.omega + 0.5 * dt * state.torque * chute.inv_inertia
     p = state.pos + dt * vh
-    pos = jnp.stack([jnp.mod(p[:, 0], chute.lx), p[:, 1]], axis=1)
+    x = p[:, 0]  # wrapped once into [0, lx) (a step moves far less than lx): jnp.mod's fmod is a
+    x = jnp.where(x < 0, x + chute.lx, jnp.where(x >= chute.lx, x - chute.lx, x))  # serial libm call
+    pos = jnp.stack([x, p[:, 1]], axis=1)
     step = state.step + 1
     g = gravity_vector(_theta(protocol, step, law, time_unit), pos.dtype)
     # materialised once: fused into the force kernel's gathers, the half-step updates would be
     # recomputed for every slot of every field (measured: +120 us a step at N = 4000)
     pos, vh, wh = lax.optimization_barrier((pos, vh, wh))
-    f, t, shear, bshear, ns = forces(pos, vh, wh, state.contacts, chute, law, g)
+    f, t, shear, bshear, ns = forces(pos, vh, wh, state.contacts, chute, law, g, count, state.n_sliding)
     vel = vh + 0.5 * dt * f * im
     omega = wh + 0.5 * dt * t * chute.inv_inertia
     contacts = eqx.tree_at(lambda c: (c.hshear, c.bshear), state.contacts, (shear, bshear))
@@ -222,8 +230,8 @@ def run_blocks(state: State, chute: Chute, law: Law, protocol, time_unit, observ
     ``block_steps`` may be traced (a ``fori_loop`` bound): the jitted versions below take it
     as a dynamic argument, so halving it after a stale block does not recompile.
     """
-    def step_fixed(st, _):
-        return verlet_step(st, chute, law, protocol, time_unit), None
+    def step_fixed(st, i):
+        return verlet_step(st, chute, law, protocol, time_unit, i == block_steps - 1), None
 
     def step_cond(st, _):
         need = motion_ratio(st.pos, st.contacts.ref_pos, chute, skin) > 1.0

@@ -2,13 +2,17 @@
 share through the reverse table) against the full-table formulation it replaced (kept here as
 the reference), on a settled packing sheared at 24 deg; and the half tables' bookkeeping."""
 
+from functools import partial
+
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from jax import lax
 
 from granular_jax.dem.contact import contact_forces
-from granular_jax.dem.integrate import forces, gravity_vector, motion_ratio
+from granular_jax.dem.integrate import _rebuild_state, forces, gravity_vector, motion_ratio, run_blocks, verlet_step
 from granular_jax.dem.io import load_sim
 from granular_jax.dem.neighbors import allocate, capacities
 from granular_jax.dem.runs import advance
@@ -85,6 +89,29 @@ def test_half_kernel_matches_the_full_table(sheared):
     np.testing.assert_allclose(np.asarray(_full_layout(c, s1)), np.asarray(s0), rtol=0, atol=1e-12 * sscale)
     np.testing.assert_array_equal(np.asarray(b1), np.asarray(b0))
     assert int(n1) == int(n0)
+
+
+def test_block_counts_the_sliding_contacts_of_its_last_step(sheared):
+    """run_blocks counts contacts at the Coulomb limit only in a block's last step (lax.cond):
+    the count equals that of stepping with the count on every step, the dynamics are
+    the same to rounding (the two programs fuse the spring update differently: 1 ulp), and the
+    count is made afresh (the state came in with -1)."""
+    sim = sheared
+    st = eqx.tree_at(lambda s: s.n_sliding, sim.state, jnp.asarray(-1, jnp.int32))
+    ch, law, prot, tu = sim.chute, sim.law, sim.protocol, sim.units.time
+    steps = 7
+    a, _, _ = jax.jit(partial(run_blocks, observe=lambda s, c: s.step, n_blocks=1, skin=SKIN),
+                      static_argnames="time_unit")(st, ch, law, prot, tu, block_steps=steps)
+
+    def every_step(s):
+        s = _rebuild_state(s, ch, SKIN)
+        return lax.fori_loop(0, steps, lambda i, q: verlet_step(q, ch, law, prot, tu), s)
+
+    b = jax.jit(every_step)(st)
+    assert int(b.n_sliding) > 0
+    assert int(a.n_sliding) == int(b.n_sliding)
+    for x, y in ((a.pos, b.pos), (a.vel, b.vel), (a.omega, b.omega), (a.contacts.hshear, b.contacts.hshear)):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=0, atol=1e-14 * float(jnp.max(jnp.abs(y))))
 
 
 def test_half_tables_hold_each_near_pair_once(sheared):
