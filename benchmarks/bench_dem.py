@@ -256,7 +256,7 @@ def step_split(sim, n_mobile, label, reps=400):
         return c, nudge(pos, f[:, 0], f[:, 1]), acc
 
     def k_step(s):
-        return ig.verlet_step(s, ch, law, sim.protocol, tu)
+        return ig.verlet_step(s, ch, law, sim.protocol, tu, jnp.asarray(False))  # counted once a block
 
     t_reb = _loop_time(k_rebuild, (st.contacts, st.pos), max(4, reps // 20)) / sim.block_steps
     zero = jnp.zeros(st.pos.shape[:1], st.pos.dtype)

@@ -51,6 +51,49 @@ def gravity_vector(theta, dtype):
     return jnp.stack([jnp.sin(theta), -jnp.cos(theta)]).astype(dtype)
 
 
+def _flat_offsets(axis_size, idx_batched, idx, m):
+    """(idx (B, ...), offsets b m broadcastable to it) for a batch of B arrays of length m."""
+    if not idx_batched:
+        idx = jnp.broadcast_to(idx, (axis_size,) + idx.shape)
+    return idx, (jnp.arange(axis_size, dtype=idx.dtype) * m).reshape((axis_size,) + (1,) * (idx.ndim - 1))
+
+
+@jax.custom_batching.custom_vmap
+def take_rows(x, idx):
+    """x[idx] for x (M,) and an int array idx (out-of-range clamped, as numpy indexing in JAX).
+
+    Under vmap: one gather from the flattened (B M,) batch at idx + b M: XLA's batched gather
+    (operand batching dims) measured 1.8x slower per element on CPU. (custom_vmap: no reverse
+    mode autodiff; the DEM is not differentiated.)"""
+    return x[idx]
+
+
+@take_rows.def_vmap
+def _take_rows_vmap(axis_size, in_batched, x, idx):
+    if not in_batched[0]:
+        return x[idx], True
+    m = x.shape[1]
+    idx, off = _flat_offsets(axis_size, in_batched[1], idx, m)
+    return x.reshape(-1)[jnp.clip(idx, 0, m - 1) + off], True
+
+
+@jax.custom_batching.custom_vmap
+def take_or_zero(x, idx):
+    """x[idx] for x (M,), 0 where idx is out of [0, M) (jnp.take mode "fill"); batched as
+    :func:`take_rows`."""
+    return jnp.take(x, idx, mode="fill", fill_value=0)
+
+
+@take_or_zero.def_vmap
+def _take_or_zero_vmap(axis_size, in_batched, x, idx):
+    if not in_batched[0]:
+        return jnp.take(x, idx, mode="fill", fill_value=0), True
+    m = x.shape[1]
+    idx, off = _flat_offsets(axis_size, in_batched[1], idx, m)
+    flat = jnp.where((idx >= 0) & (idx < m), idx + off, axis_size * m)
+    return jnp.take(x.reshape(-1), flat, mode="fill", fill_value=0), True
+
+
 def grain_forces(pos, vel, omega, contacts: Contacts, chute: Chute, law: Law):
     """Grain-grain part: per-grain sums (fx, fz, ft) (N,), new history (W, N) of the half
     table, sliding mask (W, N).
@@ -63,17 +106,17 @@ def grain_forces(pos, vel, omega, contacts: Contacts, chute: Chute, law: Law):
     rad = chute.radius
     h = contacts.hidx
     valid = h < n
-    dx = wrap_x(pos[:, 0][h] - pos[None, :, 0], chute.lx)
-    dz = pos[:, 1][h] - pos[None, :, 1]
-    dux = vel[:, 0][h] - vel[None, :, 0]
-    duz = vel[:, 1][h] - vel[None, :, 1]
-    w_sum = (rad * omega)[None, :] + contacts.hr_j * omega[h]
+    dx = wrap_x(take_rows(pos[:, 0], h) - pos[None, :, 0], chute.lx)
+    dz = take_rows(pos[:, 1], h) - pos[None, :, 1]
+    dux = take_rows(vel[:, 0], h) - vel[None, :, 0]
+    duz = take_rows(vel[:, 1], h) - vel[None, :, 1]
+    w_sum = (rad * omega)[None, :] + contacts.hr_j * take_rows(omega, h)
     fx, fz, ft, shear, _, slide = contact_forces(dx, dz, dux, duz, w_sum, contacts.hr_sum, contacts.hm_eff,
                                                  contacts.hshear, valid, law)
     rev = contacts.rev
 
     def partner(f):  # (W, N) per owner slot -> the partner's (W, N) share via the reverse table
-        return jnp.take(f.reshape(-1), rev, mode="fill", fill_value=0)  # rev = W N: no partner
+        return take_or_zero(f.reshape(-1), rev)  # rev = W N: no partner
 
     fxs = jnp.sum(fx, axis=0) - jnp.sum(partner(fx), axis=0)
     fzs = jnp.sum(fz, axis=0) - jnp.sum(partner(fz), axis=0)

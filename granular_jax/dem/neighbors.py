@@ -241,10 +241,15 @@ def _half_need_jit(chute, idx, pos, skin):
     return half_tables(chute, idx, pos, skin, 1)[3]
 
 
-def _assemble(chute: Chute, nbrs, full_shear, pos, skin, width, bi, bk, bshear, overflow, base_need, half_need):
-    """Contacts of half width ``width`` from a fresh jax-md table and its history in the full layout."""
+def _assemble(chute: Chute, nbrs, old_idx, old_shear, pos, skin, width, bi, bk, bshear, overflow, base_need,
+              half_need):
+    """Contacts of half width ``width`` from a fresh jax-md table, the springs carried by pair
+    from an old full-layout table (old_idx, old_shear: (N, K_old); None: no history)."""
     hidx, rev, full_slot, need = half_tables(chute, nbrs.idx, pos, skin, width)
-    hshear = match_dense(nbrs.idx, full_shear, hidx.T).T
+    if old_idx is None:
+        hshear = jnp.zeros(hidx.shape, pos.dtype)
+    else:  # straight onto the half rows: (N, K_old, W) comparisons, not (N, K_old, K) then (N, K, W)
+        hshear = match_dense(old_idx, old_shear, hidx.T).T
     r_sum, m_eff, r_j = slot_constants(chute, nbrs.idx)
     hr_sum, hm_eff, hr_j = (a.T for a in slot_constants(chute, hidx.T))
     return Contacts(nbrs, r_sum, m_eff, r_j, hidx, hshear, hr_sum, hm_eff, hr_j, rev, full_slot, bi, bk, bshear,
@@ -323,13 +328,12 @@ def slot_constants(chute: Chute, idx):
 def rebuild(contacts: Contacts, pos, chute: Chute, skin: float) -> Contacts:
     """Rebuild both tables at ``pos`` keeping capacities, carry history by pair (jit-able)."""
     nbrs = _jax_md(contacts.nbrs.update, pos)
-    shear = match_dense(contacts.nbrs.idx, contacts.shear, nbrs.idx)
     bi, bk, count = base_candidates(pos, chute, skin, contacts.bi.shape[0])
     bshear = match_sparse(contacts.bi, contacts.bk, contacts.bshear, bi, bk, chute.n)
     overflow = contacts.overflow | (nbrs.did_buffer_overflow != 0) | (count > contacts.bi.shape[0])
     need = jnp.maximum(contacts.base_need, count.astype(jnp.int32))
-    return _assemble(chute, nbrs, shear, pos, skin, contacts.hidx.shape[-2], bi, bk, bshear, overflow, need,
-                     contacts.half_need)
+    return _assemble(chute, nbrs, contacts.nbrs.idx, contacts.shear, pos, skin, contacts.hidx.shape[-2], bi, bk,
+                     bshear, overflow, need, contacts.half_need)
 
 
 _CELL_FNS: dict = {}
@@ -384,14 +388,14 @@ def allocate(pos, chute: Chute, skin: float, capacity_multiplier: float = 1.25, 
         nbrs = _jax_md(template.update, p_)
         bi, bk, cnt = base_candidates(p_, ch, skin, p)
         if old_c is None:
-            shear = jnp.zeros(nbrs.idx.shape, dtype)
+            old_idx = old_shear = None
             bshear = jnp.zeros(bi.shape, dtype)
         else:
             old_idx = old_c.nbrs.idx if isinstance(old_c, Contacts) else old_c.idx
-            shear = match_dense(old_idx, old_c.shear, nbrs.idx)
+            old_shear = old_c.shear
             bshear = match_sparse(old_c.bi, old_c.bk, old_c.bshear, bi, bk, ch.n)
         ovf = (nbrs.did_buffer_overflow != 0) | (cnt > p)
-        return _assemble(ch, nbrs, shear, p_, skin, w, bi, bk, bshear, ovf, cnt.astype(jnp.int32),
+        return _assemble(ch, nbrs, old_idx, old_shear, p_, skin, w, bi, bk, bshear, ovf, cnt.astype(jnp.int32),
                          jnp.zeros((), jnp.int32))
 
     # jitted (one compile per shape, not hundreds of eager op compiles); the template's

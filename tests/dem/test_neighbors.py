@@ -111,13 +111,16 @@ def test_flowing_layer_keeps_every_contact_with_the_driver_schedule(small_packin
     """Real dynamics: the settled layer flowing at 30 deg under the driver's block schedule
     (blocks sized by the motion bound). At the end of every chunk (its last block's tables, the
     positions block_steps after their rebuild) every touching pair is in the tables, including
-    chunks whose motion the common-shift bound alone would call stale."""
+    chunks whose motion the common-shift bound alone would call stale. Chunks of 4 blocks, so
+    that 60 of the 240 blocks are checked (which blocks outgrow the common shift depends on
+    the trajectory, chaotic at the rounding level)."""
     from granular_jax.dem.integrate import motion_ratio
     from granular_jax.dem.runs import advance
     from granular_jax.dem.system import wrap_x
     from granular_jax.protocol import Protocol
 
     sim = load_sim(small_packing[0], protocol=Protocol.constant(30.0))[0]
+    sim.blocks_per_chunk = 4
     mob = np.asarray(sim.chute.inv_mass) > 0
     seen = dict(chunks=0, beyond_shift=0)
 
@@ -131,5 +134,5 @@ def test_flowing_layer_keeps_every_contact_with_the_driver_schedule(small_packin
         seen["beyond_shift"] += np.sqrt(((d[mob] - shift) ** 2).sum(1)).max() / (0.5 * s.skin) > 1.0
         seen["chunks"] += 1
 
-    advance(sim, 12, on_chunk=check)
-    assert seen["chunks"] == 12 and seen["beyond_shift"] >= 3, seen
+    advance(sim, 60, on_chunk=check)
+    assert seen["chunks"] == 60 and seen["beyond_shift"] >= 3, seen
