@@ -20,6 +20,9 @@ over the block), the grain-grain pair forces, the base forces and the rest of th
 (integration, gravity, sums), each timed in its own jitted loop. --hlo-dump DIR dumps the
 optimised HLO of the jitted chunk (XLA_FLAGS=--xla_dump_to=DIR) and prints its op counts
 (fusions, gathers, scatters, while loops); --hlo-count prints those counts of a dump already made.
+--profile (with --split) times each compiled operation of one step (XLA's thunks, through the
+JAX profiler) and prints the costliest as `profile_<label>_<op>_us` (names as in the HLO dump:
+`--hlo-dump` shows what each fusion computes).
 --state PKL (repeatable) also times a campaign stage's end state as it was pickled (its batch,
 tables and block length: what the campaigns run), after min(--warmup, 7000) steps.
 --devices 2 runs on two host devices (one per core, one XLA thread each) and spreads the batch
@@ -211,7 +214,35 @@ def _loop_time(fn, carry, reps):
     return best / reps
 
 
-def step_split(sim, n_mobile, label, reps=400):
+def step_profile(fn, carry, label, reps=200, top=15):
+    """The ``top`` costliest compiled operations of ``carry = fn(carry)`` (µs per call), from a
+    JAX profiler trace of a jitted loop of ``reps`` calls (needs
+    XLA_FLAGS=--xla_cpu_enable_xprof_traceme=true, set by --profile)."""
+    import collections
+    import glob
+    import tempfile
+
+    from jax import lax
+    from jax._src.lib import _profile_data
+
+    run = jax.jit(lambda c, n: lax.fori_loop(0, n, lambda i, x: fn(x), c))
+    jax.block_until_ready(run(carry, 2))
+    with tempfile.TemporaryDirectory() as d:
+        jax.profiler.start_trace(d)
+        jax.block_until_ready(run(carry, reps))
+        jax.profiler.stop_trace()
+        data = _profile_data.ProfileData.from_file(glob.glob(f"{d}/**/*.xplane.pb", recursive=True)[0])
+    tot = collections.Counter()
+    for plane in data.planes:
+        for line in plane.lines:
+            for ev in line.events:
+                if not ev.name.startswith(("Thunk", "while", "$", "Pjit", "Common")):
+                    tot[ev.name] += ev.duration_ns
+    for name, t in tot.most_common(top):
+        print(f"profile_{label}_{name}_us: {t / 1e3 / reps:.2f}")
+
+
+def step_split(sim, n_mobile, label, reps=400, profile=False):
     """Per-step split of one (single-system) chunk step: neighbour rebuild (amortised over
     block_steps), grain-grain pair forces, base forces, and the rest (integration, gravity,
     sums); printed as `key: value` lines in microseconds per step."""
@@ -274,6 +305,8 @@ def step_split(sim, n_mobile, label, reps=400):
         print(f"split_{label}_{key}_us: {1e6 * val:.1f}")
     print(f"split_{label}_block_steps: {sim.block_steps}")
     print(f"split_{label}_particle_steps_per_s: {n_mobile / tot:.4g}", flush=True)
+    if profile:
+        step_profile(k_step, st, label)
 
 
 _OPS = ("fusion", "gather", "scatter", "while", "sort", "dynamic-slice", "dynamic-update-slice", "reduce",
@@ -342,6 +375,7 @@ def main(argv=None):
     ap.add_argument("--skin", type=float, default=0.3, help="neighbour skin [d]")
     ap.add_argument("--u-top", type=float, default=0.76, help="surface velocity of the imposed profile [m/s]")
     ap.add_argument("--split", action="store_true", help="per-step split of each single case")
+    ap.add_argument("--profile", action="store_true", help="with --split: the costliest operations of a step")
     ap.add_argument("--hlo-dump", default=None, help="dump the optimised HLO into DIR and print op counts")
     ap.add_argument("--hlo-count", default=None, help="print op counts of a dumped module (file or dir) and exit")
     ap.add_argument("--state", action="append", default=[], metavar="PKL",
@@ -359,6 +393,8 @@ def main(argv=None):
         # prepended: XLA stops parsing XLA_FLAGS at a token without "--"
         os.environ["XLA_FLAGS"] = (f"--xla_dump_to={a.hlo_dump} --xla_dump_hlo_module_re=.*run_blocks.* "
                                    + os.environ.get("XLA_FLAGS", "")).strip()
+    if a.profile:  # per-thunk trace events (read when the backend starts)
+        os.environ["XLA_FLAGS"] = ("--xla_cpu_enable_xprof_traceme=true " + os.environ.get("XLA_FLAGS", "")).strip()
     if a.devices > 1:  # before the backend starts (appended: XLA stops parsing at the token without "--")
         os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false "
                                    "intra_op_parallelism_threads=1").strip()
@@ -378,7 +414,7 @@ def main(argv=None):
         sim, n = single_sim(h, lx, dtype, schedule=schedule, **kw)
         rate = timed(sim, n, label, steps=a.steps, warmup=a.warmup, out=emit)
         if a.split and schedule == "fixed":
-            step_split(sim, n, label)
+            step_split(sim, n, label, profile=a.profile)
         return rate
 
     def batch(b, h, lx, dtype, label, schedule="fixed"):
