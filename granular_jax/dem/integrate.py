@@ -60,7 +60,8 @@ def _flat_offsets(axis_size, idx_batched, idx, m):
 
 @jax.custom_batching.custom_vmap
 def take_rows(x, idx):
-    """x[idx] for x (M,) and an int array idx (out-of-range clamped, as numpy indexing in JAX).
+    """x[idx] for x (M,) and an int array idx (as JAX indexing: negative from the end, then
+    out-of-range clamped).
 
     Under vmap: one gather from the flattened (B M,) batch at idx + b M: XLA's batched gather
     (operand batching dims) measured 1.8x slower per element on CPU. (custom_vmap: no reverse
@@ -74,13 +75,14 @@ def _take_rows_vmap(axis_size, in_batched, x, idx):
         return x[idx], True
     m = x.shape[1]
     idx, off = _flat_offsets(axis_size, in_batched[1], idx, m)
-    return x.reshape(-1)[jnp.clip(idx, 0, m - 1) + off], True
+    idx = jnp.clip(jnp.where(idx < 0, idx + m, idx), 0, m - 1)
+    return x.reshape(-1)[idx + off], True
 
 
 @jax.custom_batching.custom_vmap
 def take_or_zero(x, idx):
-    """x[idx] for x (M,), 0 where idx is out of [0, M) (jnp.take mode "fill"); batched as
-    :func:`take_rows`."""
+    """x[idx] for x (M,), 0 where idx is out of [-M, M) (jnp.take mode "fill": negative from
+    the end); batched as :func:`take_rows`."""
     return jnp.take(x, idx, mode="fill", fill_value=0)
 
 
@@ -90,6 +92,7 @@ def _take_or_zero_vmap(axis_size, in_batched, x, idx):
         return jnp.take(x, idx, mode="fill", fill_value=0), True
     m = x.shape[1]
     idx, off = _flat_offsets(axis_size, in_batched[1], idx, m)
+    idx = jnp.where(idx < 0, idx + m, idx)
     flat = jnp.where((idx >= 0) & (idx < m), idx + off, axis_size * m)
     return jnp.take(x.reshape(-1), flat, mode="fill", fill_value=0), True
 
