@@ -51,50 +51,41 @@ def gravity_vector(theta, dtype):
     return jnp.stack([jnp.sin(theta), -jnp.cos(theta)]).astype(dtype)
 
 
-def _flat_offsets(axis_size, idx_batched, idx, m):
-    """(idx (B, ...), offsets b m broadcastable to it) for a batch of B arrays of length m."""
-    if not idx_batched:
+def _flat_take(axis_size, in_batched, x, idx, fill):
+    """vmap rule of :func:`take_rows` (fill None: clamp) and :func:`take_or_zero` (fill 0): one
+    gather from the flattened (B M,) batch at idx + b M (XLA's batched gather, with operand
+    batching dims, measured 1.8x slower per element on CPU). Negative indices count from the
+    end, as in JAX indexing."""
+    if not in_batched[0]:
+        return (x[idx] if fill is None else jnp.take(x, idx, mode="fill", fill_value=fill)), True
+    m = x.shape[1]
+    if not in_batched[1]:
         idx = jnp.broadcast_to(idx, (axis_size,) + idx.shape)
-    return idx, (jnp.arange(axis_size, dtype=idx.dtype) * m).reshape((axis_size,) + (1,) * (idx.ndim - 1))
+    off = (jnp.arange(axis_size, dtype=idx.dtype) * m).reshape((axis_size,) + (1,) * (idx.ndim - 1))
+    idx = jnp.where(idx < 0, idx + m, idx)
+    if fill is None:
+        return x.reshape(-1)[jnp.clip(idx, 0, m - 1) + off], True
+    flat = jnp.where((idx >= 0) & (idx < m), idx + off, axis_size * m)
+    return jnp.take(x.reshape(-1), flat, mode="fill", fill_value=fill), True
 
 
 @jax.custom_batching.custom_vmap
 def take_rows(x, idx):
     """x[idx] for x (M,) and an int array idx (as JAX indexing: negative from the end, then
-    out-of-range clamped).
-
-    Under vmap: one gather from the flattened (B M,) batch at idx + b M: XLA's batched gather
-    (operand batching dims) measured 1.8x slower per element on CPU. (custom_vmap: no reverse
-    mode autodiff; the DEM is not differentiated.)"""
+    out-of-range clamped); under vmap one flat gather (:func:`_flat_take`; custom_vmap: no
+    reverse-mode autodiff, the DEM is not differentiated)."""
     return x[idx]
-
-
-@take_rows.def_vmap
-def _take_rows_vmap(axis_size, in_batched, x, idx):
-    if not in_batched[0]:
-        return x[idx], True
-    m = x.shape[1]
-    idx, off = _flat_offsets(axis_size, in_batched[1], idx, m)
-    idx = jnp.clip(jnp.where(idx < 0, idx + m, idx), 0, m - 1)
-    return x.reshape(-1)[idx + off], True
 
 
 @jax.custom_batching.custom_vmap
 def take_or_zero(x, idx):
-    """x[idx] for x (M,), 0 where idx is out of [-M, M) (jnp.take mode "fill": negative from
-    the end); batched as :func:`take_rows`."""
+    """x[idx] for x (M,), 0 where idx is out of [-M, M) (jnp.take mode "fill"); batched as
+    :func:`take_rows`."""
     return jnp.take(x, idx, mode="fill", fill_value=0)
 
 
-@take_or_zero.def_vmap
-def _take_or_zero_vmap(axis_size, in_batched, x, idx):
-    if not in_batched[0]:
-        return jnp.take(x, idx, mode="fill", fill_value=0), True
-    m = x.shape[1]
-    idx, off = _flat_offsets(axis_size, in_batched[1], idx, m)
-    idx = jnp.where(idx < 0, idx + m, idx)
-    flat = jnp.where((idx >= 0) & (idx < m), idx + off, axis_size * m)
-    return jnp.take(x.reshape(-1), flat, mode="fill", fill_value=0), True
+take_rows.def_vmap(partial(_flat_take, fill=None))
+take_or_zero.def_vmap(partial(_flat_take, fill=0))
 
 
 def grain_forces(pos, vel, omega, contacts: Contacts, chute: Chute, law: Law):
