@@ -44,6 +44,13 @@ KINDS = ("start", "stop", "steady")
 FIELDS = ("theta0", "theta_dot", "u_threshold", "is_stop", "hold")  # the leaves of a Protocol
 
 
+def _rad(deg):
+    """deg -> rad as a strongly typed float array: a Python float would give a weakly typed one,
+    and a jitted chunk given a start or stop protocol after a constant one (the same shapes)
+    would be traced and compiled again (about 10 s a DEM program on this VM)."""
+    return jnp.deg2rad(jnp.asarray(deg, dtype=float))
+
+
 class Protocol(eqx.Module):
     """theta(t) and a detection threshold (all leaves traced, so batches vmap).
 
@@ -68,7 +75,7 @@ class Protocol(eqx.Module):
         u_t = check_positive("u_t", u_t, "m/s")
         theta0_deg = check_range("theta0", theta0_deg, -90.0, 90.0, "deg")
         u = jnp.asarray(u_t, dtype=float)
-        return cls(theta0=jnp.deg2rad(theta0_deg), theta_dot=jnp.deg2rad(rate_deg_s), u_threshold=u,
+        return cls(theta0=_rad(theta0_deg), theta_dot=_rad(rate_deg_s), u_threshold=u,
                    is_stop=jnp.zeros_like(u), hold=jnp.full_like(u, float(bool(hold))))
 
     @classmethod
@@ -79,14 +86,14 @@ class Protocol(eqx.Module):
         u_stop = check_nonnegative("u_stop", u_stop, "m/s")
         theta0_deg = check_range("theta0", theta0_deg, -90.0, 90.0, "deg")
         u = jnp.asarray(u_stop, dtype=float)
-        return cls(theta0=jnp.deg2rad(theta0_deg), theta_dot=-jnp.deg2rad(rate_deg_s), u_threshold=u,
+        return cls(theta0=_rad(theta0_deg), theta_dot=-_rad(rate_deg_s), u_threshold=u,
                    is_stop=jnp.ones_like(u), hold=jnp.zeros_like(u))
 
     @classmethod
     def constant(cls, theta_deg) -> Protocol:
         """A fixed angle (steady runs, preparation stages): theta_dot = 0, never detected."""
         theta_deg = check_range("angle", theta_deg, -90.0, 90.0, "deg")
-        th = jnp.deg2rad(jnp.asarray(theta_deg, dtype=float))
+        th = _rad(theta_deg)
         return cls(theta0=th, theta_dot=jnp.zeros_like(th), u_threshold=jnp.full_like(th, jnp.inf),
                    is_stop=jnp.zeros_like(th), hold=jnp.zeros_like(th))
 

@@ -77,3 +77,18 @@ def test_at_start_holds_the_initial_angle():
     p = Protocol.stop(5.0, 7e-4, 25.0).at_start()
     np.testing.assert_allclose(np.rad2deg(np.asarray(p.theta(np.array([0.0, 3.0])))), [25.0, 25.0], rtol=1e-12)
     assert p.columns()["protocol"] == "steady" and not bool(p.detected(-1.0))
+
+
+def test_every_kind_has_the_same_leaf_types_so_a_stage_change_does_not_retrace():
+    """A jitted DEM chunk is keyed on its inputs' dtypes and weak types: start and stop
+    protocols once had weakly typed angles (from Python floats) where constant ones were
+    strong, so a ramp after a preflow of the same shapes compiled its chunk again."""
+    kinds = (Protocol.start(1.0), Protocol.stop(10.0, STOP_U_DEM), Protocol.constant(24.0),
+             Protocol.make("start", 2.0, 0.1, 8.0, hold=True))
+    sigs = [jax.tree_util.tree_map(lambda a: (a.dtype, a.shape, a.weak_type), p) for p in kinds]
+    assert all(s == sigs[0] for s in sigs[1:]), sigs
+    assert not any(jax.tree_util.tree_leaves(jax.tree_util.tree_map(lambda a: a.weak_type, kinds[0])))
+    f = jax.jit(lambda p: p.theta(0.5))
+    for p in kinds:
+        f(p)
+    assert f._cache_size() == 1  # one trace for all four

@@ -1,0 +1,69 @@
+"""The tests taken out of CI's default run for time, run as they are (pytest --runslow).
+
+CI (``.ci/run``: 2 cores, no GPU) took 953 s at the last landing (559 s two sessions
+before, the same tests: this project's machines got slower; A/B of the old code on the same
+machine gives the same times). About 70 % of the suite is XLA compiling the DEM's programs
+(measured with jax.monitoring, 2026-12-22: 1091 s of 2244 worker-s in-process, the rest of
+the notebooks' and commands' processes likewise), so the six below, which compile most (about
+550 of the suite's 1730 worker-s), are marked ``slow`` and run here instead, unchanged (the
+debias notebook's content is also test_debias.py's; the DEM notebook's is pour, steady and
+ramps, tested in tests/dem):
+
+    python benchmarks/slow_tests.py            # these six, two workers
+    python benchmarks/slow_tests.py --all      # every slow test of the suite (long)
+
+Prints ``key: value`` lines: one per test (passed / failed / skipped) and the totals;
+exit status that of pytest.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+import time
+import xml.etree.ElementTree as ET
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+OUT_OF_CI = (
+    "tests/dem/test_dynamics.py::test_stop_angle_does_not_depend_on_the_preflow_once_steady",
+    "tests/dem/test_dynamics.py::test_overflow_reallocates_and_redoes_the_chunk",
+    "tests/dem/test_dem_cli.py::test_sigkill_and_resume_gives_the_same_final_state",
+    "tests/dem/test_flowcurve.py::test_start_stop_angles",
+    "tests/test_notebook_02.py::test_notebook_02_runs_small",
+    "tests/test_notebook_04.py::test_notebook_04_runs",
+)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--all", action="store_true", help="every test marked slow, not only the six out of CI")
+    ap.add_argument("--workers", type=int, default=2, help="pytest-xdist workers (default 2)")
+    a = ap.parse_args(argv)
+    if a.workers < 1:
+        print("slow_tests: error: --workers must be >= 1", file=sys.stderr)
+        return 2
+    report = os.path.join(ROOT, ".pytest_cache", "slow_tests.xml")
+    os.makedirs(os.path.dirname(report), exist_ok=True)
+    sel = ["tests", "-m", "slow"] if a.all else list(OUT_OF_CI)
+    cmd = [sys.executable, "-m", "pytest", "-q", "--runslow", "-n", str(a.workers), f"--junitxml={report}", *sel]
+    t0 = time.time()
+    rc = subprocess.call(cmd, cwd=ROOT, stdout=subprocess.DEVNULL)
+    wall = time.time() - t0
+    counts = {"passed": 0, "failed": 0, "skipped": 0}
+    for case in ET.parse(report).getroot().iter("testcase"):
+        status = ("failed" if case.find("failure") is not None or case.find("error") is not None
+                  else "skipped" if case.find("skipped") is not None else "passed")
+        counts[status] += 1
+        name = f"{case.get('classname', '').replace('.', '/')}.py::{case.get('name')}"
+        print(f"{name}: {status} ({float(case.get('time', 0)):.1f} s)")
+    for k, v in counts.items():
+        print(f"{k}: {v}")
+    print(f"wall_s: {wall:.0f}")
+    return rc
+
+
+if __name__ == "__main__":
+    sys.exit(main())
