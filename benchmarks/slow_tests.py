@@ -4,8 +4,8 @@ CI (``.ci/run``: 2 cores, no GPU) took 953 s at the last landing (559 s two sess
 before, the same tests: this project's machines got slower; A/B of the old code on the same
 machine gives the same times). About 70 % of the suite is XLA compiling the DEM's programs
 (measured with jax.monitoring, 2026-12-22: 1091 s of 2244 worker-s in-process, the rest of
-the notebooks' and commands' processes likewise), so the six below, which compile most (about
-550 of the suite's 1730 worker-s), are marked ``slow`` and run here instead, unchanged (the
+the notebooks' and commands' processes likewise), so the six that compile most (about
+550 of the suite's 1730 worker-s) are marked ``out_of_ci`` and run here instead, unchanged (the
 debias notebook's content is also test_debias.py's; the DEM notebook's is pour, steady and
 ramps, tested in tests/dem):
 
@@ -27,19 +27,11 @@ import xml.etree.ElementTree as ET
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
-OUT_OF_CI = (
-    "tests/dem/test_dynamics.py::test_stop_angle_does_not_depend_on_the_preflow_once_steady",
-    "tests/dem/test_dynamics.py::test_overflow_reallocates_and_redoes_the_chunk",
-    "tests/dem/test_dem_cli.py::test_sigkill_and_resume_gives_the_same_final_state",
-    "tests/dem/test_flowcurve.py::test_start_stop_angles",
-    "tests/test_notebook_02.py::test_notebook_02_runs_small",
-    "tests/test_notebook_04.py::test_notebook_04_runs",
-)
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--all", action="store_true", help="every test marked slow, not only the six out of CI")
+    ap.add_argument("--all", action="store_true", help="every slow test too, not only the six out of CI")
     ap.add_argument("--workers", type=int, default=2, help="pytest-xdist workers (default 2)")
     a = ap.parse_args(argv)
     if a.workers < 1:
@@ -47,8 +39,8 @@ def main(argv=None) -> int:
         return 2
     report = os.path.join(ROOT, ".pytest_cache", "slow_tests.xml")
     os.makedirs(os.path.dirname(report), exist_ok=True)
-    sel = ["tests", "-m", "slow"] if a.all else list(OUT_OF_CI)
-    cmd = [sys.executable, "-m", "pytest", "-q", "--runslow", "-n", str(a.workers), f"--junitxml={report}", *sel]
+    marks = "slow or out_of_ci" if a.all else "out_of_ci"
+    cmd = [sys.executable, "-m", "pytest", "-q", "--runslow", "-n", str(a.workers), f"--junitxml={report}", "-m", marks]
     t0 = time.time()
     rc = subprocess.call(cmd, cwd=ROOT, stdout=subprocess.DEVNULL)
     wall = time.time() - t0

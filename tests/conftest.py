@@ -35,5 +35,5 @@ def pytest_collection_modifyitems(config, items):
         return
     skip = pytest.mark.skip(reason="slow: run with --runslow (the same case runs in benchmarks/)")
     for item in items:
-        if "slow" in item.keywords:
+        if "slow" in item.keywords or "out_of_ci" in item.keywords:
             item.add_marker(skip)

@@ -62,7 +62,7 @@ def _checkpoint_step(ck):
         return -1
 
 
-@pytest.mark.slow  # out of CI for time (2026-12-22): benchmarks/slow_tests.py runs it
+@pytest.mark.out_of_ci
 def test_sigkill_and_resume_gives_the_same_final_state(small_packing, tmp_path):
     """The interrupted run (a subprocess, a checkpoint after every chunk) is killed once a
     checkpoint lies in the steady window (the second half of 0.06 s), and resumed in a new

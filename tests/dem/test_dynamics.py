@@ -122,7 +122,7 @@ def test_history_continuous_across_forced_rebuilds(small_packing):
                                atol=1e-9 * np.abs(np.asarray(b.state.force)).max())
 
 
-@pytest.mark.slow  # out of CI for time (2026-12-22): benchmarks/slow_tests.py runs it
+@pytest.mark.out_of_ci
 def test_overflow_reallocates_and_redoes_the_chunk():
     """Pouring: the loose lattice has few neighbours, the deposit many. A table sized to the
     lattice (multiplier 1.0) overflows and is reallocated; the trajectory equals that of a
@@ -251,7 +251,7 @@ STOP_TOL_DEG = 3.5  # |theta_stop(steady pre-flow) - theta_stop(pre-flow forced 
 START_U_RTOL = 0.15  # the ramps start from the same measured steady u_top
 
 
-@pytest.mark.slow  # out of CI for time (2026-12-22): benchmarks/slow_tests.py runs it
+@pytest.mark.out_of_ci
 def test_stop_angle_does_not_depend_on_the_preflow_once_steady():
     """``dem run --protocol stop`` flows at its start angle until the steadiness test passes
     (drift of u_top between the halves of the trailing 1 s < 5 %, the default window), then ramps. Two runs

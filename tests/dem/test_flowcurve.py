@@ -232,7 +232,7 @@ def test_roundtrip_and_calibrate(campaign, tmp_path):
     assert c["mu_s"] > 0 and c["beta"] > 0 and c["data"]["local_bins_used"] >= 2
 
 
-@pytest.mark.slow  # out of CI for time (2026-12-22): benchmarks/slow_tests.py runs it
+@pytest.mark.out_of_ci
 def test_start_stop_angles(campaign, tmp_path):
     _, _, _, kept = campaign
     # stop ramps from a measured steady flow at the top angle (30 deg; steady_tol = 1 here, so
