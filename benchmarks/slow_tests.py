@@ -1,15 +1,20 @@
 """The tests taken out of CI's default run for time, run as they are (pytest --runslow).
 
-CI (``.ci/run``: 2 cores, no GPU) took 953 s at the last landing (559 s two sessions
+CI (``.ci/run``: 2 cores, no GPU) took 953 s at session 12's landing (559 s two sessions
 before, the same tests: this project's machines got slower; A/B of the old code on the same
 machine gives the same times). About 70 % of the suite is XLA compiling the DEM's programs
 (measured with jax.monitoring, 2026-12-22: 1091 s of 2244 worker-s in-process, the rest of
-the notebooks' and commands' processes likewise), so the six that compile most (about
-550 of the suite's 1730 worker-s) are marked ``out_of_ci`` and run here instead, unchanged (the
-debias notebook's content is also test_debias.py's; the DEM notebook's is pour, steady and
-ramps, tested in tests/dem):
+the notebooks' and commands' processes likewise), so in session 13 the six that compile most
+(about 550 of the suite's 1730 worker-s) were marked ``out_of_ci`` (CI then took 732 s), and
+in session 14 seven more (about 330 worker-s on this VM): the debias command's full fit (its
+error paths stay in CI), the noisy debias recovery (the noiseless one stays), the flowing
+layer's contacts under the driver's schedule (the fresh-table and affine-bound checks stay),
+flow_until_balanced's window and resume tests (the flow-curve campaign's own tests stay), and
+the continuum and calibration notebooks (their content is test_continuum.py's, test_sweep.py's
+and test_calibrate.py's). They run here instead, unchanged (the debias notebook's content is
+also test_debias.py's; the DEM notebook's is pour, steady and ramps, tested in tests/dem):
 
-    python benchmarks/slow_tests.py            # these six, two workers
+    python benchmarks/slow_tests.py            # these thirteen, two workers
     python benchmarks/slow_tests.py --all      # every slow test of the suite (long)
 
 Prints ``key: value`` lines: one per test (passed / failed / skipped) and the totals;
@@ -31,7 +36,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--all", action="store_true", help="every slow test too, not only the six out of CI")
+    ap.add_argument("--all", action="store_true", help="every slow test too, not only the thirteen out of CI")
     ap.add_argument("--workers", type=int, default=2, help="pytest-xdist workers (default 2)")
     a = ap.parse_args(argv)
     if a.workers < 1:

@@ -115,6 +115,7 @@ def test_calibrate_bad_input(tmp_path, capsys, case, message):
     assert not (tmp_path / "cal").exists()
 
 
+@pytest.mark.out_of_ci
 def test_debias_cli(tmp_path, capsys):
     out = tmp_path / "deb"
     # the figure (extra solves for the curves) is exercised by the notebook test

@@ -51,6 +51,7 @@ def test_noiseless_recovery_within_one_percent(data):
     assert np.all(res.rows["bias_deg"][~stop] > 0) and np.all(res.rows["bias_deg"][stop] < 0)
 
 
+@pytest.mark.out_of_ci
 def test_noisy_recovery_within_two_stderr(data):
     rng = np.random.default_rng(1)
     noisy = dict(data, theta_deg=data["theta_deg"] + 0.2 * rng.normal(size=data["theta_deg"].size),

@@ -96,7 +96,7 @@ def _advance_copy(path, n_chunks, **kw):
         sim.state = sim.state.__class__(sim.state.pos, sim.state.vel, sim.state.omega, sim.state.force,
                                         sim.state.torque, c, sim.state.step, sim.state.n_sliding)
     for k, v in kw.items():
-        if k in ("block_steps", "blocks_per_chunk"):
+        if k in ("block_steps", "blocks_per_chunk", "max_block_steps"):
             setattr(sim, k, v)
     if "capacity" in kw:
         c, _ = allocate(sim.state.pos, sim.chute, sim.skin, old=sim.state.contacts, min_capacity=kw["capacity"],
@@ -109,10 +109,12 @@ def _advance_copy(path, n_chunks, **kw):
 
 def test_history_continuous_across_forced_rebuilds(small_packing):
     """The settled layer at 8 deg is held by sticking contacts (springs loaded). Rebuilding
-    the tables every step must give the same trajectory as rebuilding every 400 steps."""
+    the tables every step (400 rebuilds) must give the same trajectory as rebuilding every
+    20 steps. Both run 20-block chunks, the packing's: the chunk compiled for it is reused."""
     path, _ = small_packing
-    a = _advance_copy(path, 1, block_steps=1, blocks_per_chunk=400)
-    b = _advance_copy(path, 1, block_steps=400, blocks_per_chunk=1)
+    a = _advance_copy(path, 20, block_steps=1, max_block_steps=1)
+    b = _advance_copy(path, 1, block_steps=20)
+    assert int(a.state.step) == int(b.state.step) == 400 and a.blocks_per_chunk == b.blocks_per_chunk == 20
     sa, sb = np.asarray(a.state.contacts.shear), np.asarray(b.state.contacts.shear)
     assert np.abs(sb).max() > 0  # springs are loaded
     # same pairs in the same slots (same positions, same capacity) -> same springs

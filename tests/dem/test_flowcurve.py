@@ -74,6 +74,7 @@ def test_momentum_balance_column(campaign):
     assert "steady_momentum" in cols
 
 
+@pytest.mark.out_of_ci
 def test_flow_until_balanced_window_is_steady_measures(campaign):
     """flow_until_balanced's trailing window is the measurement steady_measure makes over the
     same window of the same run (the same state gives the same trajectory): the same profiles
@@ -125,6 +126,7 @@ def test_flow_until_balanced_window_is_steady_measures(campaign):
     assert easy["flowed_s"] >= easy["passed_s"] + 0.03 * (1 - 1e-9)
     assert easy["window_s"][1] - easy["window_s"][0] == pytest.approx(0.03)
 
+@pytest.mark.out_of_ci
 def test_flow_until_balanced_resumes_where_it_stood(campaign):
     """A run until steady cut off after a chunk and resumed from a copy of its sim and carry
     (what a checkpoint keeps) ends as the uninterrupted run: before the test passes, at the very

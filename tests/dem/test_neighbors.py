@@ -4,6 +4,7 @@ tables built at the reference positions; and it catches motions that break them.
 
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from granular_jax.dem.integrate import motion_ratio
 from granular_jax.dem.io import load_sim
@@ -107,6 +108,7 @@ def test_affine_shear_bound_is_exact_and_holds_every_contact(small_packing):
     assert accepted_far >= 3
 
 
+@pytest.mark.out_of_ci
 def test_flowing_layer_keeps_every_contact_with_the_driver_schedule(small_packing):
     """Real dynamics: the settled layer flowing at 30 deg under the driver's block schedule
     (blocks sized by the motion bound). At the end of every chunk (its last block's tables, the
@@ -136,3 +138,22 @@ def test_flowing_layer_keeps_every_contact_with_the_driver_schedule(small_packin
 
     advance(sim, 60, on_chunk=check)
     assert seen["chunks"] == 60 and seen["beyond_shift"] >= 3, seen
+
+
+def test_packings_of_one_size_law_share_the_tables_functions(small_packing):
+    """The cutoff is 2 R_max + skin with R_max rounded up to 0.05 d, so two seeds (largest grains
+    0.5996 and 0.5948 d) get the very same jax-md functions, hence the same compiled chunks; and a
+    loaded packing keeps the capacities it was saved with (the shapes of the run that made it)."""
+    from granular_jax.dem.io import read_npz
+    from granular_jax.dem.neighbors import capacities, grain_cutoff
+    from granular_jax.dem.prepare import build_chute
+
+    fns, rmax = [], []
+    for seed in (0, 1000):
+        chute, pos = build_chute(8, 8, seed)
+        rmax.append(float(jnp.max(chute.radius[chute.n_base:])))
+        assert grain_cutoff(chute, SKIN) == 2 * 0.6 + SKIN
+        fns.append(allocate(pos, chute, SKIN)[1])
+    assert rmax[0] != rmax[1] and fns[0] is fns[1]
+    sim = load_sim(small_packing[0])[0]
+    assert capacities(sim.state.contacts) == tuple(read_npz(small_packing[0])[1]["capacities"])
