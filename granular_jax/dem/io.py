@@ -115,10 +115,10 @@ def _law_from_meta(meta: dict, stiffness_scale=None, dt_over_tcol=None) -> Law:
 def load_sim(path: str, *, dtype=jnp.float64, protocol=None, stiffness_scale=None, dt_over_tcol=None,
              exact: bool = False):
     """A Sim from a packing or checkpoint. exact=True restores capacities, forces and the
-    step counter bit for bit (resume); otherwise the tables are sized to hold the packing, at
-    least at the capacities it was saved with (so that runs from one packing, and the run
-    that made it, have the same shapes: one compiled chunk), and the step counter starts at 0.
-    Returns (sim, meta, arrays)."""
+    step counter bit for bit (resume); otherwise the tables get the capacities the packing
+    was saved with when they hold it, else are sized to it and at least those (so that runs
+    from one packing, and the run that made it, have the same shapes: one compiled chunk),
+    and the step counter starts at 0. Returns (sim, meta, arrays)."""
     a, meta = read_npz(path)
     units = Units.of(Material(**meta["material"]))
     law = _law_from_meta(meta, stiffness_scale, dt_over_tcol).astype(dtype)
@@ -129,7 +129,7 @@ def load_sim(path: str, *, dtype=jnp.float64, protocol=None, stiffness_scale=Non
     kw = dict(skin=meta["skin"], block_steps=meta["block_steps"], blocks_per_chunk=meta["blocks_per_chunk"],
               max_block_steps=meta.get("max_block_steps", MAX_BLOCK_STEPS), history=hist)
     if "capacities" in meta:
-        kw.update(min_capacity=tuple(meta["capacities"]))
+        kw.update(min_capacity=tuple(meta["capacities"]), fit_capacity=not exact)
     if exact:
         kw.update(exact_capacity=True, force=a["force"],
                   torque=a["torque"], n_sliding=a["n_sliding"], step=int(a["step"]))

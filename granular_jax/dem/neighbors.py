@@ -338,14 +338,17 @@ _BUILD_FNS: dict = {}
 
 
 def allocate(pos, chute: Chute, skin: float, capacity_multiplier: float = 1.25, old: Contacts | None = None,
-             min_capacity: tuple[int, ...] | None = None, exact: bool = False, check: bool = True):
+             min_capacity: tuple[int, ...] | None = None, exact: bool = False, check: bool = True,
+             fit: bool = False):
     """Allocate tables for ``pos`` (N, 2) or a batch (B, N, 2) (Python, not jit-able).
 
     Capacities: the max over the batch of the occupancy found now, times capacity_multiplier
     (the half width W: what the fullest row needs now), and at least
     ``min_capacity`` = (K, P, cell capacity, W) when given (used to resume exactly; a 3-tuple,
-    from before W was a capacity, leaves W to the need). History is carried over from ``old``
-    by pair matching.
+    from before W was a capacity, leaves W to the need). ``fit``: min_capacity as they are
+    when they hold ``pos`` (no table overflows), else as above (a packing loaded with the
+    capacities of the run that made it: the same shapes, its compiled chunk). History is
+    carried over from ``old`` by pair matching.
     Returns (contacts, fns): fns are the jax-md functions (static).
     """
     batched = pos.ndim == 3
@@ -353,6 +356,46 @@ def allocate(pos, chute: Chute, skin: float, capacity_multiplier: float = 1.25, 
     cb = chute if batched else jax.tree_util.tree_map(lambda a: a[None], chute)
     r_cut = grain_cutoff(float(jnp.max(cb.radius[:, chute.n_base:])), skin)
     fns = grain_neighbor_fns(chute.lx, chute.lz, chute.n_base, r_cut, capacity_multiplier)
+    first = _jax_md(fns.allocate, posb[0])
+    # jax-md makes a new cell-list closure per allocation; reuse one so that shapes, not
+    # function identities, decide when a jitted chunk is retraced.
+    cl_fn = _CELL_FNS.setdefault(id(fns), first.cell_list_fn)
+    dtype = pos.dtype
+
+    def make(k, p, c, w):
+        template = dataclasses.replace(first, max_occupancy=int(k), cell_list_capacity=int(c), cell_list_fn=cl_fn)
+
+        def build(p_, ch, old_c):
+            nbrs = _jax_md(template.update, p_)
+            bi, bk, cnt = base_candidates(p_, ch, skin, p)
+            if old_c is None:
+                old_idx = old_shear = None
+                bshear = jnp.zeros(bi.shape, dtype)
+            else:
+                old_idx = old_c.nbrs.idx if isinstance(old_c, Contacts) else old_c.idx
+                old_shear = old_c.shear
+                bshear = match_sparse(old_c.bi, old_c.bk, old_c.bshear, bi, bk, ch.n)
+            ovf = (nbrs.did_buffer_overflow != 0) | (cnt > p)
+            return _assemble(ch, nbrs, old_idx, old_shear, p_, skin, w, bi, bk, bshear, ovf, cnt.astype(jnp.int32),
+                             jnp.zeros((), jnp.int32))
+
+        # jitted (one compile per shape, not hundreds of eager op compiles); the template's
+        # static fields (capacities, cell-list function) are closed over, cached by key
+        key = (id(fns), int(k), int(c), int(p), int(w), float(skin), batched, old is None,
+               None if old is None else type(old).__name__)
+        run = _BUILD_FNS.get(key)
+        if run is None:
+            if batched:
+                run = jax.jit(jax.vmap(lambda p_, ch: build(p_, ch, None)) if old is None else jax.vmap(build))
+            else:
+                run = jax.jit((lambda p_, ch: build(p_, ch, None)) if old is None else build)
+            _BUILD_FNS[key] = run
+        return run(pos, chute) if old is None else run(pos, chute, old)
+
+    if fit and min_capacity is not None and len(min_capacity) == 4:
+        out = make(*(int(x) for x in min_capacity))
+        if not bool(jnp.any(out.overflow)):
+            return out, fns
     occ, cells, bcount, half = [], [], [], []
     for b in range(posb.shape[0]):
         nb_ = _jax_md(fns.allocate, posb[b])
@@ -374,39 +417,7 @@ def allocate(pos, chute: Chute, skin: float, capacity_multiplier: float = 1.25, 
         if exact:  # resume: the very shapes of the checkpoint (so sums run in the same order)
             k, p, c, w = mk, mp, mc, mw
     k = min(k, chute.n - 1)
-    first = _jax_md(fns.allocate, posb[0])
-    # jax-md makes a new cell-list closure per allocation; reuse one so that shapes, not
-    # function identities, decide when a jitted chunk is retraced.
-    cl_fn = _CELL_FNS.setdefault(id(fns), first.cell_list_fn)
-    template = dataclasses.replace(first, max_occupancy=int(k), cell_list_capacity=int(c), cell_list_fn=cl_fn)
-    dtype = pos.dtype
-
-    def build(p_, ch, old_c):
-        nbrs = _jax_md(template.update, p_)
-        bi, bk, cnt = base_candidates(p_, ch, skin, p)
-        if old_c is None:
-            old_idx = old_shear = None
-            bshear = jnp.zeros(bi.shape, dtype)
-        else:
-            old_idx = old_c.nbrs.idx if isinstance(old_c, Contacts) else old_c.idx
-            old_shear = old_c.shear
-            bshear = match_sparse(old_c.bi, old_c.bk, old_c.bshear, bi, bk, ch.n)
-        ovf = (nbrs.did_buffer_overflow != 0) | (cnt > p)
-        return _assemble(ch, nbrs, old_idx, old_shear, p_, skin, w, bi, bk, bshear, ovf, cnt.astype(jnp.int32),
-                         jnp.zeros((), jnp.int32))
-
-    # jitted (one compile per shape, not hundreds of eager op compiles); the template's
-    # static fields (capacities, cell-list function) are closed over, cached by key
-    key = (id(fns), int(k), int(c), int(p), int(w), float(skin), batched, old is None,
-           None if old is None else type(old).__name__)
-    run = _BUILD_FNS.get(key)
-    if run is None:
-        if batched:
-            run = jax.jit(jax.vmap(lambda p_, ch: build(p_, ch, None)) if old is None else jax.vmap(build))
-        else:
-            run = jax.jit((lambda p_, ch: build(p_, ch, None)) if old is None else build)
-        _BUILD_FNS[key] = run
-    out = run(pos, chute) if old is None else run(pos, chute, old)
+    out = make(k, p, c, w)
     if check and bool(jnp.any(out.overflow)):
         raise RuntimeError("neighbour list allocation overflowed: this is a bug (capacities "
                            f"K={k}, cell={c}, W={w})")

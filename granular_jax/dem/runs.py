@@ -122,8 +122,8 @@ class Sim:
 
 def new_sim(pos, vel, omega, chute: Chute, law: Law, protocol: Protocol, units: Units, *, skin=0.3,
             block_steps=50, blocks_per_chunk=20, schedule="fixed", history=None, step=0,
-            max_block_steps=MAX_BLOCK_STEPS, min_capacity=None, exact_capacity=False, force=None, torque=None,
-            n_sliding=None) -> Sim:
+            max_block_steps=MAX_BLOCK_STEPS, min_capacity=None, exact_capacity=False, fit_capacity=False,
+            force=None, torque=None, n_sliding=None) -> Sim:
     """Allocate the tables and evaluate forces. history: an old Contacts to carry springs
     from (pair-matched). force/torque/n_sliding: restore exactly (checkpoints).
 
@@ -137,7 +137,8 @@ def new_sim(pos, vel, omega, chute: Chute, law: Law, protocol: Protocol, units: 
     if batched:
         pos, vel, omega, chute, law, protocol, history = over_devices(
             (pos, vel, omega, chute, law, protocol, history), pos.shape[0])
-    contacts, _ = allocate(pos, chute, skin, old=history, min_capacity=min_capacity, exact=exact_capacity)
+    contacts, _ = allocate(pos, chute, skin, old=history, min_capacity=min_capacity, exact=exact_capacity,
+                           fit=fit_capacity)
     tu = units.time
     stp = jnp.asarray(step, jnp.int32)
     if batched:

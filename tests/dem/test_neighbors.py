@@ -143,7 +143,8 @@ def test_flowing_layer_keeps_every_contact_with_the_driver_schedule(small_packin
 def test_packings_of_one_size_law_share_the_tables_functions(small_packing):
     """The cutoff is 2 R_max + skin with R_max rounded up to 0.05 d, so two seeds (largest grains
     0.5996 and 0.5948 d) get the very same jax-md functions, hence the same compiled chunks; and a
-    loaded packing keeps the capacities it was saved with (the shapes of the run that made it)."""
+    loaded packing keeps the capacities it was saved with (the shapes of the run that made it)
+    when they hold it."""
     from granular_jax.dem.io import read_npz
     from granular_jax.dem.neighbors import capacities, grain_cutoff
     from granular_jax.dem.prepare import build_chute
@@ -157,3 +158,7 @@ def test_packings_of_one_size_law_share_the_tables_functions(small_packing):
     assert rmax[0] != rmax[1] and fns[0] is fns[1]
     sim = load_sim(small_packing[0])[0]
     assert capacities(sim.state.contacts) == tuple(read_npz(small_packing[0])[1]["capacities"])
+    # capacities that do not hold the layer are not kept: sized as without them
+    c, _ = allocate(pos, chute, SKIN, min_capacity=(1, 1, 1, 1), fit=True)
+    ref, _ = allocate(pos, chute, SKIN, min_capacity=(1, 1, 1, 1))
+    assert not bool(c.overflow) and capacities(c) == capacities(ref) and capacities(c)[0] > 1
