@@ -6,15 +6,16 @@ machine gives the same times). About 70 % of the suite is XLA compiling the DEM'
 (measured with jax.monitoring, 2026-12-22: 1091 s of 2244 worker-s in-process, the rest of
 the notebooks' and commands' processes likewise), so in session 13 the six that compile most
 (about 550 of the suite's 1730 worker-s) were marked ``out_of_ci`` (CI then took 732 s), and
-in session 14 seven more (about 330 worker-s on this VM): the debias command's full fit (its
-error paths stay in CI), the noisy debias recovery (the noiseless one stays), the flowing
+in session 14 eight more (about 360 worker-s on this VM): the debias command's full fit and
+the transient calibration command's (their error paths stay in CI, and the transient
+calibration's API recovery), the noisy debias recovery (the noiseless one stays), the flowing
 layer's contacts under the driver's schedule (the fresh-table and affine-bound checks stay),
 flow_until_balanced's window and resume tests (the flow-curve campaign's own tests stay), and
 the continuum and calibration notebooks (their content is test_continuum.py's, test_sweep.py's
 and test_calibrate.py's). They run here instead, unchanged (the debias notebook's content is
 also test_debias.py's; the DEM notebook's is pour, steady and ramps, tested in tests/dem):
 
-    python benchmarks/slow_tests.py            # these thirteen, two workers
+    python benchmarks/slow_tests.py            # these fourteen, two workers
     python benchmarks/slow_tests.py --all      # every slow test of the suite (long)
 
 Prints ``key: value`` lines: one per test (passed / failed / skipped) and the totals;
@@ -36,7 +37,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--all", action="store_true", help="every slow test too, not only the thirteen out of CI")
+    ap.add_argument("--all", action="store_true", help="every slow test too, not only the fourteen out of CI")
     ap.add_argument("--workers", type=int, default=2, help="pytest-xdist workers (default 2)")
     a = ap.parse_args(argv)
     if a.workers < 1:

@@ -49,6 +49,7 @@ def _write_dem_run(root, prot="start"):
     return str(run / "timeseries.csv")
 
 
+@pytest.mark.out_of_ci
 def test_calibrate_transient_from_dem_run_dirs(tmp_path):
     ts = [_write_dem_run(tmp_path, "start"), _write_dem_run(tmp_path, "stop")]
     out = tmp_path / "cal"
