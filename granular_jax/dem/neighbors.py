@@ -4,10 +4,10 @@ Two tables, both rebuilt together at the start of every block of steps:
 
 - grain-grain: ``jax_md.partition.neighbor_list`` in Dense format, a full table (row i lists
   every mobile j within r_cut = 2 R_max + skin, R_max rounded up (:func:`grain_cutoff`), so
-  forces are row sums: no scatter). The box
-  given to jax-md is periodic in both directions but tall (``Chute.lz``); our metric is
-  periodic in x only, so pairs that the cell list finds across the z wrap are rejected by
-  distance, and the driver asserts that no grain ever gets near z = lz.
+  forces are row sums: no scatter). The box given to jax-md is periodic in both directions
+  but tall (``Chute.lz``); our metric is periodic in x only, so pairs that the cell list finds
+  across the z wrap are rejected by distance, and the driver asserts that no grain ever gets
+  near z = lz.
 - grain-base: the base is fixed and evenly spaced in x (pitch p = lx / n_base), so the base
   grains a mobile grain can touch are found arithmetically; the pairs within reach
   (R_i + R_k + skin) are compacted into a short sparse list (i, k) of static capacity.
@@ -65,9 +65,9 @@ CUTOFF_GRID = 20  # per d: R_max is rounded up to a multiple of 1/CUTOFF_GRID d 
 def grain_cutoff(chute_or_rmax, skin: float) -> float:
     """r_cut = 2 R + skin [d], R the largest mobile radius rounded up to a multiple of 0.05 d
     (1 / ``CUTOFF_GRID``): packings of one size law, whose largest grains differ by seed
-    (0.589-0.5999 d for +-20 %), then share the cutoff, hence the jax-md functions and every compiled chunk
-    (the cutoff is a static field of the neighbour list). A wider cutoff only adds far
-    candidates, which the half table drops (reach R_i + R_j + skin)."""
+    (0.589-0.5999 d for +-20 %), then share the cutoff, hence the jax-md functions and every
+    compiled chunk (the cutoff is a static field of the neighbour list). A wider cutoff only
+    adds far candidates, which the half table drops (reach R_i + R_j + skin)."""
     rmax = float(jnp.max(chute_or_rmax.radius[..., chute_or_rmax.n_base:])) if isinstance(
         chute_or_rmax, Chute) else float(chute_or_rmax)
     rmax = math.ceil(rmax * CUTOFF_GRID - 1e-6) / CUTOFF_GRID

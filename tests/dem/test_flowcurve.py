@@ -126,6 +126,7 @@ def test_flow_until_balanced_window_is_steady_measures(campaign):
     assert easy["flowed_s"] >= easy["passed_s"] + 0.03 * (1 - 1e-9)
     assert easy["window_s"][1] - easy["window_s"][0] == pytest.approx(0.03)
 
+
 @pytest.mark.out_of_ci
 def test_flow_until_balanced_resumes_where_it_stood(campaign):
     """A run until steady cut off after a chunk and resumed from a copy of its sim and carry
