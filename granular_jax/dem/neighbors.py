@@ -398,7 +398,7 @@ def allocate(pos, chute: Chute, skin: float, capacity_multiplier: float = 1.25, 
             return out, fns
     occ, cells, bcount, half = [], [], [], []
     for b in range(posb.shape[0]):
-        nb_ = _jax_md(fns.allocate, posb[b])
+        nb_ = first if b == 0 else _jax_md(fns.allocate, posb[b])
         occ.append(nb_.max_occupancy)
         cells.append(nb_.cell_list_capacity)
         ch = jax.tree_util.tree_map(lambda a, b=b: a[b], cb)
