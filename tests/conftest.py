@@ -31,6 +31,13 @@ def pytest_addoption(parser):
 
 
 def pytest_collection_modifyitems(config, items):
+    # Under xdist (--dist loadgroup, pyproject's addopts) the modules that use the session's small
+    # DEM packing run on one worker, which prepares it (and their module fixtures, and compiles
+    # their programs) once, not once per worker.
+    shared = {item.path for item in items if "small_packing" in getattr(item, "fixturenames", ())}
+    for item in items:
+        if item.path in shared:
+            item.add_marker(pytest.mark.xdist_group("small_packing"))
     if config.getoption("--runslow"):
         return
     skip = pytest.mark.skip(reason="slow: run with --runslow (the same case runs in benchmarks/)")

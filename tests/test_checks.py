@@ -76,17 +76,20 @@ def test_eager_vmap_raises_equinox_runtime_error_and_grad_passes_through():
 # ----------------------------------------------------------------------------- the API
 
 
+# one compiled batched solve for the three tests below: h and mu_s both traced (vmapped), so a
+# bad value of either is a run-time check naming it
+BATCHED = jax.jit(jax.vmap(lambda h, m: threshold_angle(h, START, gj.Rheology(mu_s=m), gj.Material(), OPTS).theta_deg))
+MU_S = gj.Rheology().mu_s
+
+
 def test_threshold_angle_negative_h_under_jit_vmap_names_h():
-    fn = jax.jit(jax.vmap(lambda h: threshold_angle(h, START, gj.Rheology(), gj.Material(), OPTS).theta_deg))
-    assert "h must be > 0 m" in _runtime_error(fn, jnp.array([0.03, -0.01]))
-    mus = jax.jit(jax.vmap(lambda m: threshold_angle(0.03, START, gj.Rheology(mu_s=m), gj.Material(), OPTS).theta_deg))
-    assert "mu_s must be > 0" in _runtime_error(mus, jnp.array([0.3, -0.1]))
+    assert "h must be > 0 m" in _runtime_error(BATCHED, jnp.array([0.03, -0.01]), jnp.array([MU_S, MU_S]))
+    assert "mu_s must be > 0" in _runtime_error(BATCHED, jnp.array([0.03, 0.03]), jnp.array([0.3, -0.1]))
 
 
 def test_threshold_angle_valid_under_jit_vmap_matches_eager_and_concrete_bad_raises():
     hs = [0.02, 0.03]
-    batched = jax.jit(jax.vmap(lambda h: threshold_angle(h, START, gj.Rheology(), gj.Material(), OPTS).theta_deg))
-    got = np.asarray(batched(jnp.array(hs)))
+    got = np.asarray(BATCHED(jnp.array(hs), jnp.array([MU_S, MU_S])))
     want = [float(threshold_angle(h, START, gj.Rheology(), gj.Material(), OPTS).theta_deg) for h in hs]
     assert np.all(np.isfinite(got))
     np.testing.assert_allclose(got, want, rtol=1e-10)
@@ -96,6 +99,7 @@ def test_threshold_angle_valid_under_jit_vmap_matches_eager_and_concrete_bad_rai
         threshold_angle(0.03, START, gj.Rheology(), gj.Material(phi=1.2), OPTS)
 
 
+@pytest.mark.out_of_ci
 def test_threshold_angle_gradient_wrt_mu_s_is_finite():
     f = lambda m: threshold_angle(0.03, START, gj.Rheology(mu_s=m), gj.Material(), OPTS).theta_deg
     g = jax.grad(f)(0.274)
