@@ -14,16 +14,14 @@ flow_until_balanced's window and resume tests (the flow-curve campaign's own tes
 the continuum and calibration notebooks (their content is test_continuum.py's, test_sweep.py's
 and test_calibrate.py's). They run here instead, unchanged (the debias notebook's content is
 also test_debias.py's; the DEM notebook's is pour, steady and ramps, tested in tests/dem).
-Session 14's landing still took 704 s on CI, so in session 15 five more (about 125 worker-s):
+Session 14's landing still took 704 s on CI, so in session 15 four more (48 worker-s on session 15's VM):
 debias's gradient check and its unconstrained-data warning (the threshold angle's gradients stay
 in test_continuum.py, the calibration's in test_calibrate.py, the noiseless debias recovery in
 CI), test_checks.py's finite gradient wrt mu_s through the checks (test_continuum.py's gradient
-test differentiates the same checked solve wrt mu_s, beta and h against finite differences), the
-API pre-flow that never steadies (the same run_protocol path stays in CI through `dem run`,
-test_stop_run_whose_preflow_never_steadies_exits_2_naming_the_limit) and the four-device
-sweep (the two-process sweep, two devices, stays):
+test differentiates the same checked solve wrt mu_s, beta and h against finite differences) and
+the four-device sweep (the two-process sweep, two devices, stays):
 
-    python benchmarks/slow_tests.py            # these nineteen, two workers
+    python benchmarks/slow_tests.py            # these eighteen, two workers
     python benchmarks/slow_tests.py --all      # every slow test of the suite (long)
 
 Prints ``key: value`` lines: one per test (passed / failed / skipped) and the totals;
@@ -44,7 +42,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--all", action="store_true", help="every slow test too, not only the nineteen out of CI")
+    ap.add_argument("--all", action="store_true", help="every slow test too, not only the eighteen out of CI")
     ap.add_argument("--workers", type=int, default=2, help="pytest-xdist workers (default 2)")
     a = ap.parse_args(argv)
     if a.workers < 1:

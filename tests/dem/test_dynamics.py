@@ -237,7 +237,6 @@ def test_steady_profile_at_24_deg_is_bagnold():
     assert f["r2"] > 0.99
 
 
-@pytest.mark.out_of_ci
 def test_preflow_that_does_not_steady_fails_naming_the_limit_and_drift(small_packing):
     """A ramp never starts from an unsteady flow: the settled packing at 8 deg does not flow,
     so the pre-flow hits its limit and raises NotSteadyError naming it and the drift."""
