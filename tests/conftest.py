@@ -30,15 +30,9 @@ def pytest_addoption(parser):
     parser.addoption("--runslow", action="store_true", default=False, help="run tests marked slow")
 
 
-def pytest_configure(config):
-    # `-n N` (pytest-xdist) distributes by test ("load"); group instead, so that the xdist_group
-    # marks below hold (here, not in pyproject's addopts: `--dist` is unknown without xdist)
-    if getattr(config.option, "dist", "no") == "load":
-        config.option.dist = "loadgroup"
-
-
 def pytest_collection_modifyitems(config, items):
-    # Under xdist (--dist loadgroup, set by pytest_configure) the modules that use the session's small
+    # Under xdist (--dist loadgroup, pyproject's addopts: a worker only groups when the option
+    # is on its command line, so not set from a hook here) the modules that use the session's small
     # DEM packing run on one worker, which prepares it (and their module fixtures, and compiles
     # their programs) once, not once per worker.
     shared = {item.path for item in items if "small_packing" in getattr(item, "fixturenames", ())}

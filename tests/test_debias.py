@@ -12,6 +12,9 @@ from granular_jax.debias import angle_term, debias
 from granular_jax.tables import validate_angles
 from granular_jax.sweep import solve_batch
 
+# the tests share the module fixture data: under xdist one worker builds it (pyproject's --dist loadgroup)
+pytestmark = pytest.mark.xdist_group("debias")
+
 OPT = SolverOptions(n_cells=32)
 MAT = Material()
 

@@ -23,6 +23,9 @@ from granular_jax.continuum.open_chute import (
 )
 from granular_jax.rheology import theta_start_qs
 
+# the tests share its module fixtures: under xdist one worker builds it (pyproject's --dist loadgroup)
+pytestmark = pytest.mark.xdist_group("open_chute")
+
 D = Material().d
 U_STOP = 0.005  # m/s
 TS = np.array([5.0, 20.0])  # s: drainage snapshots

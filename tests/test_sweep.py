@@ -11,6 +11,9 @@ import pytest
 
 from granular_jax.sweep import sweep, to_table
 
+# the tests share the module fixture single_device: under xdist one worker builds it (pyproject's --dist loadgroup)
+pytestmark = pytest.mark.xdist_group("sweep")
+
 WORKER = os.path.join(os.path.dirname(__file__), "sweep_worker.py")
 
 

@@ -20,6 +20,9 @@ from granular_jax.dem.settings import Settings
 from granular_jax.io import read_csv
 from granular_jax.tables import LOCAL_COLUMNS, RUNS_COLUMNS, read_local, read_runs
 
+# the tests share the module fixture campaign: under xdist one worker builds it (pyproject's --dist loadgroup)
+pytestmark = pytest.mark.xdist_group("flowcurve")
+
 DATA = pathlib.Path(__file__).resolve().parents[1] / "data" / "flowcurve_small"
 # stages of fixed length: the top angle (30 deg, from rest: the state the momentum tests go on
 # from, still accelerating) 0.06 s, the 4 deg run (from the 30 deg flow) 0.1 s, so that it has
