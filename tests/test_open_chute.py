@@ -23,7 +23,7 @@ from granular_jax.continuum.open_chute import (
 )
 from granular_jax.rheology import theta_start_qs
 
-# the tests share its module fixtures: under xdist one worker builds it (pyproject's --dist loadgroup)
+# the tests share its module fixtures: under xdist one worker builds them (pyproject's --dist loadgroup)
 pytestmark = pytest.mark.xdist_group("open_chute")
 
 D = Material().d
