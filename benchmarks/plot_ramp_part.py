@@ -8,7 +8,9 @@ A stage's part file holds the sim's snapshot and the series recorded so far (u_t
 snapshot's protocol (SI: rad, rad/s, m/s), t = step dt [s]. One line per member (packing) on a log axis, with the
 protocol's threshold. Prints ``key: value`` lines: the simulated time, the angle reached, and
 per member the first angle at which u_top fell below the threshold, the fraction of the
-samples below it since then (an intermittent arrest: > 0 and < 1) and the last u_top [m/s].
+samples below it since then (an intermittent arrest: > 0 and < 1), the last u_top [m/s] and
+the detection angle for each trailing window of ``--windows`` (:func:`granular_jax.protocol.
+first_detection`; the campaigns' is ``DETECT_WINDOW_S`` = 0.01 s), ``none`` where not detected.
 """
 
 from __future__ import annotations
@@ -25,7 +27,15 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("part", help="a stage's .part.pkl")
     ap.add_argument("--out", required=True, help="PNG to write")
+    ap.add_argument("--windows", default="0.01,0.1,1", help="detection windows [s], comma-separated")
     a = ap.parse_args(argv)
+    try:
+        windows = [float(w) for w in a.windows.split(",")]
+        if not all(w > 0 for w in windows):
+            raise ValueError
+    except ValueError:
+        print(f"error: --windows must be positive seconds, comma-separated, got {a.windows!r}", file=sys.stderr)
+        return 2
     if not os.path.isfile(a.part):
         print(f"error: part file {a.part!r} not found", file=sys.stderr)
         return 2
@@ -71,6 +81,12 @@ def main(argv=None) -> int:
         print(f"packing_{j}_first_crossing_deg: {'none' if first is None else f'{theta[first, j]:.3f}'}")
         print(f"packing_{j}_fraction_crossed_since: {0.0 if first is None else float(crossed[first:].mean()):.3f}")
         print(f"packing_{j}_u_top_last_m_s: {u[-1, j]:.4g}")
+    from granular_jax.protocol import first_detection
+
+    for w in windows:
+        first, _ = first_detection(prot, t[:, 0], u, window_s=w)
+        for j in range(m):
+            print(f"packing_{j}_detected_deg_window_{w:g}_s: {'none' if first[j] < 0 else f'{theta[first[j], j]:.3f}'}")
     print(f"wrote: {a.out}")
     return 0
 
