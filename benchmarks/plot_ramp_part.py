@@ -3,14 +3,15 @@
     python benchmarks/plot_ramp_part.py docs/dem_fig3/state/h10_100_float32_stop_0.1.part.pkl \
         --out docs/dem_fig3/stop_0.1_h10_u_top.png
 
-A stage's part file holds the sim's snapshot and the series recorded so far (u_top every block,
-(chunks, blocks, members), in the sim's units); theta(t) = theta0 + theta_dot t from the
-snapshot's protocol (SI: rad, rad/s, m/s), t = step dt [s]. One line per member (packing) on a log axis, with the
-protocol's threshold. Prints ``key: value`` lines: the simulated time, the angle reached, and
-per member the first angle at which u_top fell below the threshold, the fraction of the
-samples below it since then (an intermittent arrest: > 0 and < 1), the last u_top [m/s] and
-the detection angle for each trailing window of ``--windows`` (:func:`granular_jax.protocol.
-first_detection`; the campaigns' is ``DETECT_WINDOW_S`` = 0.01 s), ``none`` where not detected.
+A stage's part file holds the sim's snapshot and the series recorded so far; the sim is
+restored from it (``_stages.restore``) and its series read in SI by
+:func:`granular_jax.dem.runs.series_si`, as the campaign's own detection does. One line per
+member (packing) on a log axis, with the protocol's threshold. Prints ``key: value`` lines: the
+simulated time, the angle reached, and per member the first angle at which u_top crossed the
+threshold, the fraction of the samples past it since then (an intermittent arrest: > 0 and
+< 1), the last u_top [m/s] and the detection angle for each trailing window of ``--windows``
+(:func:`granular_jax.protocol.first_detection`; the campaigns' is ``DETECT_WINDOW_S`` = 0.01 s),
+``none`` where not detected.
 """
 
 from __future__ import annotations
@@ -41,19 +42,22 @@ def main(argv=None) -> int:
         return 2
     with open(a.part, "rb") as f:
         snap, series, *_ = pickle.load(f)
-    if "u_top" not in series or not len(series["u_top"]):
+    if not len(series.get("u_top", ())):
         print(f"error: {a.part!r} has no u_top series", file=sys.stderr)
         return 2
-    units, prot, law = snap["units"], snap["protocol"], snap["law"]
-    m = np.asarray(series["u_top"]).shape[-1] if np.ndim(prot.theta0) else 1
-    u = np.asarray(series["u_top"], float).reshape(-1, m) * units.length / units.time  # m/s
-    step = np.asarray(series["step"]).reshape(-1, m)
-    t = step * np.asarray(law.dt, float).reshape(-1)[:m] * units.time  # s (the protocol is kept in SI)
-    theta0, theta_dot = (np.asarray(x, float).reshape(-1)[:m] for x in (prot.theta0, prot.theta_dot))
-    theta = np.rad2deg(theta0 + theta_dot * t)
-    u_thr = float(np.asarray(prot.u_threshold).reshape(-1)[0])  # m/s
-    stop = bool(np.asarray(prot.is_stop).reshape(-1)[0] > 0.5)
-    rate = abs(float(np.rad2deg(np.asarray(prot.theta_dot).reshape(-1)[0])))
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    from _stages import restore
+
+    from granular_jax.dem.runs import series_si
+    from granular_jax.protocol import first_detection
+
+    sim = restore(snap)
+    sim.series = {k: list(v) for k, v in series.items()}
+    si = series_si(sim)
+    t, theta, u = (si[k] if si[k].ndim == 2 else si[k][:, None] for k in ("t_s", "theta_deg", "u_top_m_s"))
+    m = u.shape[1]
+    cols = sim.protocol.columns()
+    u_thr, stop, rate = cols["u_t_m_s"], cols["protocol"] == "stop", cols["rate_deg_s"]
 
     import matplotlib
     matplotlib.use("Agg")
@@ -81,10 +85,8 @@ def main(argv=None) -> int:
         print(f"packing_{j}_first_crossing_deg: {'none' if first is None else f'{theta[first, j]:.3f}'}")
         print(f"packing_{j}_fraction_crossed_since: {0.0 if first is None else float(crossed[first:].mean()):.3f}")
         print(f"packing_{j}_u_top_last_m_s: {u[-1, j]:.4g}")
-    from granular_jax.protocol import first_detection
-
     for w in windows:
-        first, _ = first_detection(prot, t[:, 0], u, window_s=w)
+        first, _ = first_detection(sim.protocol, t[:, 0], u, window_s=w)
         for j in range(m):
             print(f"packing_{j}_detected_deg_window_{w:g}_s: {'none' if first[j] < 0 else f'{theta[first[j], j]:.3f}'}")
     print(f"wrote: {a.out}")

@@ -79,12 +79,12 @@ def figure3(ds, path, dem=None):
         ax.set_xlim(0, hmax)
         ax.grid(alpha=0.3)
     # panel a's entries, and DEM markers that only another panel has (e.g. a stop-only rate)
-    handles = dict(zip(*reversed(axes[0].get_legend_handles_labels())))
-    for ax in axes[1:]:
+    entries = {}  # label -> handle
+    for i, ax in enumerate(axes):
         for hnd, lab in zip(*ax.get_legend_handles_labels()):
-            if lab.startswith("DEM "):
-                handles.setdefault(lab, hnd)
-    axes[0].legend(list(handles.values()), list(handles), fontsize=8, loc="best")
+            if i == 0 or lab.startswith("DEM "):
+                entries.setdefault(lab, hnd)
+    axes[0].legend(list(entries.values()), list(entries), fontsize=8, loc="best")
     fig.text(0.01, -0.04, r"$\blacktriangle$ $h_c$ of eq 9 with $\dot\theta$ in rad/s;  $\triangle$ $h_c$ with "
              r"$\dot\theta$ entered in deg/s (the paper's Fig. 3 reading). Markers beyond the axis are omitted.",
              fontsize=8)
