@@ -7,6 +7,8 @@ common fit at each).
 
     python benchmarks/dem_calibration.py --out docs/dem_calibration --h 10,20 --packings 2 --lx 40 --float32
     python benchmarks/dem_calibration.py --out docs/dem_calibration --tables   # tables and fits only
+    python benchmarks/dem_calibration.py --tables --out docs/dem_calibration/combined \
+        --stages docs/dem_calibration:10,20 docs/dem_calibration/window1:30,40   # ladders of two campaigns
 
 Per thickness h the ladder starts from the steady flow at 24 deg of the Fig. 3 campaign
 (``--from-state``, default docs/dem_fig3/state: its ``s24`` stage, the first ``--packings`` of
@@ -52,6 +54,9 @@ def _args(argv):
     ap.add_argument("--from-state", default="docs/dem_fig3/state", help="state dir of the Fig. 3 campaign (s24)")
     ap.add_argument("--float32", action="store_true")
     ap.add_argument("--tables", action="store_true", help="only assemble the tables and fits from OUT/state")
+    ap.add_argument("--stages", nargs="+", metavar="DIR:H[,H]", default=None,
+                    help="with --tables: assemble from these campaigns' DIR/state instead, each for the thicknesses "
+                         "given (their settings.json must agree but for the steadiness window)")
     ap.add_argument("--quiet", action="store_true")
     a = ap.parse_args(argv)
     if a.packings < 1 or a.packings > 4:
@@ -59,6 +64,25 @@ def _args(argv):
     for k in ("window", "max_s", "lx", "measure"):
         if not getattr(a, k) > 0:
             ap.error(f"{k.replace('_', '-')} must be > 0, got {getattr(a, k)}")
+    if a.stages is not None:
+        if not a.tables:
+            ap.error("stages: only with --tables (a campaign runs into OUT/state)")
+        src = []
+        for x in a.stages:
+            d, _, hs = x.rpartition(":")
+            try:
+                hs = sorted({float(h) for h in hs.split(",")})
+            except ValueError:
+                hs = []
+            if not d or not hs:
+                ap.error(f"stages: {x!r} must be DIR:H[,H] (thicknesses in d)")
+            if not os.path.isfile(os.path.join(d, "settings.json")):
+                ap.error(f"stages: {d}/settings.json is missing (not a campaign's OUT)")
+            src.append((d, hs))
+        every = [h for _, hs in src for h in hs]
+        if len(every) != len(set(every)):
+            ap.error(f"stages: a thickness is given twice ({every})")
+        a.stages = src
     if a.max_s < 2 * a.window:
         ap.error(f"max-s must be >= 2 x window ({2 * a.window:g} s), got {a.max_s:g}")
     return a
@@ -75,24 +99,49 @@ def parents(angles):
     return out
 
 
-def assemble(out, st, units):
-    """Every angle stage pickled in OUT/state -> runs and local rows (sorted by h, then angle
-    descending), numbered in that order."""
+def assemble(sources, units):
+    """Every angle stage pickled in each source's state dir -> runs and local rows (sorted by h,
+    then angle descending), numbered in that order. sources: [(state dir, thicknesses or None
+    for all, the Settings it ran with)]; each run row gets its steadiness window
+    (``steady_window_s``)."""
     from granular_jax.dem.flowcurve import run_rows
 
     found = []
-    for p in glob.glob(os.path.join(out, "state", "h*_a*.pkl")):
-        m = re.match(r"h([\d.]+)_([\de.+]+)_(float\d+)_a([\d.]+)\.pkl$", os.path.basename(p))
-        if m:
-            found.append((float(m.group(1)), float(m.group(4)), p))
+    for state, hs, st in sources:
+        for p in glob.glob(os.path.join(state, "h*_a*.pkl")):
+            m = re.match(r"h([\d.]+)_([\de.+]+)_(float\d+)_a([\d.]+)\.pkl$", os.path.basename(p))
+            if m and (hs is None or float(m.group(1)) in hs):
+                found.append((float(m.group(1)), float(m.group(4)), p, st))
     runs, local = [], []
-    for h, a, p in sorted(found, key=lambda x: (x[0], -x[1])):
+    for h, a, p, st in sorted(found, key=lambda x: (x[0], -x[1])):
         with open(p, "rb") as f:
             _, info = pickle.load(f)
         r, lo = run_rows(info["res"], a, h, info["res"]["flowed_s"], info["wall_s"], st, units, first_run=len(runs))
-        runs += r
+        runs += [dict(row, steady_window_s=st.steady_window_s) for row in r]
         local += lo
     return runs, local
+
+
+def stage_sources(stages):
+    """[(DIR, thicknesses)] of --stages -> assemble's sources and the settings common to all
+    (Settings of the first; raises SystemExit naming the setting where two campaigns differ
+    in more than the steadiness window)."""
+    import json
+
+    from granular_jax.dem.settings import Settings
+
+    out, first = [], None
+    for d, hs in stages:
+        with open(os.path.join(d, "settings.json")) as f:
+            cfg = json.load(f)
+        if first is None:
+            first = cfg
+        diff = [k for k in cfg.keys() | first.keys() if k != "steady_window_s" and cfg.get(k) != first.get(k)]
+        if diff:
+            raise SystemExit(f"stages: {d}/settings.json differs from {stages[0][0]}'s in {sorted(diff)}: "
+                             "their runs are not one calibration's")
+        out.append((os.path.join(d, "state"), hs, Settings(**cfg)))
+    return out, out[0][2]
 
 
 def fits(out, kv):
@@ -161,7 +210,7 @@ def main(argv=None):
     from granular_jax.dem.runs import batch_sims, member
     from granular_jax.dem.settings import Settings
     from granular_jax.dem.system import Units
-    from granular_jax.io import write_csv
+    from granular_jax.io import write_csv, write_json
     from granular_jax.params import Material
 
     st = Settings(lx=a.lx, float32=a.float32, packings=a.packings, until_steady_s=a.max_s, steady_window_s=a.window,
@@ -174,8 +223,11 @@ def main(argv=None):
         raise SystemExit("angles: the ladder must begin at 24 deg (its start state is the steady flow at 24 deg)")
     b = a.packings
     kv = lambda k, v: print(f"{k}: {v}", flush=True)  # noqa: E731
-    kv("setup", f"lx = {a.lx:g} d, h = {hs} d, angles = {angles} deg, packings = {b}, stiffness / "
-       f"{st.stiffness_scale:g}, {dtype_name}, window {a.window:g} s, at most {a.max_s:g} s per angle")
+    if a.stages is None:
+        kv("setup", f"lx = {a.lx:g} d, h = {hs} d, angles = {angles} deg, packings = {b}, stiffness / "
+           f"{st.stiffness_scale:g}, {dtype_name}, window {a.window:g} s, at most {a.max_s:g} s per angle")
+    else:
+        kv("setup", "tables of " + ", ".join(f"{d} (h = {', '.join(f'{h:g}' for h in hs)} d)" for d, hs in a.stages))
 
     def do_s24(h, tag):
         src = os.path.join(a.from_state, f"{tag}_s24.pkl")
@@ -215,11 +267,22 @@ def main(argv=None):
                    + f", steady {list(map(bool, np.atleast_1d(res['steady_balance'])))}, "
                    f"passed at {res['passed_s']:.2f} s, flowed {res['flowed_s']:.2f} s")
 
-    runs, local = assemble(a.out, st, units)
-    if not runs:
-        raise SystemExit(f"no angle stage in {a.out}/state yet")
-    st_tab = dataclasses.replace(st, packings=b)
-    write_tables(a.out, runs, local, st_tab)
+    if a.stages is None:
+        runs, local = assemble([(os.path.join(a.out, "state"), None, st)], units)
+        if not runs:
+            raise SystemExit(f"no angle stage in {a.out}/state yet")
+        write_tables(a.out, runs, local, dataclasses.replace(st, packings=b))
+    else:  # settings.json: the common settings, the steadiness window per campaign (and per run in runs.csv)
+        sources, st = stage_sources(a.stages)
+        runs, local = assemble(sources, units)
+        missing = [f"{d}: h = {h:g} d" for d, hs in a.stages for h in hs if not any(r["h_over_d"] == h for r in runs)]
+        if missing:
+            raise SystemExit(f"stages: no angle stage for {', '.join(missing)}")
+        write_tables(a.out, runs, local)
+        write_json(os.path.join(a.out, "settings.json"), dict(
+            dataclasses.asdict(st), steady_window_s=None,
+            stages=[dict(dir=d, h_over_d=hs, steady_window_s=s.steady_window_s)
+                    for (d, hs), (_, _, s) in zip(a.stages, sources)]))
     n_ok = sum(r["steady_balance"] for r in runs)
     kv("runs", f"{len(runs)} ({n_ok} steady by drift and momentum balance), {len(local)} bulk bins")
     mmt = np.array([r["mu_minus_tan"] for r in runs if r["steady_balance"]])
