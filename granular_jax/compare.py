@@ -44,11 +44,48 @@ def group_angles(m: dict) -> list[dict]:
     return out
 
 
+def hysteresis_groups(m: dict, groups: list[dict]) -> list[dict]:
+    """The apparent hysteresis theta_start - theta_stop [deg] of each (h, rate) with both
+    protocols, start rows at the smallest start threshold: one group (protocol
+    ``hysteresis``, u_t_m_s that threshold). Where the table's ``packing`` column pairs runs
+    (a start and a stop row of the same packing), mean and sample std over those pairs
+    (``paired`` true, n pairs); otherwise the difference of the two groups' means with their
+    stds added in quadrature (independent runs; n the smaller count). Groups with
+    ``theta_continuum_deg`` give it the continuum's start minus stop angle."""
+    out = []
+    starts = [g for g in groups if g["protocol"] == "start"]
+    if not starts:
+        return out
+    ut = min(g["u_t_m_s"] for g in starts)
+    h_over_d = m["h_m"] / m["d_m"]
+    for st in (g for g in starts if g["u_t_m_s"] == ut):
+        sp = next((g for g in groups if g["protocol"] == "stop" and g["h_over_d"] == st["h_over_d"]
+                   and g["rate_deg_s"] == st["rate_deg_s"]), None)
+        if sp is None:
+            continue
+        at = np.isclose(h_over_d, st["h_over_d"]) & (m["rate_deg_s"] == st["rate_deg_s"])
+        is_start, is_stop = at & ~m["is_stop"] & (m["u_t_m_s"] == ut), at & m["is_stop"]
+        start_of = {p: t for p, t in zip(m["packing"][is_start], m["theta_deg"][is_start]) if np.isfinite(p)}
+        pairs = np.array([start_of[p] - t for p, t in zip(m["packing"][is_stop], m["theta_deg"][is_stop])
+                          if p in start_of])
+        if pairs.size:
+            mean, std, n = float(pairs.mean()), float(pairs.std(ddof=1)) if pairs.size > 1 else 0.0, int(pairs.size)
+        else:
+            mean, std, n = st["mean"] - sp["mean"], float(np.hypot(st["std"], sp["std"])), min(st["n"], sp["n"])
+        out.append(dict(protocol="hysteresis", h_over_d=st["h_over_d"], rate_deg_s=st["rate_deg_s"], u_t_m_s=ut,
+                        mean=mean, std=std, n=n, paired=bool(pairs.size)))
+        if "theta_continuum_deg" in st:
+            out[-1]["theta_continuum_deg"] = st["theta_continuum_deg"] - sp["theta_continuum_deg"]
+    return out
+
+
 def compare(angles_path: str, rheology: Rheology = Rheology(), material: Material = Material(),
             h_grid=None, progress=None):
     """Continuum predictions beside grouped DEM angles.
 
-    Returns (groups, ds): ``groups`` lists each DEM group with ``theta_continuum_deg`` added;
+    Returns (groups, ds): ``groups`` lists each DEM group with ``theta_continuum_deg`` added,
+    then the apparent hysteresis of each (h, rate) with both protocols
+    (:func:`hysteresis_groups`; its continuum value the difference of the continuum's angles);
     ``ds`` is the continuum sweep (at the DEM's rates, first start threshold, and stop threshold)
     on ``h_grid`` (default: 4 d to 1.2 x the thickest DEM layer).
     """
@@ -76,4 +113,4 @@ def compare(angles_path: str, rheology: Rheology = Rheology(), material: Materia
             g["theta_continuum_deg"] = float(ds.theta_start.sel(sel, method="nearest").squeeze())
         else:
             g["theta_continuum_deg"] = float(ds.theta_stop.sel(sel, method="nearest").squeeze())
-    return groups, ds
+    return groups + hysteresis_groups(m, groups), ds

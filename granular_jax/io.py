@@ -43,21 +43,22 @@ def _cell(v) -> str:
 
 
 def write_csv(path: str, rows: list[dict] | dict) -> None:
-    """Write a table: a list of row dicts, or a dict of equal-length columns.
+    """Write a table: a list of row dicts (the columns: every key of any row, in order of first
+    appearance; a row without one leaves its cell empty), or a dict of equal-length columns.
     Non-finite numbers are written as empty cells (missing), never as NaN."""
     if isinstance(rows, dict):
         keys = list(rows)  # a dict of empty columns still writes its header
         cols = [np.asarray(rows[k]) for k in keys]
         rows = [dict(zip(keys, (c[i] for c in cols))) for i in range(len(cols[0]) if cols else 0)]
     else:
-        keys = list(rows[0]) if rows else []
+        keys = list(dict.fromkeys(k for r in rows for k in r))
 
     def w(tmp):
         with open(tmp, "w", newline="") as f:
             wr = csv.writer(f)
             wr.writerow(keys)
             for r in rows:
-                wr.writerow([_cell(r[k]) for k in keys])
+                wr.writerow([_cell(r.get(k, "")) for k in keys])
 
     atomic_write(path, w)
 

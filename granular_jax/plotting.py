@@ -39,11 +39,14 @@ def figure3(ds, path, dem=None):
 
     Solid: transient continuum per rate; dashed: quasi-static (eq 7 with the dataset's
     first u_t; arctan mu_s). Triangles on the axis: h_c of eq 9, filled = theta_dot in
-    rad/s, open = theta_dot entered in deg/s (the paper's reading).
+    rad/s, open = theta_dot entered in deg/s (the paper's reading). ``dem``: groups of
+    :func:`granular_jax.compare.compare` drawn as markers (mean +- std), its ``hysteresis``
+    groups in the third panel.
     """
     h = ds["h_over_d"].values
     have_start, have_stop = "theta_start" in ds, "theta_stop" in ds
-    panels = [p for p, ok in (("start", have_start), ("stop", have_stop), ("diff", have_start and have_stop)) if ok]
+    panels = [p for p, ok in (("start", have_start), ("stop", have_stop), ("hysteresis", have_start and have_stop))
+              if ok]
     fig, axes = plt.subplots(1, len(panels), figsize=(4.6 * len(panels), 4.0), squeeze=False)
     axes = axes[0]
     hmax = float(h.max()) * 1.02
@@ -93,7 +96,8 @@ def figure3(ds, path, dem=None):
 
 
 def _overlay_dem(ax, dem, panel):
-    """DEM markers: dem is a list of dicts with protocol, h_over_d, rate_deg_s, mean, std."""
+    """DEM markers: dem is a list of dicts with protocol (start, stop, hysteresis), h_over_d,
+    rate_deg_s, mean, std."""
     for i, rate in enumerate(sorted({r["rate_deg_s"] for r in dem})):
         rows = [r for r in dem if r["rate_deg_s"] == rate and r["protocol"] == panel]
         if rows:

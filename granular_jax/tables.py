@@ -103,6 +103,8 @@ ANGLES = Table("angles.csv", (
     Column("theta_std_deg", "its standard deviation [deg], > 0 (weights; default 1)"),
     Column("phi", "solid fraction (default 0.52)"),
     Column("theta0_deg", "initial angle of the ramp [deg] (default 8 start, 24 stop)"),
+    Column("packing", "packing index: a start and a stop row of one packing, h and rate pair up in the "
+                      "apparent hysteresis (empty: not paired)"),
 ))
 TIMESERIES = Table("timeseries.csv", (
     Column("t_s", "time since the stage began [s]"),
@@ -325,7 +327,8 @@ def _col(cols, name, n, default=np.nan):
 def validate_angles(cols: dict, source: str = "angles") -> dict:
     """Check a dict of angles.csv columns (:data:`ANGLES`) and return the normalised
     measurement table: h_m, d_m, rate_deg_s, is_stop, theta_deg, u_t_m_s, theta_std_deg, phi,
-    theta0_deg (numpy arrays, SI and degrees). Raises one-line ValueError naming the row."""
+    theta0_deg, packing (NaN where not given) (numpy arrays, SI and degrees). Raises one-line
+    ValueError naming the row."""
     missing = [c for c in ANGLES_COLUMNS if c not in cols]
     if "h_m" not in cols and not ("h_over_d" in cols and "d_m" in cols):
         missing.append("h_m (or h_over_d and d_m)")
@@ -339,7 +342,7 @@ def validate_angles(cols: dict, source: str = "angles") -> dict:
            "must be start or stop")
     cols = {k: np.asarray(v) for k, v in cols.items()}
     _numeric(source, cols, ("rate_deg_s", "theta_deg", "h_m", "h_over_d", "d_m", "u_t_m_s", "theta_std_deg", "phi",
-                            "theta0_deg"))
+                            "theta0_deg", "packing"))
     d = _col(cols, "d_m", n, D_DEFAULT)
     d = np.where(np.isfinite(d), d, D_DEFAULT)
     _where(source, "d_m", d, d > 0, "must be > 0")
@@ -372,7 +375,7 @@ def validate_angles(cols: dict, source: str = "angles") -> dict:
     th0 = np.where(np.isfinite(th0), th0, np.where(is_stop, STOP_THETA0_DEG, START_THETA0_DEG))
     _where(source, "theta0_deg", th0, np.abs(th0) < 90, "must be in (-90, 90) deg")
     return dict(h_m=h, d_m=d, rate_deg_s=rate, is_stop=is_stop, theta_deg=theta, u_t_m_s=ut, theta_std_deg=sd,
-                phi=phi, theta0_deg=th0)
+                phi=phi, theta0_deg=th0, packing=_col(cols, "packing", n))
 
 
 def read_angles(path: str) -> dict:

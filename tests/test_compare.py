@@ -31,6 +31,27 @@ def test_groups_and_continuum_angles(tmp_path):
     assert stop["theta_continuum_deg"] == pytest.approx(direct, abs=1e-6)
 
 
+def test_hysteresis_pairs_the_packings_or_adds_the_spreads(tmp_path):
+    """theta_start - theta_stop per (h, rate): over the pairs of one packing where the table
+    names packings (packing 2 has no stop row: left out), else the difference of the means with
+    the two stds in quadrature; its continuum value is the continuum's start minus stop angle."""
+    path = tmp_path / "angles.csv"
+    path.write_text("protocol,h_over_d,d_m,rate_deg_s,u_t_m_s,theta_deg,packing\n"
+                    "start,20,0.00075,1,0.1,18.0,0\nstart,20,0.00075,1,0.1,19.0,1\nstart,20,0.00075,1,0.1,30.0,2\n"
+                    "stop,20,0.00075,1,0.0007,16.0,1\nstop,20,0.00075,1,0.0007,16.4,0\n")
+    groups, _ = compare(str(path), h_grid=[20.0], progress=False)
+    start, stop, hyst = groups
+    assert hyst["protocol"] == "hysteresis" and hyst["paired"] and hyst["n"] == 2
+    d = np.array([18.0 - 16.4, 19.0 - 16.0])
+    assert hyst["mean"] == pytest.approx(d.mean()) and hyst["std"] == pytest.approx(d.std(ddof=1))
+    assert hyst["theta_continuum_deg"] == pytest.approx(start["theta_continuum_deg"] - stop["theta_continuum_deg"])
+    path.write_text(ROWS)  # no packing column
+    start, stop, hyst = compare(str(path), h_grid=[20.0], progress=False)[0]
+    assert not hyst["paired"] and hyst["n"] == 2
+    assert hyst["mean"] == pytest.approx(18.5 - 16.1)
+    assert hyst["std"] == pytest.approx(np.hypot(np.sqrt(0.5), np.std([16.0, 16.2], ddof=1)))
+
+
 def test_continuum_ramps_start_where_the_dem_ramps_did(tmp_path):
     """theta0_deg of the table (start tilted at once to 18 deg, stop from steady flow at
     25 deg) is used for the continuum ramps; rows of one protocol must share it."""
@@ -65,7 +86,11 @@ def test_cli_writes_table_and_figure(tmp_path):
     assert main(["compare", "--dem-angles", str(path), "--out", str(out), "--quiet"]) == 0
     with open(out / "compare.csv") as f:
         rows = list(csv.DictReader(f))
-    assert len(rows) == 2 and "theta_continuum_deg" in rows[0]
+    assert [r["protocol"] for r in rows] == ["start", "stop", "hysteresis"] and "theta_continuum_deg" in rows[0]
+    hyst = rows[2]
+    assert float(hyst["mean"]) == pytest.approx(18.5 - 16.1) and hyst["paired"] == "false" and rows[0]["paired"] == ""
+    assert float(hyst["theta_continuum_deg"]) == pytest.approx(
+        float(rows[0]["theta_continuum_deg"]) - float(rows[1]["theta_continuum_deg"]), abs=1e-8)
     assert (out / "compare.png").stat().st_size > 10000
 
 
