@@ -25,7 +25,7 @@ one jitted step per iteration (residuals and Jacobian by autodiff, direction, op
 and reports standard errors from the Gauss-Newton covariance at the optimum,
 cov(p) = s^2 (J^T J)^{-1}, J = dr/dp, s^2 = 2 loss / (m - n) (the residual variance).
 The default direction is Levenberg-Marquardt, delta = (J^T J + lam diag J^T J)^{-1} J^T r,
-applied through an optax chain (step clipping + sgd(1)), so a fit takes a handful of
+applied through an optax chain (each log-step clipped to [-1, 1] + sgd(1)), so a fit takes a handful of
 evaluations; ``optimizer=optax.adam(...)`` gives plain gradient descent on J^T r instead.
 The same core fits the start/stop angles of :mod:`granular_jax.debias`.
 
@@ -235,7 +235,7 @@ def _make_step(state: _State, terms, names, fixed, optimizer, lm: bool):
     return new, loss, accept
 
 
-_LM_OPTIMIZER = optax.chain(optax.clip_by_global_norm(1.0), optax.sgd(1.0))
+_LM_OPTIMIZER = optax.chain(optax.clip(1.0), optax.sgd(1.0))
 
 
 def least_squares(
@@ -255,7 +255,9 @@ def least_squares(
 
     terms: sequence of :class:`Term`; x0: starting values (> 0); fixed: other parameters
     passed to the terms unchanged. optimizer None: Levenberg-Marquardt through
-    optax.chain(clip_by_global_norm(1), sgd(1)) on z = log p, stopped when the proposed
+    optax.chain(clip(1), sgd(1)) on z = log p (each log-parameter's step clipped to [-1, 1] on
+    its own: a global-norm clip let a parameter running off to 0, such as A, shrink the others'
+    steps until the loss stalled away from their optimum), stopped when the proposed
     log-step is below ``xtol``, the damping saturates, or the loss has improved by less
     than ``rtol_loss`` (relative) on two evaluations in a row; any other optax transformation
     gets the gradient J^T r and stops when the relative loss change is below ``ftol``.

@@ -221,6 +221,13 @@ def test_nonlocal_steady_recovers_A_and_bic_says_whether_it_is_needed():
     rn, rl = (C.calibrate(steady=loc, model=m, options=opt, nonlocal_rheology=ngf) for m in ("nonlocal", "local"))
     assert rn.values["A"] < 0.15, rn.values
     assert rn.bic > rl.bic - 2.0, (rn.bic, rl.bic)
+    assert rn.chi2 < rl.chi2 * (1 + 1e-3), (rn.chi2, rl.chi2)  # NGF contains mu(I): A -> 0
+    # thin layers faster than eq 6 (as this DEM's are): A runs off to 0, and mu_s, beta must still reach
+    # mu(I)'s optimum (a global-norm clip of the LM log-step, taken up by A's, stopped them at 3.7 x its chi2)
+    fast = dict(data, u_top_m_s=u6 * (1 + 0.4 * D / data["h_m"]))
+    rn, rl = (C.calibrate(steady=fast, model=m, options=opt, nonlocal_rheology=ngf) for m in ("nonlocal", "local"))
+    assert rn.converged and rn.values["A"] < 1e-3, rn.values
+    assert rn.chi2 < rl.chi2 * (1 + 1e-3), (rn.chi2, rl.chi2, rn.values, rl.values)
 
 
 def test_nonlocal_bad_input():
