@@ -102,8 +102,7 @@ def parents(angles):
 def assemble(sources, units):
     """Every angle stage pickled in each source's state dir -> runs and local rows (sorted by h,
     then angle descending), numbered in that order. sources: [(state dir, thicknesses or None
-    for all, the Settings it ran with)]; each run row gets its steadiness window
-    (``steady_window_s``)."""
+    for all, the Settings it ran with)] (run rows carry that Settings' ``steady_window_s``)."""
     from granular_jax.dem.flowcurve import run_rows
 
     found = []
@@ -117,15 +116,14 @@ def assemble(sources, units):
         with open(p, "rb") as f:
             _, info = pickle.load(f)
         r, lo = run_rows(info["res"], a, h, info["res"]["flowed_s"], info["wall_s"], st, units, first_run=len(runs))
-        runs += [dict(row, steady_window_s=st.steady_window_s) for row in r]
+        runs += r
         local += lo
     return runs, local
 
 
 def stage_sources(stages):
-    """[(DIR, thicknesses)] of --stages -> assemble's sources and the settings common to all
-    (Settings of the first; raises SystemExit naming the setting where two campaigns differ
-    in more than the steadiness window)."""
+    """[(DIR, thicknesses)] of --stages -> assemble's sources (raises SystemExit naming the
+    setting where two campaigns differ in more than the steadiness window)."""
     import json
 
     from granular_jax.dem.settings import Settings
@@ -141,7 +139,7 @@ def stage_sources(stages):
             raise SystemExit(f"stages: {d}/settings.json differs from {stages[0][0]}'s in {sorted(diff)}: "
                              "their runs are not one calibration's")
         out.append((os.path.join(d, "state"), hs, Settings(**cfg)))
-    return out, out[0][2]
+    return out
 
 
 def fits(out, kv):
@@ -273,7 +271,8 @@ def main(argv=None):
             raise SystemExit(f"no angle stage in {a.out}/state yet")
         write_tables(a.out, runs, local, dataclasses.replace(st, packings=b))
     else:  # settings.json: the common settings, the steadiness window per campaign (and per run in runs.csv)
-        sources, st = stage_sources(a.stages)
+        sources = stage_sources(a.stages)
+        st = sources[0][2]  # the settings common to all but the window
         runs, local = assemble(sources, units)
         missing = [f"{d}: h = {h:g} d" for d, hs in a.stages for h in hs if not any(r["h_over_d"] == h for r in runs)]
         if missing:

@@ -144,7 +144,7 @@ def run_rows(res: dict, angle_deg: float, h_over_d: float, duration_s: float, wa
         if "steady_balance" in res:  # flow_until_balanced: the momentum balance of the layer
             runs[-1].update(mu_minus_tan_se=pick("mu_minus_tan_se"), accel_over_g_cos=pick("accel_over_g_cos"),
                             steady_balance=bool(np.atleast_1d(res["steady_balance"])[i]),
-                            passed_s=float(res["passed_s"]))
+                            passed_s=float(res["passed_s"]), steady_window_s=float(st.steady_window_s))
         if flowing:
             for k in np.flatnonzero(bk["mask"]):
                 local.append(dict(run=run, z_over_d=float(pr["z"][k] - Z_BASE), I=float(pr["I"][k]),
