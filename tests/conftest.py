@@ -1,6 +1,5 @@
 """Test configuration: float64 everywhere, strict dtype promotion (as diffrax's own test suite:
-no silent int/float or weak-type mixing), slow cases opt-in with --runslow, and a compilation
-cache for the commands the tests start as programs ($GRANULAR_JAX_CACHE) that is new for each
+no silent int/float or weak-type mixing), and a compilation cache for the commands the tests start as programs ($GRANULAR_JAX_CACHE) that is new for each
 run (cold, as on CI's fresh machine, shared by the xdist workers, under pytest's own temporary
 directory): with the commands' default, a warm ~/.cache/granular_jax, a local run was faster
 than CI's."""
@@ -26,10 +25,6 @@ def _command_cache(tmp_path_factory):
     os.environ["GRANULAR_JAX_CACHE"] = str((base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base) / "jax")
 
 
-def pytest_addoption(parser):
-    parser.addoption("--runslow", action="store_true", default=False, help="run tests marked slow")
-
-
 def pytest_collection_modifyitems(config, items):
     # Under xdist (--dist loadgroup, pyproject's addopts: a worker only groups when the option
     # is on its command line, so not set from a hook here) the modules that use the session's small
@@ -39,9 +34,3 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if item.path in shared:
             item.add_marker(pytest.mark.xdist_group("small_packing"))
-    if config.getoption("--runslow"):
-        return
-    skip = pytest.mark.skip(reason="slow: run with --runslow (the same case runs in benchmarks/)")
-    for item in items:
-        if "slow" in item.keywords or "out_of_ci" in item.keywords:
-            item.add_marker(skip)
