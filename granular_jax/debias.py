@@ -6,7 +6,7 @@ protocol (eqs 1-5, :func:`granular_jax.continuum.threshold_angle`):
 
     r_i = (theta_model(h_i, protocol_i; mu_s, beta) - theta_i) / sigma_i     [deg / deg]
 
-and 0.5 sum r_i^2 is minimised by the least-squares core of :mod:`granular_jax.calibrate`
+and 0.5 sum r_i^2 is minimised by the least-squares core of :mod:`granular_jax.fitting`
 (Levenberg-Marquardt steps through optax, the Jacobian by reverse-mode autodiff through
 every transient solve and its event, the dataset solved as one batch). sigma_i is the
 row's ``theta_std_deg`` (default 1 deg, i.e. unweighted). The inertia-free angle of repose
@@ -40,7 +40,7 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
-from .calibrate import FitResult, Term, least_squares
+from .fitting import FitResult, Term, least_squares
 from .continuum.ramps import SolverOptions, threshold_angle
 from .params import Material, Rheology
 from .protocol import Protocol
@@ -77,7 +77,7 @@ def _rows(m: dict, material: Material, options: SolverOptions) -> dict:
 
 def angle_term(measurements: dict, material: Material = Material(), options: SolverOptions = SolverOptions(),
                ngf: Nonlocal | None = None) -> Term:
-    """The debias loss as a :class:`granular_jax.calibrate.Term` (rows solved by ``lax.map``);
+    """The debias loss as a :class:`granular_jax.fitting.Term` (rows solved by ``lax.map``);
     ``ngf``: the NGF rheology whose t0 and g_min are kept (None: the local model)."""
     return Term(_AngleFn(options, ngf), _rows(measurements, material, options), True, "angles")
 
@@ -205,7 +205,7 @@ def debias(
     ``model``: "local" (mu(I)) or "nonlocal" (NGF; ``fit`` then defaults to mu_s, beta, A, started
     from ``nonlocal_rheology``, whose t0 and g_min are kept). Returns a :class:`DebiasResult`
     (with chi2, aic, bic); ``result.warnings`` says when the data cannot constrain a parameter.
-    kwargs go to :func:`granular_jax.calibrate.least_squares`.
+    kwargs go to :func:`granular_jax.fitting.least_squares`.
     """
     from ._checks import check_choice
 

@@ -6,6 +6,7 @@ import pytest
 
 from granular_jax import Material, Protocol, Rheology, steady_surface_velocity
 from granular_jax import calibrate as C
+from granular_jax import fitting as F
 from granular_jax.continuum import SolverOptions, surface_velocity
 
 TRUE = dict(mu_s=0.274, beta=0.93)
@@ -73,11 +74,11 @@ def test_steady_and_local_gradients_match_finite_differences():
     terms = [C.steady_term(ang, h, u * (1 + 0.05 * rng.normal(size=u.size)), D, 0.52),
              C.local_term(I, mu + 0.01 * rng.normal(size=I.size))]
     p = dict(mu_s=0.29, beta=0.85)
-    loss, grad, _, _ = C.evaluate(terms, p)
+    loss, grad, _, _ = F.evaluate(terms, p)
     for i, k in enumerate(("mu_s", "beta")):
         eps = 1e-6 * p[k]
-        lp = C.evaluate(terms, dict(p, **{k: p[k] + eps}))[0]
-        lm = C.evaluate(terms, dict(p, **{k: p[k] - eps}))[0]
+        lp = F.evaluate(terms, dict(p, **{k: p[k] + eps}))[0]
+        lm = F.evaluate(terms, dict(p, **{k: p[k] - eps}))[0]
         assert grad[i] == pytest.approx((lp - lm) / (2 * eps), rel=1e-6)
 
 
@@ -130,11 +131,11 @@ def test_transient_gradient_matches_finite_differences():
     series = _transient_series(0.05, seed=4)
     terms = [C.transient_term(series, Material(), opt, max_points=16)]
     p = dict(mu_s=0.28, beta=0.9)
-    _, grad, _, _ = C.evaluate(terms, p)
+    _, grad, _, _ = F.evaluate(terms, p)
     for i, k in enumerate(("mu_s", "beta")):
         eps = 1e-4 * p[k]
-        lp = C.evaluate(terms, dict(p, **{k: p[k] + eps}))[0]
-        lm = C.evaluate(terms, dict(p, **{k: p[k] - eps}))[0]
+        lp = F.evaluate(terms, dict(p, **{k: p[k] + eps}))[0]
+        lm = F.evaluate(terms, dict(p, **{k: p[k] - eps}))[0]
         assert grad[i] == pytest.approx((lp - lm) / (2 * eps), rel=1e-3)
 
 
@@ -290,9 +291,9 @@ def test_nonlocal_transient_gradient_matches_finite_differences():
                               max_points=16, ngf=Nonlocal())]
     p = dict(mu_s=0.28, beta=0.9, A=0.45)
     names = ("mu_s", "beta", "A")
-    _, grad, _, _ = C.evaluate(terms, p, fit=names)
+    _, grad, _, _ = F.evaluate(terms, p, fit=names)
     for i, k in enumerate(names):
         eps = 1e-4 * p[k]
-        lp = C.evaluate(terms, dict(p, **{k: p[k] + eps}), fit=names)[0]
-        lm = C.evaluate(terms, dict(p, **{k: p[k] - eps}), fit=names)[0]
+        lp = F.evaluate(terms, dict(p, **{k: p[k] + eps}), fit=names)[0]
+        lm = F.evaluate(terms, dict(p, **{k: p[k] - eps}), fit=names)[0]
         assert grad[i] == pytest.approx((lp - lm) / (2 * eps), rel=1e-3), k

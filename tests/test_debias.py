@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from granular_jax import Material, Protocol
-from granular_jax import calibrate as C
+from granular_jax import fitting as F
 from granular_jax.continuum import SolverOptions
 from granular_jax.debias import angle_term, debias
 from granular_jax.tables import validate_angles
@@ -74,11 +74,11 @@ def test_gradient_matches_finite_differences():
     m["theta_deg"] = m["theta_deg"] + np.array([0.3, -0.2, 0.1, -0.4])
     terms = [angle_term(m, MAT, opt)]
     p = dict(mu_s=0.31, beta=0.75)
-    _, grad, _, jac = C.evaluate(terms, p)
+    _, grad, _, jac = F.evaluate(terms, p)
     for i, k in enumerate(("mu_s", "beta")):
         eps = 1e-4 * p[k]
-        lp, _, rp, _ = C.evaluate(terms, dict(p, **{k: p[k] + eps}))
-        lm, _, rm, _ = C.evaluate(terms, dict(p, **{k: p[k] - eps}))
+        lp, _, rp, _ = F.evaluate(terms, dict(p, **{k: p[k] + eps}))
+        lm, _, rm, _ = F.evaluate(terms, dict(p, **{k: p[k] - eps}))
         assert grad[i] == pytest.approx((lp - lm) / (2 * eps), rel=1e-2)
         np.testing.assert_allclose(jac[:, i], (rp - rm) / (2 * eps), rtol=1e-2, atol=1e-3)
 
