@@ -1,4 +1,4 @@
-"""The open chute (continuum/open_chute.py): the default ``granular-jax erosion`` grid, timed after
+"""The open chute (continuum/erosion.py): the default ``granular-jax erosion`` grid, timed after
 compilation, and the slow cases of tests/test_open_chute.py with their numbers.
 
     python benchmarks/bench_erosion.py            # everything (about 10 minutes on one core)
@@ -21,7 +21,7 @@ import numpy as np  # noqa: E402
 
 from granular_jax import Material, Protocol, Rheology  # noqa: E402
 from granular_jax.continuum import threshold_angle  # noqa: E402
-from granular_jax.continuum.open_chute import (  # noqa: E402
+from granular_jax.continuum.erosion import (  # noqa: E402
     ChuteGeometry,
     ChuteOptions,
     chute_protocol,

@@ -256,7 +256,7 @@ def debias_figure(result, path: str, curves: dict | None = None) -> None:
 
 def figure6(rows: dict, path: str) -> None:
     """The laboratory protocol from the continuum open chute (paper Fig. 6), from
-    ``continuum.open_chute.erosion_sweep`` rows (or erosion.csv read back).
+    ``continuum.erosion.erosion_sweep`` rows (or erosion.csv read back).
 
     a) theta_start (filled) and h_stop (open, right axis) against h_start per rate, at the
     largest u_t; b) h_start and h_stop against u_t, the bar is the erosion Delta h, per h_start

@@ -1,4 +1,4 @@
-"""The depth-averaged open chute (continuum/open_chute.py) against closed forms and the depth-resolved model.
+"""The depth-averaged open chute (continuum/erosion.py) against closed forms and the depth-resolved model.
 
 Fast cases share two compiled, vmapped calls (the drainage of a layer released at a fixed angle,
 and the full protocol on a coarse grid). The grid/step convergence, chute-length, slow-rate,
@@ -13,7 +13,7 @@ import pytest
 
 from granular_jax import Material, Protocol, Rheology
 from granular_jax.continuum import threshold_angle
-from granular_jax.continuum.open_chute import (
+from granular_jax.continuum.erosion import (
     ChuteGeometry,
     ChuteOptions,
     chute_protocol,

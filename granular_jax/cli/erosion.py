@@ -1,6 +1,6 @@
 """``granular-jax erosion``: the laboratory protocol on an open chute (paper Section III, Figs 5-6).
 
-The depth-averaged mu(I) open chute (:mod:`granular_jax.continuum.open_chute`) filled to h_start
+The depth-averaged mu(I) open chute (:mod:`granular_jax.continuum.erosion`) filled to h_start
 at 14.3 deg, tilted at each rate until the camera sees u_t, held until the camera's surface
 velocity falls below u_stop. Writes DIR/erosion.csv (one row per run, :data:`tables.EROSION`),
 DIR/erosion.nc (h(x, t) and u_s(x, t) of every run), DIR/figure6.png and, with ``--history``,
@@ -71,7 +71,7 @@ def cmd_erosion(args) -> int:
             if us >= ut:
                 raise ValueError(f"u_stop must be < u_t (the run ends when the flow slows), got u_stop = {us:g} "
                                  f">= u_t = {ut:g} m/s")
-    from ..continuum.open_chute import ChuteGeometry
+    from ..continuum.erosion import ChuteGeometry
 
     geometry = ChuteGeometry(length_m=args.length, camera_m=args.camera, window_m=args.window,
                              n_cells=args.n_cells, outlet=args.outlet)  # raises ValueError naming the flag
@@ -79,7 +79,7 @@ def cmd_erosion(args) -> int:
 
     check_range("theta0", args.theta0, 0.0, 90.0, "deg")
     check_positive("hold_max", args.hold_max, "s")
-    from ..continuum.open_chute import ChuteOptions
+    from ..continuum.erosion import ChuteOptions
 
     options = ChuteOptions(t_hold_max_s=float(args.hold_max))
     pick = _history_choice(args.history, args) if args.history else None
@@ -87,7 +87,7 @@ def cmd_erosion(args) -> int:
     enable_x64()
     import xarray as xr
 
-    from ..continuum.open_chute import erosion_sweep
+    from ..continuum.erosion import erosion_sweep
     from ..io import write_netcdf
     from ..plotting import erosion_history_figure, figure6
 

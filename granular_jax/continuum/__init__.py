@@ -1,7 +1,7 @@
 """The 1D depth-resolved mu(I) continuum model of the chute (paper section II.B, eqs 1-5)."""
 
 from .model import ChuteArgs as ChuteArgs, implicit_step as implicit_step, steady_state as steady_state
-from .open_chute import (
+from .erosion import (
     ChuteGeometry as ChuteGeometry,
     ChuteOptions as ChuteOptions,
     ErosionResult as ErosionResult,

@@ -27,7 +27,7 @@ leaves about 1e-20 in a layer at rest, so arrest is |u_top| <= ARREST_FLOOR (abo
 
 class AbstractFirstOrderStep(dfx.AbstractAdaptiveSolver):
     """What the package's one-step solvers (:class:`ViscoplasticEuler`, :class:`NonlocalEuler`,
-    :class:`granular_jax.continuum.open_chute.OpenChuteEuler`) share: any term, linear dense
+    :class:`granular_jax.continuum.saint_venant.OpenChuteEuler`) share: any term, linear dense
     output, order 1 with an error estimate of order 2."""
 
     term_structure: ClassVar = dfx.AbstractTerm

@@ -1,43 +1,9 @@
 """The laboratory protocol (paper Section III, Figs 5-6): an open chute of finite length that erodes.
 
-Depth-averaged mu(I) (Saint-Venant) on 0 <= x <= L in the slope frame, dimensionless as the
-depth-resolved model (lengths in d, time in sqrt(d/g), velocity in sqrt(g d)): h(x, t) the
-thickness, q = h u the flux, u the depth-averaged velocity,
-
-    h_t + q_x = 0,
-    q_t + (q^2 / h + cos(theta) h^2 / 2)_x = h sin(theta) - h cos(theta) mu(I) sgn(u),
-    mu(I) = mu_s + beta I,   I = 5 u / (2 h sqrt(phi h cos(theta)))           (Bagnold profile)
-
-(momentum shape factor 1, earth-pressure coefficient 1). The Bagnold profile of eq 6 gives the
-depth-averaged base inertial number I = 5 d u / (2 h sqrt(phi g h cos theta)), the same steady
-state as eq 6 (tan theta = mu(I)), and the surface velocity u_s = 5 u / 3.
-
-Discretisation (method of lines): N cells of width dx = L / N, cell averages (h_i, q_i);
-HLL fluxes with Einfeldt wave speeds u -+ sqrt(h cos theta) (positivity-preserving, dry cells
-allowed). The bed is flat in the slope frame, so hydrostatic reconstruction of a bed step is the
-identity; what has to stay balanced are the Coulomb-held states at rest, and there HLL's
-numerical mass diffusion -s/2 (h_R - h_L) would let a non-uniform deposit creep with u = 0.
-So a face between two cells at rest (u = 0 exactly, which the exact friction step gives) carries
-no mass and the mean hydrostatic pressure cos(theta) (h_L^2 + h_R^2) / 4: a layer at rest stays
-exactly at rest as long as friction can hold it, uniform or not (well-balanced for rest).
-Upper end x = 0 closed (mirror ghost cell), lower end x = L open, ``outlet``:
-
-- ``"free"``: free outflow, a zero-gradient ghost (waves leave, a layer at rest stays at rest);
-- ``"lip"``: grains fall off the end (a dry ghost cell): the edge is a dam break, so the lower
-  end of a layer erodes even below arctan(mu_s) (the motion then starts at the lower end).
-
-The time step (:class:`OpenChuteEuler`, a diffrax solver as ``ViscoplasticEuler``) is explicit for
-the fluxes and exact (backward Euler) for gravity and the set-valued friction, cell by cell:
-with v = (q + dt F) / h_1 + dt sin(theta),
-
-    u_1 = sgn(v) max(|v| - dt mu_s cos(theta), 0) / (1 + dt k h_1^(-3/2)),
-    k = 5 beta sqrt(cos theta) / (2 sqrt(phi)),
-
-the closed-form solution of the implicit step (the semismooth step of ``model`` on one cell,
-whose yield pattern is found in one evaluation). A cell whose driving force is below the
-Coulomb limit ends the step exactly at rest; diffrax does the adaptive stepping (PID on the
-trapezoidal error estimate, capped by the CFL bound), the detection events with root finding,
-saving and the adjoint.
+The chute is the depth-averaged mu(I) model of :mod:`granular_jax.continuum.saint_venant`
+(:class:`~granular_jax.continuum.saint_venant.OpenChuteEuler` on N cells, its outlet one of
+:data:`~granular_jax.continuum.saint_venant.OUTLETS`); this module fills it, tilts it, detects
+and holds (diffrax events with root finding), and reads the camera.
 
 Protocol (:class:`~granular_jax.protocol.Protocol` with ``hold = 1``): at rest at 14.3 deg, tilt
 at theta_dot; detection when the surface velocity averaged over the camera window (centre x_c,
@@ -47,6 +13,7 @@ velocity falls below u_stop: t_stop, h_stop = the mean h over the window.
 
 from __future__ import annotations
 
+import itertools
 
 import diffrax as dfx
 import equinox as eqx
@@ -54,15 +21,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
+from tqdm.auto import tqdm
 
 from .._checks import check_choice, check_positive, check_range
 from ..params import Material, Rheology
 from ..protocol import LAB_THETA0_DEG, THETA_LIMIT_DEG, Protocol
-from .solver import AbstractFirstOrderStep
+from ..rheology import theta_start_qs
+from .saint_venant import OUTLETS, SURFACE_FACTOR, OpenChuteArgs, OpenChuteEuler, velocity, vector_field
 
-SURFACE_FACTOR = 5.0 / 3.0  # u_s / u of the Bagnold profile (eq 6)
-H_DRY = 1e-9  # d: a cell thinner than this is dry (velocity 0)
-OUTLETS = ("free", "lip")
 DRAINED_FRACTION = 0.25
 """A ramp gives up (not detected) once the window's mean h has fallen below this fraction of
 h_start: the drainage wave from the closed upper end has passed the camera, and behind it
@@ -74,8 +40,8 @@ class ChuteGeometry(eqx.Module):
 
     length_m: L, from the closed upper end to the open lower end [m]; camera_m: the camera
     window's centre x_c, measured from the upper end [m]; window_m: its width w [m] (the
-    velocity is averaged over [x_c - w/2, x_c + w/2], h_stop too); n_cells: N; outlet: see
-    the module docstring. Defaults: L = 1 m and x_c = 0.5 m (the issue's command; the paper
+    velocity is averaged over [x_c - w/2, x_c + w/2], h_stop too); n_cells: N; outlet: one of
+    :data:`~granular_jax.continuum.saint_venant.OUTLETS` (free outflow or a lip). Defaults: L = 1 m and x_c = 0.5 m (the issue's command; the paper
     gives no length), w = 0.1 m (our choice: a camera field of a few cm to a decimetre),
     N = 200 (dx = 5 mm = 6.7 d: h_stop converged to < 1 %, see tests).
     """
@@ -123,134 +89,6 @@ class ChuteOptions(eqx.Module):
     max_steps: int = eqx.field(static=True, default=1 << 18)
     t_hold_max_s: float = eqx.field(static=True, default=600.0)
     theta_limit_deg: float = eqx.field(static=True, default=THETA_LIMIT_DEG)
-
-
-class OpenChuteArgs(eqx.Module):
-    """Dimensionless inputs of one run (traced leaves: they vmap and differentiate).
-
-    H0: h_start / d; dx: cell width / d; mu_s, beta, phi; protocol: time in sqrt(d/g);
-    t_detect: the detection time (inf while ramping): theta = protocol.theta(t, t_detect).
-    """
-
-    H0: jax.Array
-    dx: jax.Array
-    mu_s: jax.Array
-    beta: jax.Array
-    phi: jax.Array
-    protocol: Protocol
-    t_detect: jax.Array
-
-    def theta(self, t):
-        return self.protocol.theta(t, self.t_detect)
-
-
-def _sqrt0(x):
-    """sqrt(max(x, 0)) with a finite derivative at 0 (dry cells)."""
-    pos = x > 0
-    return jnp.where(pos, jnp.sqrt(jnp.where(pos, x, 1.0)), 0.0)
-
-
-def _velocity(h, q):
-    wet = h > H_DRY
-    return jnp.where(wet, q / jnp.where(wet, h, 1.0), 0.0)
-
-
-def _hll(hL, uL, hR, uR, cos_t):
-    """HLL flux (mass, momentum) between states L and R (Einfeldt speeds; dry states allowed)."""
-    cL, cR = _sqrt0(cos_t * hL), _sqrt0(cos_t * hR)
-    sL = jnp.minimum(uL - cL, uR - cR)
-    sR = jnp.maximum(uL + cL, uR + cR)
-    sL = jnp.where(hL <= H_DRY, uR - 2 * cR, sL)  # a dry left state: the wet front's speed
-    sR = jnp.where(hR <= H_DRY, uL + 2 * cL, sR)
-    fL = (hL * uL, hL * uL**2 + 0.5 * cos_t * hL**2)
-    fR = (hR * uR, hR * uR**2 + 0.5 * cos_t * hR**2)
-    UL, UR = (hL, hL * uL), (hR, hR * uR)
-    width = sR - sL
-    ok = width > 0
-    width = jnp.where(ok, width, 1.0)
-    out = []
-    for a, b, ua, ub in zip(fL, fR, UL, UR):
-        mid = (sR * a - sL * b + sL * sR * (ub - ua)) / width
-        out.append(jnp.where(ok, jnp.where(sL >= 0, a, jnp.where(sR <= 0, b, mid)), 0.0))
-    return out
-
-
-def fluxes(h, q, theta, outlet: str):
-    """Face fluxes (mass, momentum), each (N+1,): wall, interior faces, outlet (module docstring)."""
-    cos_t = jnp.cos(theta)
-    u = _velocity(h, q)
-    if outlet == "free":
-        h_out, u_out = h[-1:], u[-1:]
-    else:
-        h_out, u_out = jnp.zeros_like(h[-1:]), jnp.zeros_like(u[-1:])
-    hh = jnp.concatenate([h[:1], h, h_out])
-    uu = jnp.concatenate([-u[:1], u, u_out])
-    fh, fq = _hll(hh[:-1], uu[:-1], hh[1:], uu[1:], cos_t)
-    # faces between two cells at rest: no mass, the mean hydrostatic pressure (well-balanced rest)
-    rest = (uu[:-1] == 0) & (uu[1:] == 0)
-    if outlet == "lip":
-        rest = rest.at[-1].set(False)  # the lip is never at rest: its ghost is dry
-    fh = jnp.where(rest, 0.0, fh)
-    fq = jnp.where(rest, 0.25 * cos_t * (hh[:-1] ** 2 + hh[1:] ** 2), fq)
-    return fh, fq
-
-
-def _friction_step(h1, v, dt, theta1, args: OpenChuteArgs):
-    """Exact backward-Euler Coulomb + mu(I) friction on one cell (module docstring): u_1."""
-    cos_t = jnp.cos(theta1)
-    k = 5.0 * args.beta * jnp.sqrt(cos_t) / (2.0 * jnp.sqrt(args.phi))
-    hs = jnp.maximum(h1, H_DRY)
-    u1 = jnp.sign(v) * jnp.maximum(jnp.abs(v) - dt * args.mu_s * cos_t, 0.0) / (1.0 + dt * k / hs**1.5)
-    return jnp.where(h1 > H_DRY, u1, 0.0)
-
-
-def step(y, dt, t0, args: OpenChuteArgs, outlet: str):
-    """One IMEX step of length dt from y = (h (N,), q (N,), out (1,)) at t0: explicit HLL
-    fluxes, exact friction at theta(t0 + dt); ``out`` accumulates the mass that left through
-    the outlet [d^2]. Returns (y1, Courant number max(|u| + sqrt(h cos theta)) dt / dx)."""
-    h, q, out = y
-    theta1 = args.theta(t0 + dt)
-    fh, fq = fluxes(h, q, args.theta(t0), outlet)
-    h1 = jnp.maximum(h - dt / args.dx * (fh[1:] - fh[:-1]), 0.0)
-    q_star = q - dt / args.dx * (fq[1:] - fq[:-1])
-    wet = h1 > H_DRY
-    v = jnp.where(wet, q_star / jnp.where(wet, h1, 1.0), 0.0) + dt * jnp.sin(theta1)
-    u1 = _friction_step(h1, v, dt, theta1, args)
-    courant = jnp.max(jnp.abs(_velocity(h, q)) + _sqrt0(jnp.cos(args.theta(t0)) * h)) * dt / args.dx
-    return (h1, h1 * u1, out + dt * fh[-1:]), courant
-
-
-class OpenChuteEuler(AbstractFirstOrderStep):
-    """IMEX Euler for the open chute: explicit fluxes, exact Coulomb friction (order 1, error
-    order 2). The error estimate is 0.5 dt (a1 - a0) with a = dy/dt over the current and the
-    previous accepted step (first-same-as-last, as ``ViscoplasticEuler``); a step over the
-    Courant limit 0.9 returns an infinite error and is rejected."""
-
-    outlet: str = eqx.field(static=True, default="free")
-
-    def init(self, terms, t0, t1, y0, args):
-        return jax.tree_util.tree_map(jnp.zeros_like, y0)
-
-    def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
-        dt = t1 - t0
-        y1, courant = step(y0, dt, t0, args, self.outlet)
-        a1 = jax.tree_util.tree_map(lambda a, b: (b - a) / dt, y0, y1)
-        bad = courant > 0.9
-        y_error = jax.tree_util.tree_map(lambda n, o: jnp.where(bad, jnp.inf, 0.5 * dt * (n - o)), a1, solver_state)
-        return y1, y_error, dict(y0=y0, y1=y1), a1, dfx.RESULTS.successful
-
-    def func(self, terms, t0, y0, args):
-        return terms.vf(t0, y0, args)
-
-
-def _rate(outlet):
-    def vf(t, y, args):
-        """dy/dt as the limit of a short step (the solver itself never calls it)."""
-        dt = 1e-6 * jnp.ones_like(t)
-        y1, _ = step(y, dt, t, args, outlet)
-        return jax.tree_util.tree_map(lambda a, b: (b - a) / dt, y, y1)
-
-    return vf
 
 
 class ErosionResult(eqx.Module):
@@ -308,7 +146,7 @@ def _dtmax(args: OpenChuteArgs, options: ChuteOptions):
 def _camera(y, weights):
     """(surface velocity u_s = 5 u / 3, mean h) over the window, dimensionless."""
     h, q = y[0], y[1]
-    return SURFACE_FACTOR * jnp.sum(weights * _velocity(h, q)), jnp.sum(weights * h)
+    return SURFACE_FACTOR * jnp.sum(weights * velocity(h, q)), jnp.sum(weights * h)
 
 
 def _solve(args, y0, t0, t1, geometry, options, saveat, cond_fn=None):
@@ -320,7 +158,7 @@ def _solve(args, y0, t0, t1, geometry, options, saveat, cond_fn=None):
     event = None if cond_fn is None else dfx.Event(cond_fn, root_finder=finder, direction=True)
     dtmax = _dtmax(args, options)
     return dfx.diffeqsolve(
-        dfx.ODETerm(_rate(geometry.outlet)), OpenChuteEuler(outlet=geometry.outlet), t0=t0, t1=t1, dt0=0.5 * dtmax,
+        dfx.ODETerm(vector_field(geometry.outlet)), OpenChuteEuler(outlet=geometry.outlet), t0=t0, t1=t1, dt0=0.5 * dtmax,
         y0=y0, args=args, saveat=saveat,
         stepsize_controller=dfx.PIDController(rtol=options.rtol, atol=options.atol, dtmax=dtmax),
         event=event, max_steps=options.max_steps, adjoint=dfx.RecursiveCheckpointAdjoint(), throw=False)
@@ -477,7 +315,7 @@ def erosion_history(
     t = jnp.where(ok, jnp.concatenate([t1, t2]), jnp.nan)
     h = jnp.where(ok[:, None], jnp.concatenate([y1[0], y2[0]]), jnp.nan)
     q = jnp.where(ok[:, None], jnp.concatenate([y1[1], y2[1]]), jnp.nan)
-    u_s = SURFACE_FACTOR * _velocity(jnp.where(ok[:, None], h, 1.0), jnp.where(ok[:, None], q, 0.0))
+    u_s = SURFACE_FACTOR * velocity(jnp.where(ok[:, None], h, 1.0), jnp.where(ok[:, None], q, 0.0))
     u_s = jnp.where(ok[:, None], u_s * material.velocity_scale, jnp.nan)
     t_detect = jnp.where(detected, _final(s1)[0], jnp.inf)
     return res, dict(
@@ -521,7 +359,7 @@ def drainage(
                 t_stop_s=jnp.where(stopped, sol.ts[-1] * material.time_scale, jnp.nan), stopped=stopped,
                 mass_out_over_d2=out[0], mass_left_over_d2=jnp.sum(h) * args.dx,
                 mass_in_over_d2=args.H0 * geometry.n_cells * args.dx, h_over_d=saved.ys[0],
-                u_s_m_s=SURFACE_FACTOR * _velocity(saved.ys[0], saved.ys[1]) * material.velocity_scale)
+                u_s_m_s=SURFACE_FACTOR * velocity(saved.ys[0], saved.ys[1]) * material.velocity_scale)
 
 
 def h_stop_kinematic(theta, u_stop, rheology: Rheology = Rheology(), material: Material = Material(), x=None):
@@ -567,13 +405,8 @@ def quasi_static(h_start, u_t, u_stop, rheology: Rheology = Rheology(), material
     """The protocol without inertia, far from both ends: theta_start = eq 7 at h_start and u_t
     (any rate), then the kinematic-wave deposit :func:`h_stop_kinematic` at that angle.
     Returns (theta_start [rad], h_stop [m])."""
-    from ..rheology import theta_start_qs
-
     theta = theta_start_qs(h_start, u_t, rheology, material)
     return theta, h_stop_kinematic(theta, u_stop, rheology, material)
-
-
-BATCH_KEYS = ("h_start", "rate_deg_s", "u_t", "u_stop", "mu_s", "beta")
 
 
 @jax.jit(static_argnames=("geometry", "options", "n_ramp", "n_hold"))
@@ -612,10 +445,6 @@ def erosion_sweep(
     mass columns and the quasi-static ``theta_start_qs_deg``, ``h_stop_qs_over_d``); hist the
     saved h(x, t), u_s(x, t) of each run (leading axis: run) and ``x_m`` (N,).
     """
-    import itertools
-
-    from tqdm.auto import tqdm
-
     grid = list(itertools.product(h_start_over_d, rate_deg_s, u_t, u_stop))
     for name, k, unit in (("h_start", 0, "grain diameters"), ("rate", 1, "deg/s"), ("u_t", 2, "m/s"),
                           ("u_stop", 3, "m/s")):
