@@ -1,0 +1,158 @@
+"""mkdocs hook: pages that are generated from the repository at build time.
+
+- API reference: one page per public module of ``granular_jax`` (found by walking the package
+  directory with :mod:`pkgutil`, nothing imported), each holding ``::: granular_jax.x`` for
+  mkdocstrings. A module renamed or split needs no change here.
+- Studies: one page per ``studies/<name>/README.md`` (a folder without one is skipped), plus
+  ``studies/README.md`` as their index when it exists, with the images and small text files of
+  the folder beside it. A relative link whose target does not end up on the site becomes plain
+  text, so a study page can never break the strict build.
+- Notebooks: ``notebooks/*.ipynb``, rendered by mkdocs-jupyter from their stored outputs.
+
+The nav entries "API reference", "Studies" and "Notebooks" of mkdocs.yml are filled in here.
+"""
+
+from __future__ import annotations
+
+import os
+import pkgutil
+import posixpath
+import re
+from pathlib import Path
+
+from mkdocs.plugins import event_priority
+from mkdocs.structure.files import File, Files
+
+ROOT = Path(__file__).resolve().parent.parent
+PACKAGE = "granular_jax"
+# files of a study folder that travel with its page (figures and small tables / scripts)
+STUDY_ASSETS = {".png", ".svg", ".jpg", ".jpeg", ".gif", ".csv", ".txt", ".json", ".py", ".sh"}
+STUDY_ASSET_MAX_BYTES = 2_000_000
+SKIP_DIRS = {"state", "__pycache__", ".ipynb_checkpoints"}
+
+_LINK = re.compile(r"(!?)\[([^\]]*)\]\(([^)\s]+)(\s+\"[^\"]*\")?\)")
+
+
+def public_modules() -> list[str]:
+    """Every importable module of the package whose dotted name has no part starting with ``_``."""
+    names = [PACKAGE]
+
+    def walk(path: Path, prefix: str) -> None:
+        for info in sorted(pkgutil.iter_modules([str(path)]), key=lambda m: m.name):
+            if info.name.startswith("_"):
+                continue
+            name = f"{prefix}.{info.name}"
+            names.append(name)
+            if info.ispkg:
+                walk(path / info.name, name)
+
+    walk(ROOT / PACKAGE, PACKAGE)
+    return names
+
+
+def study_folders() -> list[Path]:
+    base = ROOT / "studies"
+    if not base.is_dir():
+        return []
+    return sorted(p for p in base.iterdir() if p.is_dir() and (p / "README.md").is_file())
+
+
+def notebooks() -> list[Path]:
+    return sorted((ROOT / "notebooks").glob("*.ipynb"))
+
+
+def _title(md_path: Path, fallback: str) -> str:
+    for line in md_path.read_text(encoding="utf-8").splitlines():
+        if line.startswith("# "):
+            return line[2:].strip().strip("`")
+    return fallback
+
+
+def _api_uri(module: str) -> str:
+    return f"api/{module}.md"
+
+
+def on_config(config):
+    nav = config.nav or []
+    api = [{"Overview": "api/index.md"}] + [{m: _api_uri(m)} for m in public_modules()]
+    studies = []
+    if (ROOT / "studies" / "README.md").is_file():
+        studies.append({"Overview": "studies/README.md"})
+    studies += [{_title(p / "README.md", p.name): f"studies/{p.name}/README.md"} for p in study_folders()]
+    nbs = [{p.stem: f"notebooks/{p.name}"} for p in notebooks()]
+    fill = {"API reference": api, "Studies": studies, "Notebooks": nbs}
+    for i, entry in enumerate(nav):
+        if isinstance(entry, dict):
+            (key,) = entry.keys()
+            if key in fill:
+                nav[i] = {key: fill[key]} if fill[key] else None
+    config.nav = [e for e in nav if e is not None]
+    return config
+
+
+@event_priority(100)  # before mkdocs-jupyter's on_files, so it sees the notebooks added here
+def on_files(files: Files, config) -> Files:
+    # API reference
+    mods = public_modules()
+    lines = ["# API reference", "", "Generated from the docstrings at build time, one page per public module.", ""]
+    lines += [f"- [`{m}`]({m}.md)" for m in mods]
+    files.append(File.generated(config, "api/index.md", content="\n".join(lines) + "\n"))
+    for m in mods:
+        body = f"# `{m}`\n\n::: {m}\n"
+        files.append(File.generated(config, _api_uri(m), content=body))
+
+    # studies: README.md pages and their assets
+    base = ROOT / "studies"
+    if (base / "README.md").is_file():
+        files.append(File.generated(config, "studies/README.md", abs_src_path=str(base / "README.md")))
+    for folder in study_folders():
+        for dirpath, dirnames, filenames in os.walk(folder):
+            dirnames[:] = sorted(d for d in dirnames if d not in SKIP_DIRS and not d.startswith("."))
+            for fn in sorted(filenames):
+                p = Path(dirpath) / fn
+                rel = p.relative_to(ROOT).as_posix()
+                if fn == "README.md" and Path(dirpath) == folder:
+                    files.append(File.generated(config, rel, abs_src_path=str(p)))
+                elif p.suffix.lower() in STUDY_ASSETS and p.stat().st_size <= STUDY_ASSET_MAX_BYTES:
+                    files.append(File.generated(config, rel, abs_src_path=str(p)))
+
+    # notebooks
+    for nb in notebooks():
+        # a real File rooted at the repository (not File.generated): mkdocs-jupyter's NotebookFile
+        # wrapper finds the source through src_dir
+        files.append(File(f"notebooks/{nb.name}", src_dir=str(ROOT), dest_dir=config.site_dir,
+                          use_directory_urls=config.use_directory_urls))
+    return files
+
+
+def on_page_markdown(markdown: str, page, config, files: Files) -> str:
+    """On a study page, turn links to targets that are not on the site into plain text."""
+    src = page.file.src_uri
+    if not src.startswith("studies/"):
+        return markdown
+    here = posixpath.dirname(src)
+    on_site = {f.src_uri for f in files}
+    in_fence = False
+    out = []
+    for line in markdown.splitlines(keepends=True):
+        if line.lstrip().startswith(("```", "~~~")):
+            in_fence = not in_fence
+        if not in_fence:
+            line = _LINK.sub(lambda m: _fix_link(m, here, on_site), line)
+        out.append(line)
+    return "".join(out)
+
+
+def _fix_link(m: re.Match, here: str, on_site: set[str]) -> str:
+    bang, text, target, _title_part = m.groups()
+    if re.match(r"^[a-z][a-z0-9+.-]*:", target) or target.startswith(("#", "/")):
+        return m.group(0)
+    path = target.split("#", 1)[0]
+    resolved = posixpath.normpath(posixpath.join(here, path)) if path else ""
+    if not path or resolved in on_site or (resolved + "/README.md") in on_site:
+        return m.group(0)
+    # not on the site: keep the words, name the repository path
+    repo_path = resolved if not resolved.startswith("..") else path
+    if bang:
+        return f"*(figure `{repo_path}`: {text})*" if text else f"*(figure `{repo_path}`)*"
+    return f"{text} (`{repo_path}`)" if text and text.strip("`") != repo_path else f"`{repo_path}`"
