@@ -1,16 +1,20 @@
 """Every figure of the package: the paper's continuum figures (Figs. 2, 3, 4) from ``sweep``
-datasets and ``history`` dicts, and the figures of ``granular-jax calibrate`` and ``debias``."""
+datasets and ``history`` dicts, and the figures of ``granular-jax calibrate``, ``debias`` and ``erosion``.
+
+Each figure is a :class:`matplotlib.figure.Figure` written with ``savefig`` (Agg, chosen by the
+file format): no pyplot, so importing this module sets no matplotlib backend or global state."""
 
 from __future__ import annotations
 
-import matplotlib
+import numpy as np
+from matplotlib import colormaps
+from matplotlib.colors import LogNorm
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from .io import atomic_write  # noqa: E402
-from .protocol import START_THETA0_DEG, STOP_THETA0_DEG  # noqa: E402
+from .calibrate import steady_model
+from .debias import model_curves
+from .io import atomic_write
+from .protocol import START_THETA0_DEG, STOP_THETA0_DEG
 
 RATE_COLOURS = {0.1: "tab:blue", 1.0: "tab:orange", 10.0: "tab:green"}
 
@@ -21,7 +25,6 @@ def _colour(rate, i):
 
 def _save(fig, path):
     atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=130, bbox_inches="tight", format="png"))
-    plt.close(fig)
 
 
 def _mark_h_c(ax, ds, i_rate, colour, hmax):
@@ -47,7 +50,8 @@ def figure3(ds, path, dem=None):
     have_start, have_stop = "theta_start" in ds, "theta_stop" in ds
     panels = [p for p, ok in (("start", have_start), ("stop", have_stop), ("hysteresis", have_start and have_stop))
               if ok]
-    fig, axes = plt.subplots(1, len(panels), figsize=(4.6 * len(panels), 4.0), squeeze=False)
+    fig = Figure(figsize=(4.6 * len(panels), 4.0))
+    axes = fig.subplots(1, len(panels), squeeze=False)
     axes = axes[0]
     hmax = float(h.max()) * 1.02
     for ax, panel in zip(axes, panels):
@@ -108,7 +112,8 @@ def _overlay_dem(ax, dem, panel):
 def figure4(ds, path):
     """theta_start against h/d for several thresholds u_t at one rate (paper Fig. 4)."""
     h = ds["h_over_d"].values
-    fig, ax = plt.subplots(figsize=(5.2, 4.0))
+    fig = Figure(figsize=(5.2, 4.0))
+    ax = fig.subplots()
     for j, ut in enumerate(ds["u_t_m_s"].values):
         y = ds["theta_start"].isel(rate_deg_s=0, u_t_m_s=j, mu_s=0, beta=0).values
         ax.plot(h, y, "-", color=f"C{j}", lw=2, label=f"$u_t$ = {ut:g} m/s")
@@ -132,7 +137,8 @@ def figure2(histories, qs, path, profile_deg=20.0):
     u_top(t). For the start, t = 0 where theta = arctan(mu_s); for the stop, at the initial
     steady state.
     """
-    fig, axes = plt.subplots(2, 3, figsize=(13, 7.5))
+    fig = Figure(figsize=(13, 7.5))
+    axes = fig.subplots(2, 3)
     rates = sorted({k[1] for k in histories})
     for row, prot in enumerate(("start", "stop")):
         ax_p, ax_th, ax_t = axes[row]
@@ -173,12 +179,11 @@ def calibration_figure(res, steady, local, path) -> None:
     """A calibration (``granular-jax calibrate``): mu against I with mu_s + beta I (left);
     u_top against angle per thickness with eq 6 at the fitted parameters (right).
 
-    res: :class:`granular_jax.calibrate.FitResult`; steady: the steady data
+    res: :class:`granular_jax.fitting.FitResult`; steady: the steady data
     (:func:`granular_jax.tables.steady_data`); local: dict(I=, mu=) or None.
     """
-    from .calibrate import steady_model
-
-    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    fig = Figure(figsize=(10, 4))
+    axes = fig.subplots(1, 2)
     ax = axes[0]
     if local is not None and len(local["I"]):
         ax.plot(local["I"], local["mu"], ".", ms=3, color="0.5", label="data")
@@ -196,7 +201,7 @@ def calibration_figure(res, steady, local, path) -> None:
         params["phi"] = res.phi
     for i, h in enumerate(sorted(set(hd.tolist()))):
         s = hd == h
-        c = plt.cm.viridis(i / max(1, len(set(hd.tolist())) - 1) * 0.85)
+        c = colormaps["viridis"](i / max(1, len(set(hd.tolist())) - 1) * 0.85)
         ax.plot(steady["angle_deg"][s], steady["u_top_m_s"][s], "o", color=c, label=f"h = {h:g} d")
         a = np.linspace(steady["angle_deg"][s].min() - 1, steady["angle_deg"][s].max() + 1, 60)
         dd, ph = float(steady["d_m"][s][0]), float(steady["phi"][s][0])
@@ -208,20 +213,18 @@ def calibration_figure(res, steady, local, path) -> None:
     ax.set_title("lines: eq 6 with the fitted mu_s, beta", fontsize=9)
     fig.tight_layout()
     atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=120, format="png"))
-    plt.close(fig)
 
 
 def debias_figure(result, path: str, curves: dict | None = None) -> None:
     """``granular-jax debias``: measured angles (a :class:`granular_jax.debias.DebiasResult`)
     against h/d per rate with the fitted transient curves (solid) and the
     quasi-static ones (dashed), as in the paper's Figs. 3 and 6a."""
-    from .debias import model_curves
-
     curves = model_curves(result) if curves is None else curves
     r = result.rows
     rates = sorted(set(float(a) for a in r["rate_deg_s"]))
-    colors = {a: plt.cm.viridis(i / max(1, len(rates) - 1) * 0.85) for i, a in enumerate(rates)}
-    fig, ax = plt.subplots(figsize=(6.4, 4.6))
+    colors = {a: colormaps["viridis"](i / max(1, len(rates) - 1) * 0.85) for i, a in enumerate(rates)}
+    fig = Figure(figsize=(6.4, 4.6))
+    ax = fig.subplots()
     hd = r["h_m"] / r["d_m"]
     for prot, marker in (("start", "^"), ("stop", "v")):
         sel = r["is_stop"] == (prot == "stop")
@@ -248,7 +251,6 @@ def debias_figure(result, path: str, curves: dict | None = None) -> None:
     ax.legend(fontsize=7, ncol=2)
     fig.tight_layout()
     atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=130, format="png"))
-    plt.close(fig)
 
 
 # -------------------------------------------------------------------------------- the open chute (issue 11)
@@ -270,7 +272,8 @@ def figure6(rows: dict, path: str) -> None:
     rates, uts, hs = np.unique(rate), np.unique(ut), np.unique(h)
     ok = np.isfinite(r["theta_start_deg"]) & np.isfinite(r["h_stop_over_d"])
     qs = "theta_start_qs_deg" in r
-    fig, ax = plt.subplots(2, 2, figsize=(10.5, 8.0))
+    fig = Figure(figsize=(10.5, 8.0))
+    ax = fig.subplots(2, 2)
     (a, b), (c, dd) = ax
     a2 = a.twinx()
     u_max, r_max = uts.max(), rates.max()
@@ -293,7 +296,7 @@ def figure6(rows: dict, path: str) -> None:
     a.set_title(f"a) $u_t$ = {u_max:g} m/s", fontsize=10)
     lines = a.get_legend_handles_labels()[0] + a2.get_legend_handles_labels()[0]
     a.legend(lines, [ln.get_label() for ln in lines], fontsize=7, loc="best")
-    cmap = plt.cm.viridis
+    cmap = colormaps["viridis"]
     for j, hh in enumerate(hs):
         col = cmap(j / max(1, len(hs) - 1) * 0.85)
         s = (h == hh) & (rate == r_max)
@@ -334,9 +337,8 @@ def erosion_history_figure(hist: dict, row: dict, path: str) -> None:
     its erosion.csv row."""
     t, x = np.asarray(hist["t_s"]), np.asarray(hist["x_m"])
     u = np.asarray(hist["u_s_m_s"])
-    fig, (a, b, c) = plt.subplots(1, 3, figsize=(13, 4.6), gridspec_kw=dict(width_ratios=[1.3, 1, 1]))
-    from matplotlib.colors import LogNorm
-
+    fig = Figure(figsize=(13, 4.6))
+    a, b, c = fig.subplots(1, 3, gridspec_kw=dict(width_ratios=[1.3, 1, 1]))
     pos = np.isfinite(t) & (t > 0)  # log time axis: the ramp (seconds) and the hold (minutes) both visible
     floor = 0.2 * float(row["u_stop_m_s"])
     im = a.pcolormesh(x, t[pos], np.maximum(u[pos], floor), shading="nearest", cmap="magma",
@@ -392,7 +394,8 @@ def inertia_vs_nonlocal_figure(panels: dict, path: str) -> None:
     """The issue-13 decomposition: theta_start, theta_stop and their difference against h/d for the
     four models of :func:`granular_jax.sweep.inertia_vs_nonlocal` (line style) and each rate
     (colour), one row per dataset in ``panels`` ({title: dataset}, e.g. the glass-bead A and A = 0)."""
-    fig, axes = plt.subplots(len(panels), 3, figsize=(14, 4.2 * len(panels)), squeeze=False)
+    fig = Figure(figsize=(14, 4.2 * len(panels)))
+    axes = fig.subplots(len(panels), 3, squeeze=False)
     for row, (title, ds) in zip(axes, panels.items()):
         h = ds["h_over_d"].values
         for i, rate in enumerate(ds["rate_deg_s"].values):
