@@ -140,7 +140,6 @@ EROSION = Table("erosion.csv", (
     Column("outlet", "lower end: free (zero-gradient outflow) or lip (grains fall off)", "str"),
 ))
 # JSON documents: the keys a reader needs (numbers unless said), everything else is kept
-RESULT_KEYS = ("parameters",)  # dict: protocol, rate_deg_s, threshold_m_s, angle_deg, ... (see dem.runs.run_protocol)
 CALIBRATION_KEYS = ("mu_s", "beta")
 DEBIAS_KEYS = ("mu_s", "beta", "theta_repose_deg")
 
@@ -495,10 +494,6 @@ def write_calibration(path: str, cal: dict) -> None:
         if k not in cal:
             raise ValueError(f"calibration.json: missing key {k!r}")
     write_json(path, cal)
-
-
-def read_debias(path: str) -> dict:
-    return read_json(path, DEBIAS_KEYS, "debias")
 
 
 def write_debias(path: str, summary: dict) -> None:
