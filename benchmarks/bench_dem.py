@@ -7,7 +7,7 @@ float64, and a vmapped batch of 8 packings of 400; peak memory. Prints `key: val
 
 Start configuration: a jittered lattice (no overlaps) over the rough base at the
 stiffness used by the CLI (k / 100), moving with the steady 24 deg Bagnold profile
-u(z) = u_top (1 - (1 - z/h)^{3/2}) (u_top = 0.76 m/s, benchmarks/dem_steady.py at h = 20 d),
+u(z) = u_top (1 - (1 - z/h)^{3/2}) (u_top = 0.76 m/s, studies/dem_steady/dem_steady.py at h = 20 d),
 so that the grains move as far per step as in the flow (that, through the skin, sets how
 often the tables are rebuilt); warmed up for --warmup steps (default 30000, 43 ms: the
 lattice has compacted into a dense sheared layer, whose contact tables are those of a
@@ -23,10 +23,10 @@ optimised HLO of the jitted chunk (XLA_FLAGS=--xla_dump_to=DIR) and prints its o
 --profile (with --split) times each compiled operation of one step (XLA's thunks, through the
 JAX profiler) and prints the costliest as `profile_<label>_<op>_us` (names as in the HLO dump:
 `--hlo-dump` shows what each fusion computes).
---state PKL (repeatable) also times a campaign stage's end state as it was pickled (its batch,
+--state NPZ (repeatable) also times a campaign stage's end state as it was saved (its batch,
 tables and block length: what the campaigns run), after min(--warmup, 7000) steps.
 --devices 2 runs on two host devices (one per core, one XLA thread each) and spreads the batch
-case over them by member (``granular_jax.dem.runs.new_sim``): the figure for a whole 2-core CPU;
+case over them by member (``granular_jax.dem.sim.new_sim``): the figure for a whole 2-core CPU;
 then it checks that the spread batch runs its members bit for bit as one device does.
 The lattice, case and timing helpers are shared with benchmarks/gpu_check.py.
 """
@@ -34,88 +34,14 @@ The lattice, case and timing helpers are shared with benchmarks/gpu_check.py.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import glob
 import os
 import re
 import resource
-import sys
-import time
 
 import jax
 
-
-def lattice(h, lx, seed, dtype, u_top=0.76):
-    """(chute, pos, vel): a jittered lattice of about h x lx grains over the rough base moving
-    with the 24 deg Bagnold profile of surface velocity u_top [m/s]."""
-    import jax.numpy as jnp
-    import numpy as np
-
-    from granular_jax.dem.prepare import build_chute
-    from granular_jax.dem.system import Units
-    from granular_jax.params import Material
-
-    units = Units.of(Material())
-    chute, _ = build_chute(h, lx, seed, dtype=dtype)
-    rng = np.random.default_rng(seed)
-    n = chute.n_mobile
-    per_row = int(lx // 1.22)
-    i = np.arange(n)
-    x = ((i % per_row) + 0.5 * ((i // per_row) % 2) + 0.5) * lx / per_row + rng.uniform(-0.05, 0.05, n)
-    z = 3.6 + (i // per_row) * 1.06
-    base = np.asarray(jax.device_get(chute.radius[: chute.n_base]))
-    xb = (np.arange(chute.n_base) + 0.5) * lx / chute.n_base
-    pos = np.concatenate([np.stack([xb, base], 1), np.stack([np.mod(x, lx), z], 1)])
-    lz = float(np.ceil(z.max() + 12))
-    chute = dataclasses.replace(chute, lz=lz)
-    zeta = np.clip((pos[:, 1] - 1.5) / (z.max() - 1.5), 0.0, 1.0)
-    u = u_top / units.velocity * (1.0 - (1.0 - zeta) ** 1.5)
-    vel = np.where(np.arange(len(pos))[:, None] >= chute.n_base, np.stack([u, np.zeros_like(u)], 1), 0.0)
-    return chute, jnp.asarray(pos, dtype), jnp.asarray(vel, dtype)
-
-
-def make_case(h, lx, seed, dtype, stiffness_scale=100.0, u_top=0.76):
-    from granular_jax.dem.system import Law
-    from granular_jax.params import Contact, Material
-
-    law = Law.from_si(Contact(), Material(), 0.1, stiffness_scale).astype(dtype)
-    chute, pos, vel = lattice(h, lx, seed, dtype, u_top)
-    return chute, pos, vel, law
-
-
-def single_sim(h, lx, dtype, *, schedule="fixed", skin=0.3, stiffness_scale=100.0, u_top=0.76):
-    """(sim, mobile grains) of one chute of about h x lx grains."""
-    import jax.numpy as jnp
-
-    from granular_jax.dem.runs import new_sim
-    from granular_jax.dem.system import Units
-    from granular_jax.params import Material
-    from granular_jax.protocol import Protocol
-
-    chute, pos, vel, law = make_case(h, lx, 0, dtype, stiffness_scale, u_top)
-    sim = new_sim(pos, vel, jnp.zeros(chute.n, dtype), chute, law, Protocol.constant(24.0), Units.of(Material()),
-                  schedule=schedule, skin=skin)
-    return sim, chute.n_mobile
-
-
-def batch_sim(b, h, lx, dtype, *, schedule="fixed", skin=0.3, stiffness_scale=100.0, u_top=0.76):
-    """(sim, mobile grains in all) of a vmapped batch of b chutes (seeds 0..b-1)."""
-    import jax.numpy as jnp
-
-    from granular_jax.dem.runs import new_sim, stack_members
-    from granular_jax.dem.system import Units
-    from granular_jax.params import Material
-    from granular_jax.protocol import Protocol
-
-    items = [make_case(h, lx, s, dtype, stiffness_scale, u_top) for s in range(b)]
-    chute = stack_members([it[0] for it in items])
-    pos = stack_members([it[1] for it in items])
-    vel = stack_members([it[2] for it in items])
-    law = stack_members([it[3] for it in items])
-    prot = stack_members([Protocol.constant(24.0)] * b)
-    sim = new_sim(pos, vel, jnp.zeros(pos.shape[:2], dtype), chute, law, prot, Units.of(Material()),
-                  schedule=schedule, skin=skin)
-    return sim, b * items[0][0].n_mobile
+from granular_jax.dem.timing import batch_sim, loop_time, make_case, single_sim, timed
 
 
 def devices_check(n_dev, dtype, chunks=3, out=print):
@@ -129,7 +55,9 @@ def devices_check(n_dev, dtype, chunks=3, out=print):
     import jax.numpy as jnp
     import numpy as np
 
-    from granular_jax.dem.runs import advance, new_sim, stack_members
+    from granular_jax.dem.batch import stack_members
+    from granular_jax.dem.driver import advance
+    from granular_jax.dem.sim import new_sim
     from granular_jax.dem.system import Units
     from granular_jax.params import Material
     from granular_jax.protocol import Protocol
@@ -157,61 +85,14 @@ def devices_check(n_dev, dtype, chunks=3, out=print):
 def state_case(path, steps, warmup, out=print):
     """Particle-steps/s of a campaign stage's end state (its own batch, capacities and block
     length: the campaigns' case), after ``warmup`` steps on from it."""
-    import pickle
-
     import numpy as np
 
-    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-    from _stages import restore
+    from granular_jax.dem.stages import read_stage
 
-    with open(path, "rb") as f:
-        sim = restore(pickle.load(f)[0])
+    sim = read_stage(path)[0]
     n = int(np.sum(np.asarray(sim.chute.inv_mass) > 0))
-    label = "campaign_" + os.path.basename(path).removesuffix(".pkl")
+    label = "campaign_" + os.path.basename(path).removesuffix(".npz")
     return timed(sim, n, label, steps=steps, warmup=warmup, out=out)
-
-
-def steps_done(sim):
-    import numpy as np
-    return int(np.asarray(sim.state.step).reshape(-1)[0])
-
-
-def timed(sim, n_mobile, label, *, steps=2000, warmup=30000, out=print):
-    """Particle-steps/s of ``sim`` after a warm-up (compile, compaction, reallocations)."""
-    from granular_jax.dem.runs import advance
-
-    advance(sim, max(1, warmup // sim.steps_per_chunk))  # compile + compaction + reallocations
-    advance(sim, 1)  # compile of the final shapes
-    jax.block_until_ready(sim.state.pos)
-    for _attempt in range(4):  # a window with a reallocation times a recompile: redo it
-        before, stale_before, s0 = sim.n_realloc, sim.n_stale, steps_done(sim)
-        t0 = time.perf_counter()
-        advance(sim, max(1, steps // sim.steps_per_chunk))
-        jax.block_until_ready(sim.state.pos)
-        wall = time.perf_counter() - t0
-        if sim.n_realloc == before:
-            break
-    rate = n_mobile * (steps_done(sim) - s0) / wall  # steps counted: blocks may have changed length
-    out(f"particle_steps_per_s_{label}: {rate:.4g}")
-    from granular_jax.dem.neighbors import capacities
-    print(f"#   {label}: (K, P, cell, W)={capacities(sim.state.contacts)} block_steps={sim.block_steps} "
-          f"reallocs={sim.n_realloc} stale_redos_in_window={sim.n_stale - stale_before} wall={wall:.2f}s",
-          file=sys.stderr, flush=True)
-    return rate
-
-
-def _loop_time(fn, carry, reps):
-    """Seconds per iteration of ``carry = fn(carry)`` in a jitted fori_loop (after compile)."""
-    from jax import lax
-
-    run = jax.jit(lambda c, n: lax.fori_loop(0, n, lambda i, x: fn(x), c))
-    jax.block_until_ready(run(carry, 2))
-    best = float("inf")
-    for _ in range(3):
-        t0 = time.perf_counter()
-        jax.block_until_ready(run(carry, reps))
-        best = min(best, time.perf_counter() - t0)
-    return best / reps
 
 
 def step_profile(fn, carry, label, reps=200, top=15):
@@ -289,15 +170,15 @@ def step_split(sim, n_mobile, label, reps=400, profile=False):
     def k_step(s):
         return ig.verlet_step(s, ch, law, sim.protocol, tu, jnp.asarray(False))  # counted once a block
 
-    t_reb = _loop_time(k_rebuild, (st.contacts, st.pos), max(4, reps // 20)) / sim.block_steps
+    t_reb = loop_time(k_rebuild, (st.contacts, st.pos), max(4, reps // 20)) / sim.block_steps
     zero = jnp.zeros(st.pos.shape[:1], st.pos.dtype)
     if hasattr(ig, "grain_forces"):
-        t_grain = _loop_time(k_grain, (st.contacts, st.pos, zero), reps)
-        t_base = _loop_time(k_base, (st.contacts, st.pos, zero[0]), reps)
+        t_grain = loop_time(k_grain, (st.contacts, st.pos, zero), reps)
+        t_base = loop_time(k_base, (st.contacts, st.pos, zero[0]), reps)
     else:  # the code before the split existed (reference runs)
         t_grain = t_base = float("nan")
-    t_forces = _loop_time(k_forces, (st.contacts, st.pos, zero), reps)
-    t_step = _loop_time(k_step, st, reps)
+    t_forces = loop_time(k_forces, (st.contacts, st.pos, zero), reps)
+    t_step = loop_time(k_step, st, reps)
     tot = t_step + t_reb
     for key, val in (("rebuild", t_reb), ("grain_pairs", t_grain), ("base_pairs", t_base),
                      ("forces_all", t_forces), ("integration_rest", t_step - t_forces),
@@ -379,8 +260,8 @@ def main(argv=None):
     ap.add_argument("--hlo-dump", default=None, help="dump the optimised HLO into DIR and print op counts")
     ap.add_argument("--hlo-count", default=None, help="print op counts of a dumped module (file or dir) and exit")
     ap.add_argument("--state", action="append", default=[], metavar="PKL",
-                    help="also time a committed campaign stage state (benchmarks/_stages.py pickle, e.g. "
-                         "docs/dem_fig3/state/h40_100_float32_s24.pkl), labelled campaign_<name>; repeatable")
+                    help="also time a committed campaign stage state (a granular_jax.dem.stages file, e.g. "
+                         "studies/dem_fig3/state/h40_100_float32_s24.npz), labelled campaign_<name>; repeatable")
     ap.add_argument("--devices", type=int, default=1, help="host devices (CPU: one per core, one XLA thread each); "
                     "the batch case is spread over them by member and labelled _<n>dev")
     a = ap.parse_args(argv)

@@ -12,9 +12,9 @@ pinned to one core with one XLA thread so that CPU and wall agree when the core 
 - ``kernel``: the jitted chunk (``run_blocks_jit``) called back to back, nothing else, timed
   before each phase at that phase's state, block length and tables (``kernel_at_<phase>``):
   each overhead is the phase against its own kernel;
-- ``advance``: :func:`granular_jax.dem.runs.advance` (flags, series, Python per chunk);
-- ``steady``: :func:`~granular_jax.dem.runs.steady_measure` (profile snapshots per chunk);
-- ``ramp``: :func:`~granular_jax.dem.runs.ramp` with a stop ramp that never detects
+- ``advance``: :func:`granular_jax.dem.driver.advance` (flags, series, Python per chunk);
+- ``steady``: :func:`~granular_jax.dem.steady.steady_measure` (profile snapshots per chunk);
+- ``ramp``: :func:`~granular_jax.dem.ramps.ramp` with a stop ramp that never detects
   (the detection test after every chunk), measured over the last ``--chunks`` chunks of a
   ramp that has recorded ``--ramp-history`` chunks already (a test whose cost grew with the
   recorded series would show here);
@@ -40,7 +40,6 @@ import sys
 import tempfile
 import time
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 
 def main(argv=None):
@@ -61,13 +60,15 @@ def main(argv=None):
     import jax.numpy as jnp
     import numpy as np
 
-    from bench_dem import steps_done
+    from granular_jax.dem.sim import first_step as steps_done
     from granular_jax.dem.integrate import run_blocks_jit
-    from granular_jax.dem.io import packing_meta, save_state
+    from granular_jax.dem.files import packing_meta, save_state
     from granular_jax.dem.measure import observe
     from granular_jax.dem.neighbors import capacities
     from granular_jax.dem.prepare import pour
-    from granular_jax.dem.runs import advance, ramp, restart, steady_measure
+    from granular_jax.dem.driver import advance, restart
+    from granular_jax.dem.ramps import ramp
+    from granular_jax.dem.steady import steady_measure
     from granular_jax.dem.system import Law, Units
     from granular_jax.params import Contact, Material
     from granular_jax.protocol import Protocol

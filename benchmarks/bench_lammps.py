@@ -10,7 +10,7 @@
   h = 20 d (~4000); ours timed after its warm-up (compile), LAMMPS's "Loop time" over the
   same number of steps from the same start.
 - ``steady``: u_top at 24 deg on L_x = h = 20 d, stiffness / 100, from the two steady flows
-  at 24 deg of docs/dem_stiffness (state/100_float32_s24.pkl, cast to float64), --duration
+  at 24 deg of studies/dem_stiffness (state/100_float32_s24.npz, cast to float64), --duration
   seconds each, window the second half; standard errors by block averaging (10 blocks), for
   the two-packing mean the larger of that and the scatter between the packings;
   LAMMPS starts with fresh springs, ours with the packing's.
@@ -24,23 +24,20 @@
 - ``stop``: a stop ramp at 10 deg/s from the steady flow at 24 deg (state 100_float32_s24),
   u_stop = 7e-4 m/s, windowed u_top (protocol.DETECT_WINDOW_S), both engines, --packings.
 - ``--steady``: the same-statistics check over several seconds (see :func:`steady_long`).
-- ``start``: a start ramp at 10 deg/s from the packings at rest at 8 deg of docs/dem_stiffness
-  (state/100_float32_settle.pkl), u_t = 0.1 m/s, both engines.
+- ``start``: a start ramp at 10 deg/s from the packings at rest at 8 deg of studies/dem_stiffness
+  (state/100_float32_settle.npz), u_t = 0.1 m/s, both engines.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
-import pickle
 import re
-import sys
 import tempfile
 import time
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-sys.path.insert(0, HERE)
-STATE = os.path.join(HERE, "..", "docs", "dem_stiffness", "state")
+STATE = os.path.join(HERE, "..", "studies", "dem_stiffness", "state")
 
 
 _LAST_DIR = [None]
@@ -51,18 +48,17 @@ def out(key, value):
 
 
 def f64_members(name):
-    """Single-system float64 Sims of the members of a docs/dem_stiffness stage pickle."""
+    """Single-system float64 Sims of the members of a studies/dem_stiffness stage file."""
     import jax
     import jax.numpy as jnp
     import numpy as np
 
-    from _stages import restore
+    from granular_jax.dem.stages import read_stage
     from granular_jax.dem.neighbors import History
-    from granular_jax.dem.runs import member, new_sim
+    from granular_jax.dem.batch import member
+    from granular_jax.dem.sim import new_sim
 
-    with open(os.path.join(STATE, name + ".pkl"), "rb") as f:
-        snap, _ = pickle.load(f)
-    batch = restore(snap)
+    batch = read_stage(os.path.join(STATE, name + ".npz"))[0]
     sims = []
     for i in range(np.asarray(batch.state.step).shape[0]):
         m = member(batch, i)
@@ -90,7 +86,7 @@ def variant(sim, *, springs=True, perturb=0.0, seed=0):
     import numpy as np
 
     from granular_jax.dem.neighbors import capacities
-    from granular_jax.dem.runs import new_sim
+    from granular_jax.dem.sim import new_sim
 
     if perturb:
         st = sim.state
@@ -125,7 +121,7 @@ def lammps_run(sim, protocol, duration, np_=1, **kw):
 def case_speed(a):
     import jax.numpy as jnp
 
-    from bench_dem import single_sim, timed
+    from granular_jax.dem.timing import single_sim, timed
     from granular_jax.protocol import Protocol
 
     for label, lx in (("N400", 20.0), ("N4000", 200.0)):
@@ -144,7 +140,9 @@ def case_speed(a):
 def _ours_steady(sims, duration):
     import numpy as np
 
-    from granular_jax.dem.runs import batch_sims, series_si, steady_measure
+    from granular_jax.dem.batch import batch_sims
+    from granular_jax.dem.series import series_si
+    from granular_jax.dem.steady import steady_measure
     from granular_jax.protocol import Protocol
 
     batch = batch_sims(sims, Protocol.constant(24.0))
@@ -231,7 +229,8 @@ def case_start(a):
     import numpy as np
 
     from granular_jax.dem import lammps as L
-    from granular_jax.dem.runs import batch_sims, ramp
+    from granular_jax.dem.batch import batch_sims
+    from granular_jax.dem.ramps import ramp
     from granular_jax.protocol import Protocol
 
     sims = f64_members("100_float32_settle")[: a.packings]
@@ -272,7 +271,7 @@ def _blocks(t, u, block_s):
 
 def steady_long(a):
     """``--steady``: the "same statistics" check over several seconds. Both packings of
-    docs/dem_stiffness flowing at 24 deg (steady already: the end of its 2 s stage at 24 deg),
+    studies/dem_stiffness flowing at 24 deg (steady already: the end of its 2 s stage at 24 deg),
     --transient s discarded, then --window s measured; u_top standard errors from block
     averages over --block-s blocks (also printed for other block lengths: the plateau shows the
     blocks are longer than the correlation time). Series saved to --save (npz) when given."""
@@ -296,7 +295,9 @@ def steady_long(a):
         series[f"lammps_{i}_t"], series[f"lammps_{i}_u"] = ts["t_s"], ts["u_top_m_s"]
         out(f"steady_lammps_{i}_wall_s", f"{wall:.1f}")
         lmp.append((ts["t_s"], ts["u_top_m_s"]))
-    from granular_jax.dem.runs import advance, batch_sims, series_si
+    from granular_jax.dem.batch import batch_sims
+    from granular_jax.dem.driver import advance
+    from granular_jax.dem.series import series_si
     from granular_jax.protocol import Protocol
     batch = batch_sims(sims, Protocol.constant(24.0)) if len(sims) > 1 else sims[0]
     if len(sims) == 1:
@@ -333,14 +334,15 @@ def steady_long(a):
 
 
 def case_stop(a):
-    """A stop ramp at 10 deg/s from the steady flow at 24 deg (the docs/dem_stiffness state
+    """A stop ramp at 10 deg/s from the steady flow at 24 deg (the studies/dem_stiffness state
     100_float32_s24: steady at 24 deg already, so no pre-flow), u_stop = 7e-4 m/s, detection on
     the trailing DETECT_WINDOW_S mean of u_top (protocol.first_detection), both engines on the
     same state (ours with its springs, LAMMPS with fresh ones)."""
     import numpy as np
 
     from granular_jax.dem import lammps as L
-    from granular_jax.dem.runs import batch_sims, ramp
+    from granular_jax.dem.batch import batch_sims
+    from granular_jax.dem.ramps import ramp
     from granular_jax.protocol import STOP_U_DEM, Protocol
 
     sims = f64_members("100_float32_s24")[: a.packings]
@@ -412,7 +414,10 @@ def case_fresh(a):
     u_top over (--fresh-transient, --fresh-transient + --fresh-window] s, SE from 0.1 s blocks."""
     import numpy as np
 
-    from granular_jax.dem.runs import advance, batch_sims, ramp, series_si
+    from granular_jax.dem.batch import batch_sims
+    from granular_jax.dem.driver import advance
+    from granular_jax.dem.ramps import ramp
+    from granular_jax.dem.series import series_si
     from granular_jax.protocol import Protocol
 
     def members(sim, fresh_realisations=0):

@@ -14,15 +14,11 @@ time even if a compile is slow.
 from __future__ import annotations
 
 import argparse
-import os
-import sys
 import time
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import jax
 
-import jax  # noqa: E402
-
-from bench_dem import batch_sim, single_sim, timed  # noqa: E402
+from granular_jax.dem.timing import batch_sim, single_sim, timed
 
 # (label, kind, h, lx, batch): N is about h * lx mobile grains
 FULL = [("N1e4_f32", "single", 20, 500, 1), ("N1e5_f32", "single", 40, 2500, 1),

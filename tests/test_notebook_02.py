@@ -3,13 +3,11 @@
 import pathlib
 
 import nbformat
-import pytest
 from nbclient import NotebookClient
 
 NB = pathlib.Path(__file__).resolve().parents[1] / "notebooks" / "02_dem_chute.ipynb"
 
 
-@pytest.mark.out_of_ci
 def test_notebook_02_runs_small(monkeypatch):
     monkeypatch.setenv("GRANULAR_JAX_SMALL", "1")
     nb = nbformat.read(NB, as_version=4)

@@ -2,8 +2,8 @@
 
 Every flag's default is a field of :class:`granular_jax.dem.settings.Settings` (or a grid
 default beside it); the work is done by :mod:`granular_jax.dem` (``prepare``,
-``runs.run_protocol``, ``flowcurve``), this module only parses, validates, wires progress
-and checkpoints and writes the files. Bad input is one line and exit status 2, before
+``protocol_run.run_protocol``, ``flowcurve``, the run's files by ``run_files.RunFiles``):
+this module only parses, validates and reports. Bad input is one line and exit status 2, before
 anything is written. A run that blows up (NaN/inf, grains leaving the box) keeps its last
 good state as ``checkpoint.npz``, names it in one line and exits with status 3
 (:data:`granular_jax.cli.common.EXIT_BLOWUP`); nothing else is written.
@@ -17,67 +17,52 @@ import sys
 import time
 
 from .._checks import check_choice, check_nonnegative, check_positive, check_range
+from ..dem import flowcurve
+from ..dem import lammps as dem_lammps
+from ..dem.errors import BlowUpError, NotSteadyError
+from ..dem.files import packing_meta, read_npz, save_state, write_profiles
+from ..dem.flowcurve import check_grid
+from ..dem.plot import plot_run
+from ..dem.prepare import check_geometry, prepare
+from ..dem.protocol_run import run_protocol
+from ..dem.run_files import RunFiles
+from ..dem.series import series_si
 from ..dem.settings import CAMPAIGN_ANGLES, CAMPAIGN_H, CAMPAIGN_RATES, H_OVER_D, Settings
-from ..protocol import (
-    KINDS,
-    LAB_THETA0_DEG,
-    START_THETA0_DEG,
-    START_U_T,
-    STOP_THETA0_DEG,
-    STOP_U_DEM,
-    Protocol,
-    default_threshold,
-)
-from .common import check_out, enable_x64, numbers, prepare_out
-
-DEFAULTS = Settings()
-
+from ..dem.system import Units, check_dt_ratio
+from ..params import Contact, Material
+from ..protocol import LAB_THETA0_DEG, START_THETA0_DEG, START_U_T, STOP_THETA0_DEG, STOP_U_DEM, Protocol
+from ..tables import write_timeseries
+from . import dem_open, lammps
+from .common import check_out, enable_x64, numbers
+from .dem_flags import DEFAULTS, flag, law_flags, reporting_blowups, run_kind
 
 # ---------------------------------------------------------------------------------- flags
 
 
-def _flag(p, flag: str, field: str | None, help: str, *, type=float, default=None) -> None:
-    """One flag whose default is the Settings field ``field`` (or ``default``), stated in its help."""
-    value = getattr(DEFAULTS, field) if field is not None else default
-    shown = f"{value:g}" if isinstance(value, float) else value
-    p.add_argument(flag, type=type, default=value, help=f"{help} (default {shown})")
-
-
-def _law_flags(p, *, of_packing: bool = False) -> None:
-    """--stiffness-scale and --dt; ``of_packing`` (dem run): default None, the packing's own."""
-    flags = (("--stiffness-scale", "stiffness_scale", "divide k_n, k_t by this (gamma by its square root)"),
-             ("--dt", "dt_over_tcol", "time step [t_col]"))
-    for flag, field, text in flags:
-        if of_packing:
-            p.add_argument(flag, type=float, default=None, help=f"{text} (default: the packing's)")
-        else:
-            _flag(p, flag, field, text)
-
-
 def _packing_flags(p) -> None:
     """The flags of a packing: period, seed, contact law, stages, precision."""
-    _flag(p, "--lx", "lx", "period in x [d]")
-    _flag(p, "--seed", "seed", "random seed", type=int)
-    _law_flags(p)
-    _flag(p, "--pour-s", "pour_s", "pour for at most this [s]")
-    _flag(p, "--flow-s", "flow_s", "then flow at 24 deg until steady (see --steady-window), at most this [s]")
-    _flag(p, "--steady-window", "steady_window_s", "steadiness test before a ramp: drift of u_top between the "
+    flag(p, "--lx", "lx", "period in x [d]")
+    flag(p, "--seed", "seed", "random seed", type=int)
+    law_flags(p)
+    flag(p, "--pour-s", "pour_s", "pour for at most this [s]")
+    flag(p, "--flow-s", "flow_s", "then flow at 24 deg until steady (see --steady-window), at most this [s]")
+    flag(p, "--steady-window", "steady_window_s", "steadiness test before a ramp: drift of u_top between the "
           "halves of this trailing window < --steady-tol [s]; 0: no test, flow for exactly --flow-s / --preflow")
-    _flag(p, "--settle-s", "settle_s", "then settle at 8 deg for at most this [s]")
+    flag(p, "--settle-s", "settle_s", "then settle at 8 deg for at most this [s]")
     p.add_argument("--float32", action="store_true", help="single precision (needs --stiffness-scale >= 100)")
 
 
 def _campaign_flags(p) -> None:
     """The flags of dem flow-curve and dem angles (besides their grids)."""
-    _flag(p, "--h", None, "thicknesses [d]", type=numbers("h"), default=CAMPAIGN_H)
+    flag(p, "--h", None, "thicknesses [d]", type=numbers("h"), default=CAMPAIGN_H)
     _packing_flags(p)
-    _flag(p, "--packings", "packings", "packings per thickness", type=int)
-    _flag(p, "--duration", "duration_s", "simulated seconds per angle of the ladder (dem angles: of the steady "
+    flag(p, "--packings", "packings", "packings per thickness", type=int)
+    flag(p, "--duration", "duration_s", "simulated seconds per angle of the ladder (dem angles: of the steady "
           "flow at --theta-top)")
-    _flag(p, "--first-factor", "first_factor", "the top angle runs this x duration")
-    _flag(p, "--steady-tol", "steady_tol", "max relative drift of u_top")
-    _flag(p, "--preflow", "preflow_s", "stop ramps flow at --theta-top / the top angle until steady, at most this [s]")
-    _flag(p, "--u-flow", "u_flow", "flowing if the late u_top exceeds this [m/s]")
+    flag(p, "--first-factor", "first_factor", "the top angle runs this x duration")
+    flag(p, "--steady-tol", "steady_tol", "max relative drift of u_top")
+    flag(p, "--preflow", "preflow_s", "stop ramps flow at --theta-top / the top angle until steady, at most this [s]")
+    flag(p, "--u-flow", "u_flow", "flowing if the late u_top exceeds this [m/s]")
     p.add_argument("--engine", default="ours", help="ours (this package's DEM) or lammps: the same packings "
                    "(prepared by ours), angles, durations, steadiness test and tables, the flows run on LAMMPS "
                    "(extra [lammps]; its run directories under OUT/lammps) (default ours)")
@@ -100,8 +85,6 @@ def _settings(args, **more) -> Settings:
 
 
 def cmd_prepare(args) -> int:
-    from ..dem.prepare import check_geometry
-
     st = _settings(args)
     check_geometry(args.h, st.lx)
     out = args.out if args.out.endswith(".npz") else args.out + ".npz"
@@ -111,13 +94,8 @@ def cmd_prepare(args) -> int:
     if os.path.isdir(out):
         raise ValueError(f"out: {out!r} is a directory")
     if args.open:
-        from .dem_open import cmd_prepare_open
-        return cmd_prepare_open(args, st, out)
+        return dem_open.cmd_prepare_open(args, st, out)
     enable_x64(not st.float32)
-    from ..dem.io import packing_meta, save_state
-    from ..dem.prepare import prepare
-    from ..dem.system import Units
-    from ..params import Contact, Material
 
     mat, con = Material(), Contact()
     sim, info = prepare(args.h, st.lx, st.seed, st.law(mat, con), Units.of(mat), pour_s=st.pour_s, flow_s=st.flow_s,
@@ -131,29 +109,12 @@ def cmd_prepare(args) -> int:
 # ---------------------------------------------------------------------------------- dem run
 
 
-def _run_protocol(args) -> tuple[str, float, float]:
-    """(protocol name, initial angle [deg], threshold [m/s]) of ``dem run``'s flags, checked:
-    --angle defaults to 8 deg for a start run, 24 deg otherwise (the Protocol itself is made
-    once float64 is on: its leaves are arrays of the run's precision)."""
-    check_choice("protocol", args.protocol, KINDS)
-    angle = args.angle if args.angle is not None else (
-        START_THETA0_DEG if args.protocol == "start" else STOP_THETA0_DEG)
-    check_range("angle", angle, -90, 90, "deg")
-    check_positive("rate", args.rate, "deg/s")
-    if args.ut is not None:
-        (check_nonnegative if args.protocol == "stop" else check_positive)("ut", args.ut, "m/s")
-    thr = args.ut if args.ut is not None else default_threshold("start" if args.protocol == "start" else "stop",
-                                                                 dem=True)
-    return args.protocol, angle, thr
-
-
 def _validate_run(args) -> tuple[str, float, float]:
-    run = _run_protocol(args)
+    run = run_kind(args)
     check_positive("duration", args.duration, "s")
     if args.stiffness_scale is not None:
         check_positive("stiffness-scale", args.stiffness_scale)
     if args.dt is not None:
-        from ..dem.system import check_dt_ratio
         check_dt_ratio(args.dt)
     check_positive("checkpoint-every", args.checkpoint_every, "s")
     check_positive("window", args.window, "s")
@@ -169,113 +130,32 @@ def _validate_run(args) -> tuple[str, float, float]:
     if args.snapshot_every is not None:
         check_positive("snapshot-every", args.snapshot_every, "s")
     check_out(args.out)
-    from ..dem.io import read_npz
     read_npz(args.packing)  # raises a one-line ValueError if not a packing
     if args.resume and not os.path.isfile(os.path.join(args.out, "checkpoint.npz")):
         raise ValueError(f"resume: no checkpoint.npz in {args.out!r}")
     return run
 
 
-class RunFiles:
-    """What ``dem run`` does around any protocol: load the packing (or, ``--resume``, the
-    checkpoint in OUT), apply --stiffness-scale / --dt to its meta, prepare OUT, and per chunk
-    (:meth:`on_chunk`) the progress bar, an XYZ snapshot every --snapshot-every simulated seconds
-    and a checkpoint every --checkpoint-every wall seconds; :meth:`finish` writes final.npz, the
-    last checkpoint and result.json (last: it marks a finished run). The protocol-specific
-    parameters are added to ``params`` before :meth:`start`."""
-
-    def __init__(self, args):
-        import jax.numpy as jnp
-
-        from ..dem.io import load_checkpoint, load_sim
-
-        self.args = args
-        dtype = jnp.float32 if args.float32 else jnp.float64
-        self.ck = os.path.join(args.out, "checkpoint.npz")
-        if args.resume:
-            self.sim, self.meta, self.resume = load_checkpoint(self.ck, dtype=dtype)
-            self.wall_used = float(self.meta.get("wall_s", 0.0))
-        else:
-            self.sim, self.meta, _ = load_sim(args.packing, dtype=dtype, stiffness_scale=args.stiffness_scale,
-                                              dt_over_tcol=args.dt)
-            self.resume, self.wall_used = None, 0.0
-        if args.stiffness_scale is not None:
-            self.meta["stiffness_scale"] = args.stiffness_scale
-        if args.dt is not None:
-            self.meta["dt_over_tcol"] = args.dt
-        self.params = dict(protocol=args.protocol, rate_deg_s=args.rate, window_s=args.window,
-                           duration_s=args.duration, packing=args.packing,
-                           stiffness_scale=self.meta["stiffness_scale"], dt_over_tcol=self.meta["dt_over_tcol"],
-                           float32=bool(args.float32))
-
-    def start(self, total_s: float) -> None:
-        """Prepare OUT (a fresh run removes an old snapshots.xyz) and start the clocks and the bar."""
-        from ..dem.runs import Progress
-
-        prepare_out(self.args.out)
-        self.xyz = os.path.join(self.args.out, "snapshots.xyz")
-        if not self.args.resume and os.path.exists(self.xyz):
-            os.remove(self.xyz)
-        self.t_wall0 = time.time()
-        self.last_ck, self.next_snap = time.time(), 0.0
-        self.pbar = Progress(f"dem run {self.args.protocol}", total_s, disable=self.args.quiet)
-
-    def wall_s(self) -> float:
-        return self.wall_used + time.time() - self.t_wall0
-
-    def checkpoint(self, s) -> None:
-        from ..dem.io import save_checkpoint
-        save_checkpoint(self.ck, s, self.meta, wall_s=self.wall_s(), run=self.params)
-
-    def on_chunk(self, s, ser) -> None:
-        from ..dem.io import write_xyz
-
-        self.pbar(s, ser)
-        if self.args.snapshot_every is not None and s.time_s >= self.next_snap:
-            write_xyz(self.xyz, s, s.time_s)
-            self.next_snap = s.time_s + self.args.snapshot_every
-        if time.time() - self.last_ck >= self.args.checkpoint_every:
-            self.checkpoint(s)
-            self.last_ck = time.time()
-
-    def blew_up(self, e):
-        """The BlowUpError to raise: the last good chunk checkpointed, named in one line."""
-        from ..dem.runs import BlowUpError
-        self.checkpoint(self.sim)  # sim holds the last good chunk
-        return BlowUpError(f"{str(e).splitlines()[0]} (last good checkpoint: {self.ck})")
-
-    def finish(self, result: dict) -> dict:
-        """final.npz, the last checkpoint, result.json (``parameters``, version, packing meta,
-        ``result``, wall_s); returns what was written to result.json."""
-        from .. import __version__
-        from ..dem.io import save_state
-        from ..tables import write_result
-
-        out = dict(parameters=self.params, version=__version__,
-                   packing_meta={k: v for k, v in self.meta.items() if k != "capacities"}, **result)
-        out["wall_s"] = self.wall_s()
-        save_state(os.path.join(self.args.out, "final.npz"), self.sim, dict(self.meta, run=self.params),
-                   kind="packing")
-        self.checkpoint(self.sim)
-        write_result(os.path.join(self.args.out, "result.json"), out)  # last: marks a finished run
-        return out
+def run_files(args, params: dict) -> RunFiles:
+    """The :class:`~granular_jax.dem.run_files.RunFiles` of ``dem run``'s flags."""
+    return RunFiles(args.out, args.packing, dict(protocol=args.protocol, rate_deg_s=args.rate, window_s=args.window,
+                                                 duration_s=args.duration, packing=args.packing, **params),
+                    resume=args.resume, float32=args.float32, stiffness_scale=args.stiffness_scale,
+                    dt_over_tcol=args.dt, checkpoint_every_s=args.checkpoint_every,
+                    snapshot_every_s=args.snapshot_every, progress=not args.quiet)
 
 
 def cmd_run(args) -> int:
     if args.protocol == "erosion":
-        from .dem_open import cmd_run_erosion
-        return cmd_run_erosion(args)
+        return dem_open.cmd_run_erosion(args)
     kind, angle, thr = _validate_run(args)
     enable_x64(not args.float32)
     protocol = Protocol.make(kind, args.rate, thr, angle, dem=True)
-    from ..dem.io import write_profiles
-    from ..dem.runs import BlowUpError, NotSteadyError, run_protocol, series_si
-    from ..tables import write_timeseries
-
-    run = RunFiles(args)
+    run = run_files(args, {})
     run.params.update(threshold_m_s=thr, angle_deg=angle, preflow_s=args.preflow, steady_window_s=args.steady_window,
                       preflow_min_s=args.preflow_min, steady_tol=args.steady_tol)
-    run.start(args.duration + (args.preflow if kind == "stop" and args.preflow > 0 else 0.0))  # at most
+    run.start(args.duration + (args.preflow if kind == "stop" and args.preflow > 0 else 0.0),  # at most
+              f"dem run {args.protocol}")
     sim = run.sim
     try:
         res = run_protocol(sim, protocol, args.duration, preflow_s=args.preflow, steady_window_s=args.steady_window,
@@ -293,7 +173,7 @@ def cmd_run(args) -> int:
     if profiles is not None:
         write_profiles(os.path.join(args.out, "profiles.csv"), profiles, sim.units)
     write_timeseries(os.path.join(args.out, "timeseries.csv"), series_si(sim))
-    result = run.finish(res)
+    result = run.finish(sim, res)
     print(f"wrote {args.out}: " + ", ".join(f"{k} = {result[k]}" for k in
                                              ("theta_start_deg", "theta_stop_deg", "u_top_m_s") if k in result))
     return 0
@@ -305,7 +185,6 @@ def cmd_run(args) -> int:
 def cmd_plot(args) -> int:
     if not os.path.isdir(args.run) or not os.path.isfile(os.path.join(args.run, "timeseries.csv")):
         raise ValueError(f"run: {args.run!r} is not a DEM run directory (no timeseries.csv)")
-    from ..dem.plot import plot_run
     paths = plot_run(args.run)
     print("wrote " + ", ".join(paths))
     return 0
@@ -316,9 +195,6 @@ def cmd_plot(args) -> int:
 
 def _campaign(args, **more):
     """(settings, thicknesses) of dem flow-curve / dem angles, validated; nothing written."""
-    from ..dem.flowcurve import check_grid
-    from ..dem.prepare import check_geometry
-
     st = _settings(args, **more)
     h_list, _ = check_grid(args.h, getattr(args, "angle", None) or [st.theta_top_deg])
     for h in h_list:
@@ -339,11 +215,11 @@ def _engine(args):
     is missing)."""
     check_choice("engine", args.engine, ("ours", "lammps"))
     if args.engine == "ours":
-        from ..dem import flowcurve as m
+        m = flowcurve
         return m.flow_curve, m.start_stop_angles, m.packings_for_angles, {}
     if args.np < 1:
         raise ValueError(f"np must be >= 1, got {args.np}")
-    from ..dem import lammps as m
+    m = dem_lammps
     m.executable("lmp", "lammps")
     if args.np > 1:
         m.executable("mpiexec", "mpich")
@@ -351,8 +227,6 @@ def _engine(args):
 
 
 def cmd_flow_curve(args) -> int:
-    from ..dem.flowcurve import check_grid
-
     if (args.until_steady or 0) > 0 and args.engine != "ours":
         raise ValueError("until-steady: only with --engine ours (the LAMMPS ladder runs --duration per angle)")
     flow_curve, start_stop_angles, _, kw = _engine(args)
@@ -397,7 +271,7 @@ def register(subparsers) -> None:
 
     p = sub.add_parser("prepare", help="pour, flow at 24 deg, settle at 8 deg; write a packing .npz "
                        "(--open: the laboratory's open chute, filled at 14.3 deg)")
-    _flag(p, "--h", None, "layer thickness [d]", default=H_OVER_D)
+    flag(p, "--h", None, "layer thickness [d]", default=H_OVER_D)
     _packing_flags(p)
     p.add_argument("--open", action="store_true", help="an open chute of length --lx [d] (closed rough upper wall, "
                    "open lower end, gate closed while filling): pour, then settle at --fill-angle; for "
@@ -405,40 +279,40 @@ def register(subparsers) -> None:
     p.add_argument("--fill-angle", type=float, default=LAB_THETA0_DEG,
                    help=f"--open: the layer settles at this angle [deg] (default {LAB_THETA0_DEG:g}, the paper's)")
     p.add_argument("--out", required=True, help="packing file (.npz)")
-    p.set_defaults(func=cmd_prepare)
+    p.set_defaults(func=reporting_blowups(cmd_prepare))
 
     r = sub.add_parser("run", help="start, stop or steady run from a packing (exit 3 if it blows up)")
     r.add_argument("packing")
-    _flag(r, "--protocol", None, "start, stop, steady, or erosion (an open chute's laboratory protocol: tilt "
+    flag(r, "--protocol", None, "start, stop, steady, or erosion (an open chute's laboratory protocol: tilt "
           "from --angle, hold at detection, run until the camera's u_top < --u-stop)", type=str, default="steady")
-    _flag(r, "--rate", "rate_deg_s", "|theta_dot| [deg/s]")
+    flag(r, "--rate", "rate_deg_s", "|theta_dot| [deg/s]")
     r.add_argument("--ut", type=float, default=None,
                    help=f"threshold [m/s] (default: start {START_U_T:g}, stop {STOP_U_DEM:g})")
     r.add_argument("--angle", type=float, default=None,
                    help=f"initial angle [deg] (default: start {START_THETA0_DEG:g}, stop and steady "
                    f"{STOP_THETA0_DEG:g})")
-    _flag(r, "--duration", "run_s", "simulated time at most [s]")
-    _flag(r, "--preflow", "preflow_s", "stop runs first flow at the initial angle until steady (the test of "
+    flag(r, "--duration", "run_s", "simulated time at most [s]")
+    flag(r, "--preflow", "preflow_s", "stop runs first flow at the initial angle until steady (the test of "
           "--steady-window), at most this [s]: past it the run fails (exit 2) rather than ramp from an unsteady flow")
-    _flag(r, "--steady-window", "steady_window_s", "steadiness test of the pre-flow: drift of u_top between the "
+    flag(r, "--steady-window", "steady_window_s", "steadiness test of the pre-flow: drift of u_top between the "
           "halves of this trailing window < --steady-tol [s]; 0: no test, flow for exactly --preflow")
-    _flag(r, "--preflow-min", "preflow_min_s", "the pre-flow flows at least this long [s]")
-    _flag(r, "--steady-tol", "steady_tol", "max relative drift of u_top (steadiness test)")
-    _flag(r, "--window", "window_s", "u_top averaging window of the detection [s]")
+    flag(r, "--preflow-min", "preflow_min_s", "the pre-flow flows at least this long [s]")
+    flag(r, "--steady-tol", "steady_tol", "max relative drift of u_top (steadiness test)")
+    flag(r, "--window", "window_s", "u_top averaging window of the detection [s]")
     r.add_argument("--u-stop", type=float, default=0.005,
                    help="erosion: the run ends when the camera's u_top falls to this [m/s] (default 0.005)")
     r.add_argument("--camera", type=float, default=None,
                    help="erosion: camera window centre from the upper wall [d] (default: the packing's, L/2)")
     r.add_argument("--camera-width", type=float, default=None,
                    help="erosion: camera window width [d] (default: the packing's, L/5)")
-    _law_flags(r, of_packing=True)
-    _flag(r, "--checkpoint-every", None, "checkpoint every this many wall seconds", default=120.0)
+    law_flags(r, of_packing=True)
+    flag(r, "--checkpoint-every", None, "checkpoint every this many wall seconds", default=120.0)
     r.add_argument("--snapshot-every", type=float, default=None, help="simulated seconds (extended XYZ)")
     r.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.npz")
     r.add_argument("--float32", action="store_true")
     r.add_argument("--quiet", action="store_true")
     r.add_argument("--out", required=True, help="output directory")
-    r.set_defaults(func=cmd_run)
+    r.set_defaults(func=reporting_blowups(cmd_run))
 
     pl = sub.add_parser("plot", help="u_top(theta), u_top(t), profiles as PNG")
     pl.add_argument("run")
@@ -446,21 +320,20 @@ def register(subparsers) -> None:
 
     f = sub.add_parser("flow-curve", help="steady runs over angles x thicknesses -> runs.csv, local.csv")
     _campaign_flags(f)
-    _flag(f, "--angle", None, "angles [deg]", type=numbers("angle"), default=CAMPAIGN_ANGLES)
-    _flag(f, "--until-steady", "until_steady_s", "> 0: every angle flows until steady by the drift test and the "
+    flag(f, "--angle", None, "angles [deg]", type=numbers("angle"), default=CAMPAIGN_ANGLES)
+    flag(f, "--until-steady", "until_steady_s", "> 0: every angle flows until steady by the drift test and the "
           "momentum balance (|dU/dt| / (g cos theta) < 0.005, U the layer's mean velocity) over the trailing "
           "--steady-window, at most this [s], then is measured over --duration; 0: --duration per angle from its "
           "start")
     f.add_argument("--rates", type=numbers("rates"), default=None,
                    help="also start/stop ramps at these rates [deg/s] -> angles.csv")
-    f.set_defaults(func=cmd_flow_curve)
+    f.set_defaults(func=reporting_blowups(cmd_flow_curve))
 
     a = sub.add_parser("angles", help="start/stop ramps of several packings -> angles.csv")
     _campaign_flags(a)
-    _flag(a, "--rates", None, "ramp rates [deg/s]", type=numbers("rates"), default=CAMPAIGN_RATES)
-    _flag(a, "--theta-top", "theta_top_deg", "stop ramps start from steady flow here [deg]")
-    _flag(a, "--theta0", "start_theta0_deg", "start ramps start at rest here [deg]")
-    a.set_defaults(func=cmd_angles)
+    flag(a, "--rates", None, "ramp rates [deg/s]", type=numbers("rates"), default=CAMPAIGN_RATES)
+    flag(a, "--theta-top", "theta_top_deg", "stop ramps start from steady flow here [deg]")
+    flag(a, "--theta0", "start_theta0_deg", "start ramps start at rest here [deg]")
+    a.set_defaults(func=reporting_blowups(cmd_angles))
 
-    from . import lammps  # dem lammps export|run|import (the second engine)
     lammps.register(sub)

@@ -17,21 +17,23 @@ import os
 import sys
 
 from .._checks import check_nonnegative, check_positive, check_range
+from ..dem.errors import BlowUpError
+from ..dem.files import packing_meta, read_npz, save_state
+from ..dem.open_chute import LENGTH_MIN, erosion, erosion_protocol, open_series_si, prepare_open
+from ..dem.run_files import RunFiles
+from ..dem.system import Units
+from ..io import write_csv
+from ..params import Contact, Material
+from ..tables import write_timeseries
 from .common import check_out, enable_x64
 
 
 def cmd_prepare_open(args, st, out: str) -> int:
     """Pour and settle at --fill-angle with the gate closed (:func:`~granular_jax.dem.open_chute.prepare_open`)."""
-    from ..dem.open_chute import LENGTH_MIN
-
     check_range("fill-angle", args.fill_angle, 0.0, 60.0, "deg")
     if st.lx < LENGTH_MIN:
         raise ValueError(f"lx (the open chute's length) must be >= {LENGTH_MIN:g} d, got {st.lx:g}")
     enable_x64(not st.float32)
-    from ..dem.io import packing_meta, save_state
-    from ..dem.open_chute import prepare_open
-    from ..dem.system import Units
-    from ..params import Contact, Material
 
     mat, con = Material(), Contact()
     sim, info = prepare_open(args.h, st.lx, st.seed, st.law(mat, con), Units.of(mat), pour_s=st.pour_s,
@@ -59,8 +61,6 @@ def _validate(args):
     if args.camera_width is not None:
         check_positive("camera-width", args.camera_width, "d")
     check_out(args.out)
-    from ..dem.io import read_npz
-
     _, meta = read_npz(args.packing)
     if "open_end" not in meta:
         raise ValueError(f"packing: {args.packing!r} is a periodic chute; --protocol erosion needs an open one "
@@ -76,20 +76,19 @@ def cmd_run_erosion(args) -> int:
     theta0 = args.angle if args.angle is not None else float(pmeta.get("fill_deg", 14.3))
     check_range("angle", theta0, -90, 90, "deg")
     enable_x64(not args.float32)
-    from ..dem.open_chute import erosion, erosion_protocol, open_series_si
-    from ..dem.runs import BlowUpError
-    from ..io import write_csv
-    from ..tables import write_timeseries
-    from .dem import RunFiles
 
-    run = RunFiles(args)
+    run = RunFiles(args.out, args.packing, dict(protocol=args.protocol, rate_deg_s=args.rate, window_s=args.window,
+                                                duration_s=args.duration, packing=args.packing),
+                   resume=args.resume, float32=args.float32, stiffness_scale=args.stiffness_scale, dt_over_tcol=args.dt,
+                   checkpoint_every_s=args.checkpoint_every, snapshot_every_s=args.snapshot_every,
+                   progress=not args.quiet)
     sim = run.sim
     if run.resume is None:
         sim.open_end = sim.open_end.with_camera(args.camera, args.camera_width)
     oe = sim.open_end
     run.params.update(threshold_m_s=ut, u_stop_m_s=args.u_stop, angle_deg=theta0, camera_d=oe.camera,
                       camera_width_d=oe.window, length_d=oe.length)
-    run.start(args.duration)
+    run.start(args.duration, f"dem run {args.protocol}")
     try:
         res = erosion(sim, erosion_protocol(args.rate, ut, theta0), args.u_stop, args.duration, window_s=args.window,
                       on_chunk=run.on_chunk, resume=run.resume)
@@ -107,7 +106,7 @@ def cmd_run_erosion(args) -> int:
     for k in range(oe.n_xbins):
         xt[f"h_x{k}_over_d"] = s["h_x_over_d"][:, k]
     write_csv(os.path.join(args.out, "surface_xt.csv"), xt)
-    run.finish(res)
+    run.finish(sim, res)
     fmt = lambda v: "-" if v is None else f"{v:.3f}"  # noqa: E731
     print(f"wrote {args.out}: theta_start_deg = {fmt(res['theta_start_deg'])}, h_start = "
           f"{res['h_start_over_d']:.2f} d, h_stop = {fmt(res['h_stop_over_d'])} d, removed {res['n_removed']} of "

@@ -13,35 +13,30 @@ from __future__ import annotations
 import os
 
 from .._checks import check_nonnegative, check_positive
-from ..dem.settings import Settings
-from ..protocol import DETECT_WINDOW_S
+from ..dem.files import read_npz
+from ..dem.lammps import PAIR_STYLES, LammpsError, export, import_run, run
+from ..dem.system import check_dt_ratio
+from ..protocol import DETECT_WINDOW_S, START_THETA0_DEG, START_U_T, STOP_THETA0_DEG, STOP_U_DEM, Protocol
 from .common import check_out, enable_x64
-
-DEFAULTS = Settings()
+from .dem_flags import DEFAULTS, run_kind
 
 
 def cmd_export(args) -> int:
-    from .dem import _run_protocol
-
-    kind, angle, thr = _run_protocol(args)
+    kind, angle, thr = run_kind(args)
     check_positive("duration", args.duration, "s")
     check_nonnegative("preflow", args.preflow, "s")
     check_positive("window", args.window, "s")
     if args.stiffness_scale is not None:
         check_positive("stiffness-scale", args.stiffness_scale)
     if args.dt is not None:
-        from ..dem.system import check_dt_ratio
         check_dt_ratio(args.dt)
     if args.snapshots < 0:
         raise ValueError(f"snapshots must be >= 0, got {args.snapshots}")
     if args.sample_every < 1:
         raise ValueError(f"sample-every must be >= 1 step, got {args.sample_every}")
     check_out(args.out)
-    from ..dem.io import read_npz
     read_npz(args.packing)  # one-line ValueError unless a packing
     enable_x64()
-    from ..dem.lammps import export
-    from ..protocol import Protocol
 
     protocol = Protocol.make(kind, args.rate, thr, angle, dem=True)
     desc = export(args.packing, args.out, protocol, args.duration, preflow_s=args.preflow, window_s=args.window,
@@ -59,12 +54,10 @@ def _check_dir(path: str, what: str) -> None:
                          "granular-jax dem lammps export)")
 
 
-def cmd_run(args) -> int:
+def cmd_lammps_run(args) -> int:
     _check_dir(args.dir, "dir")
     if args.np < 1:
         raise ValueError(f"np must be >= 1, got {args.np}")
-    from ..dem.lammps import LammpsError, run
-
     try:
         log = run(args.dir, args.np, progress=not args.quiet)
     except LammpsError as e:
@@ -78,8 +71,6 @@ def cmd_import(args) -> int:
     check_out(args.out)
     check_nonnegative("steady-window", args.steady_window, "s")
     enable_x64()
-    from ..dem.lammps import import_run
-
     res = import_run(args.dir, args.out, steady_window_s=args.steady_window)
     print(f"wrote {args.out}: " + ", ".join(f"{k} = {res[k]}" for k in
                                              ("theta_start_deg", "theta_stop_deg", "u_top_m_s") if k in res))
@@ -88,8 +79,6 @@ def cmd_import(args) -> int:
 
 def register(dem_subparsers) -> None:
     """Add ``lammps`` with export, run and import under ``dem``."""
-    from ..dem.lammps import PAIR_STYLES
-    from ..protocol import START_THETA0_DEG, START_U_T, STOP_THETA0_DEG, STOP_U_DEM
 
     lm = dem_subparsers.add_parser("lammps", help="run the same chute and protocol on LAMMPS (extra [lammps])")
     sub = lm.add_subparsers(dest="lammps_command", parser_class=type(lm))
@@ -128,7 +117,7 @@ def register(dem_subparsers) -> None:
     r.add_argument("dir")
     r.add_argument("--np", type=int, default=1, help="MPI ranks (default 1)")
     r.add_argument("--quiet", action="store_true")
-    r.set_defaults(func=cmd_run)
+    r.set_defaults(func=cmd_lammps_run)
 
     i = sub.add_parser("import", help="LAMMPS output -> timeseries.csv, result.json, profiles.csv")
     i.add_argument("dir")

@@ -5,14 +5,14 @@ Flow curves (the input of :mod:`granular_jax.calibrate`):
 - per thickness h, ``packings`` packings are prepared
   (:func:`granular_jax.dem.prepare.prepare_packings`: pour, flow at 24 deg, settle at 8 deg);
   they share the grain count (it is fixed by h), so they run as one vmapped batch
-  (:func:`granular_jax.dem.runs.batch_sims`, spread over the devices by member when there
-  are several: :func:`granular_jax.dem.runs.new_sim`);
+  (:func:`granular_jax.dem.batch.batch_sims`, spread over the devices by member when there
+  are several: :func:`granular_jax.dem.sim.new_sim`);
 - the batch descends an angle ladder: the highest angle first (from rest, for
   ``first_factor`` x ``duration_s``), then every lower angle from the state of the one above
   (``duration_s`` each). A descending ladder starts every run from a flow close to its own
   steady state, so the transients are short; a run that stops stays in the table, flagged;
 - per run, the last ``1 - transient_fraction`` of its time is the measurement window
-  (:func:`granular_jax.dem.runs.steady_measure`, by simulated time): u_top mean and spread
+  (:func:`granular_jax.dem.steady.steady_measure`, by simulated time): u_top mean and spread
   (standard deviation of the per-block u_top), and the coarse-grained profiles of every
   member (one snapshot per chunk).
 
@@ -67,8 +67,13 @@ from ..tables import write_angles as write_angles_table
 from ..tables import LOCAL_COLUMNS, write_local, write_runs
 from .measure import Z_BASE, bulk
 from .prepare import check_geometry, prepare_packings
-from .runs import (Progress, Sim, advance, batch_sims, flow_until_balanced, flow_until_steady, member, ramp, restart,
-                   series_si, stack_members, steady_measure)
+from .batch import batch_sims, member, stack_members
+from .driver import advance, restart
+from .progress import Progress
+from .ramps import ramp
+from .series import series_si
+from .sim import Sim
+from .steady import flow_until_balanced, flow_until_steady, steady_measure
 from .settings import Settings
 
 
@@ -202,7 +207,7 @@ def flow_curve(h_list, angles, st: Settings = Settings(), out: str | None = None
 def write_tables(out: str, runs: list[dict], local: list[dict], st: Settings | None = None) -> dict:
     """runs.csv, local.csv (:mod:`granular_jax.tables`), flowcurve.nc and settings.json in
     ``out``; returns their paths."""
-    import xarray as xr
+    import xarray as xr  # imported on use: heavy (pandas), only the netCDF table needs it
 
     os.makedirs(out, exist_ok=True)
     paths = dict(runs=os.path.join(out, "runs.csv"), local=os.path.join(out, "local.csv"),
@@ -278,7 +283,7 @@ def start_stop_angles(kept: dict, rates, st: Settings = Settings(), *, start_the
 
 def _steady_top(top: Sim, theta_top: float, st: Settings, progress=True, desc="pre-flow"):
     """The members of ``top`` (a batch flowing at theta_top) flowed on at theta_top until
-    steady (:func:`granular_jax.dem.runs.flow_until_steady` over ``st.steady_window_s``, at
+    steady (:func:`granular_jax.dem.steady.flow_until_steady` over ``st.steady_window_s``, at
     least ``st.preflow_min_s``, at most ``st.preflow_s``; NotSteadyError past it), as single
     sims, and dict(u = per-member mean u_top of the trailing window [m/s], flowed_s).
     ``st.steady_window_s = 0``: the members as they are (u over top's recorded series)."""

@@ -1,10 +1,10 @@
 """LAMMPS (GRANULAR package) as the second engine of the same chute: export, run, import.
 
-``export`` writes a packing (or a :class:`~granular_jax.dem.runs.Sim`) as a LAMMPS data
+``export`` writes a packing (or a :class:`~granular_jax.dem.sim.Sim`) as a LAMMPS data
 file and an input script that runs the protocol of ``dem run``; ``run`` starts ``lmp``
 (serial or ``mpiexec -n``) with a progress bar read from its thermo output; ``import_run``
 turns its output into the files ``dem run`` writes (``timeseries.csv``, ``result.json``,
-``profiles.csv``: :mod:`granular_jax.tables`, :func:`granular_jax.dem.io.write_profiles`).
+``profiles.csv``: :mod:`granular_jax.tables`, :func:`granular_jax.dem.files.write_profiles`).
 
 The mapping (our internal units are LAMMPS ``units lj``: length d, time sqrt(d/g), mass
 rho d^3, so dt, k_n, gamma_n... are the numbers of :class:`~granular_jax.dem.system.Law`):
@@ -39,7 +39,7 @@ rho d^3, so dt, k_n, gamma_n... are the numbers of :class:`~granular_jax.dem.sys
   the threshold or |theta| passes :data:`~granular_jax.protocol.THETA_LIMIT_DEG`;
 - history: a LAMMPS data file cannot carry contact springs, so a run starts with fresh
   springs (s = 0; ``fresh_springs`` in export.json): :func:`fresh_springs` gives our engine
-  the same start (docs/lammps/README.md: what that costs);
+  the same start (studies/lammps_engine/README.md: what that costs);
 - a stop ramp's pre-flow is a fixed ``preflow_s`` at theta0 (no steadiness test inside
   LAMMPS): import runs the steadiness test of ``dem run`` on it and records its drift.
 
@@ -48,18 +48,46 @@ Restart files: ``restart.*`` every ``restart_every`` steps and ``final.restart``
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import re
 import shutil
 import subprocess
 import sys
+import tempfile
+import time
 
+import jax
+import jax.numpy as jnp
 import numpy as np
+from tqdm import tqdm
 
 from .._checks import check_choice, check_nonnegative, check_positive
-from ..protocol import DETECT_WINDOW_S, THETA_LIMIT_DEG, Protocol
-from .measure import SURFACE_BIN, SURFACE_DEPTH, STEADY_TOL, U_FLOW, steady_stats
+from ..io import atomic_write, write_json
+from ..params import Material
+from ..protocol import DETECT_WINDOW_S, START_U_T, STOP_U_DEM, THETA_LIMIT_DEG, Protocol, first_detection
+from ..tables import read_json, write_result, write_timeseries
+from .errors import NotSteadyError
+from .files import load_sim, write_profiles
+from .flowcurve import check_grid, write_angles, write_tables
+from .measure import (
+    STEADY_TOL,
+    SURFACE_BIN,
+    SURFACE_DEPTH,
+    U_FLOW,
+    Z_BASE,
+    add_sums,
+    bulk,
+    profile_sums_jit,
+    profiles,
+    steady_stats,
+)
+from .neighbors import History, capacities
+from .prepare import check_geometry, prepare_packings
+from .settings import Settings
+from .sim import new_sim
+from .system import Chute, Law, Units
 
 EXTRA = "granular-jax[lammps]"
 PAIR_STYLES = ("granular", "hooke")
@@ -102,10 +130,7 @@ def fresh_springs(sim):
     forces re-evaluated with them: the state an export starts LAMMPS from (a data file
     carries no contact history), for running our engine beside it (benchmarks/bench_lammps.py
     ``--case fresh`` measures what the lost springs cost)."""
-    import jax.numpy as jnp
 
-    from .neighbors import History, capacities
-    from .runs import new_sim
 
     _single(sim)
     st, c = sim.state, sim.state.contacts
@@ -141,7 +166,6 @@ def write_data(path: str, sim) -> None:
     for i in range(n):
         lines.append(f"{i + 1} {_num(vel[i, 0])} {_num(vel[i, 1])} 0.0 0.0 0.0 {_num(-om[i])}")
 
-    from ..io import atomic_write
 
     def w(tmp):
         with open(tmp, "w") as f:
@@ -211,7 +235,7 @@ def _stage(name: str, theta0: float, theta_dot: float, steps: int, *, dt: float,
     ``steps`` steps, u_top sampled every ``sample_every`` steps into ``series_<name>.txt``
     with its trailing mean over ``m_window`` samples. ``detect`` = (u_threshold [internal],
     is_stop): ``fix halt`` at the detection or past THETA_LIMIT_DEG. ``steady``: halt when
-    the steadiness test of :func:`granular_jax.dem.runs.trailing_steady` passes, evaluated
+    the steadiness test of :func:`granular_jax.dem.steady.trailing_steady` passes, evaluated
     inside LAMMPS every ``check`` steps from trailing means (dict m = window samples, tol,
     u_flow [internal], t_min [internal time], check [steps]). ``snapshot`` = (every, first,
     atoms file stem, contacts file stem); ``restart_every``: ``restart_<name>.*`` files."""
@@ -331,7 +355,7 @@ def export(sim_or_path, out: str, protocol: Protocol, duration_s: float, *, pref
            trace_every: int = 0, profile_snapshots: int = 50, meta: dict | None = None) -> dict:
     """Write ``out/data.lmp``, ``out/in.lmp`` and ``out/export.json`` for one run.
 
-    sim_or_path: a packing / checkpoint .npz (:func:`granular_jax.dem.io.load_sim`, float64,
+    sim_or_path: a packing / checkpoint .npz (:func:`granular_jax.dem.files.load_sim`, float64,
     with the packing's law unless ``stiffness_scale`` / ``dt_over_tcol``) or a single Sim.
     protocol: the run's :class:`~granular_jax.protocol.Protocol` (start / stop / constant);
     duration_s [s]: the run (ramps at most); preflow_s [s]: a stop ramp first flows this long
@@ -348,9 +372,7 @@ def export(sim_or_path, out: str, protocol: Protocol, duration_s: float, *, pref
         raise ValueError(f"sample-every must be >= 1 step, got {sample_every}")
     meta = dict(meta or {})
     if isinstance(sim_or_path, (str, os.PathLike)):
-        import jax.numpy as jnp
 
-        from .io import load_sim
         sim, pmeta, _ = load_sim(str(sim_or_path), dtype=jnp.float64, protocol=protocol,
                                  stiffness_scale=stiffness_scale, dt_over_tcol=dt_over_tcol)
         meta = dict(pmeta, **meta)
@@ -371,7 +393,6 @@ def export(sim_or_path, out: str, protocol: Protocol, duration_s: float, *, pref
     script = input_script(sim, protocol, duration_s, preflow_s=preflow_s, window_s=window_s,
                           sample_every=sample_every, pair=pair, restart_every=restart_every, trace_every=trace_every,
                           snapshot_every=snap_every, snapshot_from_s=0.5 * float(duration_s))
-    from ..io import atomic_write, write_json
 
     def w(tmp):
         with open(tmp, "w") as f:
@@ -412,9 +433,7 @@ def run(directory: str, np_: int = 1, *, progress: bool = True, omp_threads: int
     """Run ``lmp -in in.lmp`` in ``directory`` (``mpiexec -n np_`` for np_ > 1), with a tqdm
     bar over the exported steps read from the thermo lines; returns the log path. Raises
     :class:`LammpsError` with LAMMPS's ERROR line if it fails."""
-    from tqdm import tqdm
 
-    from ..tables import read_json
     desc = read_json(os.path.join(directory, EXPORT), what="lammps run")
     if int(np_) < 1:
         raise ValueError(f"np must be >= 1, got {np_}")
@@ -522,11 +541,7 @@ def sim_from_frame(desc: dict, atoms: dict, contacts: dict, protocol: Protocol |
     LAMMPS's state with the same contact law (the measurement of ``dem run``). ``pad`` =
     (slots per grain, base pairs): the stored history padded to these shapes (pad index N),
     so that frames of one run share one compilation of the table build."""
-    import jax.numpy as jnp
 
-    from .neighbors import History
-    from .runs import new_sim
-    from .system import Chute, Law, Units
 
     pos, vel, om, (i, j, ft) = frames_to_state(desc, atoms, contacts)
     nb, n = desc["n_base"], desc["n"]
@@ -570,16 +585,12 @@ def sim_from_frame(desc: dict, atoms: dict, contacts: dict, protocol: Protocol |
 def _profiles(directory: str, desc: dict, theta: float, atoms_file: str = "snap.dump",
               contacts_file: str = "snapc.dump", dz: float = 1.0):
     """Profiles of a steady LAMMPS run from its snapshots, by :mod:`granular_jax.dem.measure`."""
-    import jax
-    import jax.numpy as jnp
 
-    from .measure import add_sums, profile_sums_jit, profiles
     atoms = read_dump(os.path.join(directory, atoms_file))
     cons = dict(read_dump(os.path.join(directory, contacts_file)))
     sums = None
     nbin = int(math.ceil((desc["lz"] - 3.0) / dz))
-    edges = jnp.asarray(np.arange(nbin + 1) * dz, jnp.float64)  # the bins of runs.steady_measure
-    from .neighbors import capacities
+    edges = jnp.asarray(np.arange(nbin + 1) * dz, jnp.float64)  # the bins of steady.steady_measure
 
     # one set of table shapes for every snapshot (one compilation): the stored history padded
     # to the most slots / base pairs of any frame, the tables to twice the first frame's
@@ -623,10 +634,6 @@ def import_run(directory: str, out: str, *, steady_tol=STEADY_TOL, u_flow=U_FLOW
     :func:`granular_jax.dem.measure.steady_stats` over the second half of the run and the
     profiles of its snapshots; stop ramps: the steadiness of the pre-flow (drift over its
     trailing ``steady_window_s``) as ramp_start_u_top_m_s / preflow_drift."""
-    from ..protocol import first_detection
-    from ..tables import read_json, write_result, write_timeseries
-    from .io import write_profiles
-    from .system import Units
 
     desc = read_json(os.path.join(directory, EXPORT), what="lammps import")
     path = os.path.join(directory, SERIES.format(stage="run"))
@@ -718,7 +725,6 @@ def _steps(sim, seconds: float) -> int:
 
 
 def _write_run_dir(directory: str, sim, lines: list[str], desc: dict, data: bool = True) -> None:
-    from ..io import atomic_write, write_json
 
     os.makedirs(directory, exist_ok=True)
     if data:
@@ -732,7 +738,7 @@ def _write_run_dir(directory: str, sim, lines: list[str], desc: dict, data: bool
 
 
 def trailing_steady_series(t, u, window_s: float, steady_tol=STEADY_TOL, u_flow=U_FLOW) -> dict:
-    """:func:`granular_jax.dem.runs.trailing_steady` on a recorded series (t [s], u_top
+    """:func:`granular_jax.dem.steady.trailing_steady` on a recorded series (t [s], u_top
     [m/s]): steady_stats over the trailing window, drift_prev against the window before it,
     ``all_steady`` (steady and at least 2 windows recorded)."""
     t, u = np.asarray(t, float), np.asarray(u, float)
@@ -751,15 +757,13 @@ def ladder_run(sim, directory: str, angles_deg, st, *, keep_top: bool = False, s
     """One packing's descending angle ladder as one LAMMPS run in ``directory`` (stages
     ``a0``, ``a1``, ... from the highest angle; the first ``st.first_factor`` x
     ``st.duration_s``, the others ``st.duration_s``). Per stage, as
-    :func:`granular_jax.dem.runs.steady_measure`: the samples after ``st.transient_fraction``
+    :func:`granular_jax.dem.steady.steady_measure`: the samples after ``st.transient_fraction``
     of its time are the window (u_top statistics of
     :func:`granular_jax.dem.measure.steady_stats`), ``profile_snapshots`` snapshots over the
     window give the profiles (bins of ``st.dz``). ``keep_top``: ``top.restart`` after the
     first stage (for stop ramps). Returns per angle (descending) a dict of the statistics,
     ``profiles``, ``duration_s``, ``window_s`` and ``wall_s`` (the run's wall time / stages)."""
-    import time
 
-    from ..tables import read_json
     angles = sorted((float(a) for a in angles_deg), reverse=True)
     sample_every = max(1, int(sample_every))
     dt_s = float(np.asarray(sim.law.dt)) * sim.units.time
@@ -812,14 +816,7 @@ def flow_curve(h_list, angles, st=None, out: str | None = None, *, work: str | N
     lammps and ``lammps_dir``). LAMMPS runs go to ``work`` (default ``out/lammps``), one
     directory per packing. Returns (runs, local[, kept]); ``kept`` = {h: (settled sims,
     top.restart paths, top angle)} for :func:`start_stop_angles`."""
-    import dataclasses
-    import tempfile
 
-    from ..params import Material
-    from .flowcurve import check_grid, write_tables
-    from .measure import Z_BASE, bulk
-    from .prepare import check_geometry, prepare_packings
-    from .settings import Settings
 
     st = (st or Settings()).validate()
     h_list, angles = check_grid(h_list, angles)
@@ -874,11 +871,7 @@ def packings_for_angles(h_list, st=None, theta_top: float | None = None, log=Non
     """:func:`granular_jax.dem.flowcurve.packings_for_angles` for LAMMPS: the settled packings
     per h (ours); the flow at theta_top (``st.duration_s``, then until steady) runs in LAMMPS
     within :func:`start_stop_angles` (restart paths None)."""
-    import dataclasses
 
-    from ..params import Material
-    from .prepare import check_geometry, prepare_packings
-    from .settings import Settings
 
     st = (st or Settings()).validate()
     theta_top = st.theta_top_deg if theta_top is None else float(theta_top)
@@ -896,13 +889,12 @@ def steady_top(sim, directory: str, theta_top: float, st, *, top_restart: str | 
     ladder's top angle) or from the settled packing flowed ``st.duration_s`` at theta_top
     (stage ``top``, as :func:`granular_jax.dem.flowcurve.packings_for_angles`), then stage
     ``preflow`` at theta_top until the steadiness test of
-    :func:`granular_jax.dem.runs.flow_until_steady` passes (evaluated inside LAMMPS every
+    :func:`granular_jax.dem.steady.flow_until_steady` passes (evaluated inside LAMMPS every
     1000 steps from trailing means over ``st.steady_window_s``; at least
     ``st.preflow_min_s``, at most ``st.preflow_s``), ``steady.restart`` at its end.
     ``st.steady_window_s = 0``: no pre-flow (u is the mean of the top stage's second half).
     Returns dict(restart, u [m/s], flowed_s, drift, drift_prev); raises
-    :class:`granular_jax.dem.runs.NotSteadyError` as ours does."""
-    from .runs import NotSteadyError
+    :class:`granular_jax.dem.errors.NotSteadyError` as ours does."""
     sample_every = max(1, int(sample_every))
     dt = float(np.asarray(sim.law.dt))
     dt_s = dt * sim.units.time
@@ -981,11 +973,7 @@ def start_stop_angles(kept: dict, rates, st=None, *, start_theta0=None, u_start=
     or :func:`packings_for_angles`. Start ramps: ``export`` runs of the settled packings at
     rest at start_theta0; stop ramps: :func:`steady_top` then one :func:`ramp_from_restart`
     per rate from the same steady state."""
-    import tempfile
 
-    from ..protocol import START_U_T, STOP_U_DEM
-    from .flowcurve import write_angles
-    from .settings import Settings
 
     st = (st or Settings()).validate()
     rates = [float(r) for r in rates]

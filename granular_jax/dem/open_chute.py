@@ -48,7 +48,10 @@ from ..protocol import DETECT_WINDOW_S, LAB_THETA0_DEG, THETA_LIMIT_DEG, Protoco
 from .measure import kinetic_energy, surface_mask
 from .neighbors import dense_capacities
 from .prepare import at_rest, check_geometry, grain_count, make_base, pour_positions, truncated_gaussian
-from .runs import BlowUpError, Sim, advance, new_sim, restart, series_si
+from .driver import advance, restart
+from .errors import BlowUpError
+from .series import series_si
+from .sim import Sim, new_sim
 from .system import Chute, Law, Units
 
 GAP = 8.0  # d: box period = L + GAP; the lower end and the upper wall's periodic image stay this far apart
@@ -148,7 +151,7 @@ class OpenEnd:
     def remove_outflow(self, sim: Sim) -> int:
         """Park every mobile grain whose centre has passed the open end (x >= L); raise
         :class:`BlowUpError` if a mobile grain rose into the parking zone. Called by
-        :func:`granular_jax.dem.runs.advance` after every chunk. Returns the count removed."""
+        :func:`granular_jax.dem.driver.advance` after every chunk. Returns the count removed."""
         z = np.asarray(sim.state.pos)[..., 1]
         act = np.asarray(sim.chute.inv_mass) > 0
         if np.any(act & (z > self.park_z0 - 2.0)):
@@ -389,7 +392,7 @@ def erosion(sim: Sim, ramp: Protocol, u_stop: float, max_s: float, *, window_s=D
 
 
 def open_series_si(sim: Sim) -> dict:
-    """:func:`granular_jax.dem.runs.series_si` plus the open chute's series: h_cam_over_d,
+    """:func:`granular_jax.dem.series.series_si` plus the open chute's series: h_cam_over_d,
     n_active, phase, and u_x_m_s, h_x_over_d ((blocks, n_xbins) or (blocks, batch, n_xbins))."""
     s = series_si(sim)
     cat = {k: np.concatenate(v, axis=0) for k, v in sim.series.items() if k in ("h_cam", "n_active", "phase",

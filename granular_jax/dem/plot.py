@@ -7,18 +7,18 @@ import os
 
 import numpy as np
 
+from ..io import atomic_write, read_csv
+from ..params import Material
+from ..tables import read_result, read_timeseries
+
 
 def plot_run(run: str) -> list[str]:
     """u_top.png (u_top against theta and t) and, for a steady run, profiles.png, for an
     erosion run erosion.png, written into the run directory of ``granular-jax dem run``;
     returns their paths."""
-    import matplotlib
+    import matplotlib  # imported on use: a heavy dependency that only plotting needs
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from ..io import atomic_write, read_csv
-    from ..params import Material
-    from ..tables import read_result, read_timeseries
 
     out = []
 

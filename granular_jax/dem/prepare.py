@@ -25,7 +25,10 @@ from ..params import Material
 from ..protocol import START_THETA0_DEG, STOP_THETA0_DEG, Protocol
 from .neighbors import dense_capacities
 from .measure import STEADY_TOL, U_FLOW
-from .runs import Sim, advance, flow_until_steady, new_sim, restart, series_si
+from .driver import advance, restart
+from .series import series_si
+from .sim import Sim, new_sim
+from .steady import flow_until_steady
 from .settings import Settings
 from .system import Chute, Law, Units
 
@@ -101,7 +104,7 @@ def build_chute(h: float, lx: float, seed: int, polydispersity=0.2, phi_ref=0.52
 
 
 def _run_stage(sim: Sim, theta_deg: float, duration_s: float, until=None, on_chunk=None):
-    """A stage at a fixed angle from t = 0 (:func:`~granular_jax.dem.runs.restart`)."""
+    """A stage at a fixed angle from t = 0 (:func:`~granular_jax.dem.driver.restart`)."""
     restart(sim, Protocol.constant(theta_deg))
     advance(sim, duration_s=duration_s, stop_when=until, on_chunk=on_chunk)
     return series_si(sim)
@@ -149,8 +152,8 @@ def prepare(h: float, lx: float, seed: int, law: Law, units: Units, *, pour_s=Se
 
     The flow stage: with ``steady_window_s`` (> 0; ``dem prepare`` and the campaigns pass
     :attr:`Settings.steady_window_s`) it flows until steady by the test of steady runs
-    (:func:`granular_jax.dem.runs.flow_until_steady`, at least ``min_flow_s``), at most
-    flow_s, and raises :class:`granular_jax.dem.runs.NotSteadyError` past that; without
+    (:func:`granular_jax.dem.steady.flow_until_steady`, at least ``min_flow_s``), at most
+    flow_s, and raises :class:`granular_jax.dem.errors.NotSteadyError` past that; without
     (None or 0) it flows for exactly flow_s. Every stage runs for its simulated time (not a
     chunk count). Returns (sim, info) with the settled state in ``sim`` (its history kept);
     info: flow_s (flowed), flow_u_top_m_s (mean u_top of the trailing steadiness window, or
@@ -183,7 +186,7 @@ def prepare_packings(h_over_d: float, st: Settings = Settings(), material: Mater
     """``st.packings`` settled packings of thickness h (seeds st.seed, st.seed + 1000, ...;
     :func:`prepare` with the settings' stages, law and dtype; the flow stage until steady
     over ``st.steady_window_s``, at most ``st.flow_s``). They share the grain count
-    (it is fixed by h), so they batch (:func:`granular_jax.dem.runs.batch_sims`)."""
+    (it is fixed by h), so they batch (:func:`granular_jax.dem.batch.batch_sims`)."""
     material = material or Material()
     law, units = st.law(material), Units.of(material)
     log = log or (lambda m: None)

@@ -4,10 +4,10 @@ campaigns of :mod:`granular_jax.dem.flowcurve`), plus the default grids of the c
 
 Stiffness: Table I divided by ``stiffness_scale`` (gamma by its square root), 100 by
 default (float32 needs >= 100, see :mod:`granular_jax.dem.system`). From the table of
-``docs/dem_stiffness`` (benchmarks/dem_stiffness.py), against / 10: the angles, u_top(24 deg)
+``studies/dem_stiffness`` (studies/dem_stiffness/dem_stiffness.py), against / 10: the angles, u_top(24 deg)
 and the fitted (mu_s, beta) within 3 % or their errors; u_top(22 deg) 8.7 % high (2.5
 standard errors of 2 packings), so / 100 is a cost compromise (/ 10: 3.5 x the CPU, float64);
-the calibration of ``docs/dem_calibration`` runs at this default.
+the calibration of ``studies/dem_calibration`` runs at this default.
 """
 
 from __future__ import annotations
@@ -37,15 +37,15 @@ class Settings:
     Steady before a ramp (the flow stage of a packing, the pre-flow of a stop ramp of
     ``dem run`` and of the campaigns): the steadiness test of steady runs (flowing, drift of
     u_top between the halves of the trailing ``steady_window_s`` < steady_tol, see
-    :func:`granular_jax.dem.runs.flow_until_steady`), at least ``preflow_min_s``; past the
+    :func:`granular_jax.dem.steady.flow_until_steady`), at least ``preflow_min_s``; past the
     limit (flow_s, preflow_s) the run fails with a message. ``steady_window_s = 0``: no
     test, the stage flows for exactly its limit (the old fixed durations). Steady runs: the last
     ``1 - transient_fraction`` of a run is its measurement window
-    (:func:`granular_jax.dem.runs.steady_measure`). Campaigns: ``packings`` packings per
+    (:func:`granular_jax.dem.steady.steady_measure`). Campaigns: ``packings`` packings per
     thickness descend the angle ladder, ``duration_s`` per angle (``first_factor`` times
     that for the top angle, from rest), or with ``until_steady_s`` > 0 each angle until it
     is steady by the drift test and the momentum balance over the trailing
-    ``steady_window_s`` (:func:`granular_jax.dem.runs.flow_until_balanced`), at most
+    ``steady_window_s`` (:func:`granular_jax.dem.steady.flow_until_balanced`), at most
     until_steady_s, then measured over duration_s; start ramps begin at rest at ``start_theta0_deg``,
     stop ramps from steady flow at ``theta_top_deg``. ``dem run``: at most ``run_s`` of
     simulated time; stop runs first flow at their start angle until steady (at most

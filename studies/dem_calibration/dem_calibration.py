@@ -5,22 +5,23 @@ calibrations (OUT/cal_local, OUT/cal_steady: ``granular-jax calibrate`` on the r
 both tests, ``steady_balance``) and OUT/fits.csv (one fit per thickness and the miss of the
 common fit at each).
 
-    python benchmarks/dem_calibration.py --out docs/dem_calibration --h 10,20 --packings 2 --lx 40 --float32
-    python benchmarks/dem_calibration.py --out docs/dem_calibration --tables   # tables and fits only
-    python benchmarks/dem_calibration.py --tables --out docs/dem_calibration/combined \
-        --stages docs/dem_calibration:10,20 docs/dem_calibration/window1:30,40   # ladders of two campaigns
+    python studies/dem_calibration/dem_calibration.py --out studies/dem_calibration --h 10,20 --packings 2 \
+        --lx 40 --float32
+    python studies/dem_calibration/dem_calibration.py --out studies/dem_calibration --tables   # tables and fits only
+    python studies/dem_calibration/dem_calibration.py --tables --out studies/dem_calibration/combined \
+        --stages studies/dem_calibration:10,20 studies/dem_calibration/window1:30,40   # ladders of two campaigns
 
 Per thickness h the ladder starts from the steady flow at 24 deg of the Fig. 3 campaign
-(``--from-state``, default docs/dem_fig3/state: its ``s24`` stage, the first ``--packings`` of
-its four packings; run ``benchmarks/dem_fig3.py --h H`` first if it is missing), then runs 24,
+(``--from-state``, default studies/dem_fig3/state: its ``s24`` stage, the first ``--packings`` of
+its four packings; run ``studies/dem_fig3/dem_fig3.py --h H`` first if it is missing), then runs 24,
 25 (from 24), 23 (from 24), 22, 21, 20 deg (each from the one above): every angle flows until
 every member is steady by the drift test *and* the layer's momentum balance, |dU/dt| / (g cos
-theta) < 0.005, both over the trailing ``--window`` (:func:`granular_jax.dem.runs.flow_until_balanced`,
+theta) < 0.005, both over the trailing ``--window`` (:func:`granular_jax.dem.steady.flow_until_balanced`,
 which says why the bulk |mu - tan theta| is reported with its standard error rather than tested),
 at most ``--max-s``; then it is measured over ``--measure``. A run not steady by then stays in
 runs.csv (``steady_balance`` false) and is left out of the calibrations. Stages are resumable
-(pickles in OUT/state, committed), like dem_fig3.py, an angle cut off mid-way from its last
-checkpoint (every 15 min of wall time, OUT/state/*.part.pkl, with the window's snapshots).
+(npz records in OUT/state), like dem_fig3.py, an angle cut off mid-way from its last
+checkpoint (every 15 min of wall time, OUT/state/*.part.npz, with the window's snapshots).
 """
 
 from __future__ import annotations
@@ -28,12 +29,10 @@ from __future__ import annotations
 import argparse
 import glob
 import os
-import pickle
 import re
 import subprocess
 import sys
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 KEEP = ("u_top_m_s", "u_top_std_m_s", "u_late_m_s", "drift", "drift_prev", "flowing", "steady", "mu_minus_tan",
         "mu_minus_tan_se", "accel_over_g_cos", "steady_balance", "window_s", "flowed_s", "passed_s", "member_profiles")
@@ -42,7 +41,7 @@ TABLE_II = dict(mu_s=0.274, beta=0.93)
 
 def _args(argv):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--out", default="docs/dem_calibration")
+    ap.add_argument("--out", default="studies/dem_calibration")
     ap.add_argument("--h", default="10,20,30,40", help="thicknesses [d]")
     ap.add_argument("--angles", default="24,25,23,22,21,20", help="ladder order [deg] (24 first: the start state)")
     ap.add_argument("--packings", type=int, default=2)
@@ -51,7 +50,7 @@ def _args(argv):
     ap.add_argument("--window", type=float, default=0.5, help="trailing window of both steadiness tests [s]")
     ap.add_argument("--max-s", type=float, default=6.0, help="each angle flows until steady, at most this [s]")
     ap.add_argument("--measure", type=float, default=1.0, help="then the measurement window [s]")
-    ap.add_argument("--from-state", default="docs/dem_fig3/state", help="state dir of the Fig. 3 campaign (s24)")
+    ap.add_argument("--from-state", default="studies/dem_fig3/state", help="state dir of the Fig. 3 campaign (s24)")
     ap.add_argument("--float32", action="store_true")
     ap.add_argument("--tables", action="store_true", help="only assemble the tables and fits from OUT/state")
     ap.add_argument("--stages", nargs="+", metavar="DIR:H[,H]", default=None,
@@ -100,21 +99,21 @@ def parents(angles):
 
 
 def assemble(sources, units):
-    """Every angle stage pickled in each source's state dir -> runs and local rows (sorted by h,
+    """Every angle stage saved in each source's state dir -> runs and local rows (sorted by h,
     then angle descending), numbered in that order. sources: [(state dir, thicknesses or None
     for all, the Settings it ran with)] (run rows carry that Settings' ``steady_window_s``)."""
     from granular_jax.dem.flowcurve import run_rows
+    from granular_jax.dem.stages import read_stage_info
 
     found = []
     for state, hs, st in sources:
-        for p in glob.glob(os.path.join(state, "h*_a*.pkl")):
-            m = re.match(r"h([\d.]+)_([\de.+]+)_(float\d+)_a([\d.]+)\.pkl$", os.path.basename(p))
+        for p in glob.glob(os.path.join(state, "h*_a*.npz")):
+            m = re.match(r"h([\d.]+)_([\de.+]+)_(float\d+)_a([\d.]+)\.npz$", os.path.basename(p))
             if m and (hs is None or float(m.group(1)) in hs):
                 found.append((float(m.group(1)), float(m.group(4)), p, st))
     runs, local = [], []
     for h, a, p, st in sorted(found, key=lambda x: (x[0], -x[1])):
-        with open(p, "rb") as f:
-            _, info = pickle.load(f)
+        info = read_stage_info(p)
         r, lo = run_rows(info["res"], a, h, info["res"]["flowed_s"], info["wall_s"], st, units, first_run=len(runs))
         runs += r
         local += lo
@@ -203,9 +202,9 @@ def main(argv=None):
 
     import numpy as np
 
-    from _stages import Stages, restore, resumable
+    from granular_jax.dem.stages import Stages, read_stage, resumable
     from granular_jax.dem.flowcurve import steady_at, write_tables
-    from granular_jax.dem.runs import batch_sims, member
+    from granular_jax.dem.batch import batch_sims, member
     from granular_jax.dem.settings import Settings
     from granular_jax.dem.system import Units
     from granular_jax.io import write_csv, write_json
@@ -228,15 +227,13 @@ def main(argv=None):
         kv("setup", "tables of " + ", ".join(f"{d} (h = {', '.join(f'{h:g}' for h in hs)} d)" for d, hs in a.stages))
 
     def do_s24(h, tag):
-        src = os.path.join(a.from_state, f"{tag}_s24.pkl")
+        src = os.path.join(a.from_state, f"{tag}_s24.npz")
 
         def fn(_, cb):
             if not os.path.isfile(src):
-                raise SystemExit(f"from-state: {src} is missing: run benchmarks/dem_fig3.py --h {h:g} --lx {a.lx:g} "
-                                 f"{'--float32 ' if a.float32 else ''}first (its s24 stage)")
-            with open(src, "rb") as f:
-                snap, info = pickle.load(f)
-            sim = restore(snap)
+                raise SystemExit(f"from-state: {src} is missing: run studies/dem_fig3/dem_fig3.py --h {h:g} "
+                                 f"--lx {a.lx:g} {'--float32 ' if a.float32 else ''}first (its s24 stage)")
+            sim, info = read_stage(src)
             return batch_sims([member(sim, k) for k in range(b)]), dict(source=src, s24_flowed_s=info.get("flowed_s"))
         return fn
 

@@ -1,7 +1,7 @@
 """The laboratory protocol in both models (issue 11): DEM open chute against the continuum open chute.
 
-    python benchmarks/dem_erosion.py --h 10,15 --rates 10,1 --packings 2 --length 100 --float32
-    python benchmarks/dem_erosion.py --table      # the summary of OUT/erosion_dem.csv
+    python studies/dem_erosion/dem_erosion.py --h 10,15 --rates 10,1 --packings 2 --length 100 --float32
+    python studies/dem_erosion/dem_erosion.py --table      # the summary of OUT/erosion_dem.csv
 
 Per thickness h: ``--packings`` open chutes (seeds 0, 1000, ...; ``dem prepare --open``: pour with
 the gate closed, settle at 14.3 deg) as one vmapped batch at the default stiffness; per rate the
@@ -9,9 +9,9 @@ erosion run (:func:`granular_jax.dem.open_chute.erosion`: the gate opens, tilt, 
 of the camera's windowed u_top >= u_t, until it falls to u_stop). Beside each, the continuum
 open chute (:func:`granular_jax.continuum.open_chute.erosion_run`) on the same chute length,
 camera window, h_start, rate and thresholds, with Table II's rheology and the DEM's calibration
-at / 100 (``--fit``, docs/dem_calibration: steady loss), for both outlets (``lip``: grains
-fall off the end, as the DEM's open end; ``free``). Stage states are pickled in
-``OUT/state/`` (resumable, ``_stages.Stages``).
+at / 100 (``--fit``, studies/dem_calibration: steady loss), for both outlets (``lip``: grains
+fall off the end, as the DEM's open end; ``free``). Stage states are npz records in
+``OUT/state/`` (resumable, :class:`granular_jax.dem.stages.Stages`).
 Prints ``key: value`` lines; writes ``OUT/erosion_dem.csv`` (one row per packing and rate),
 ``OUT/dem_thresholds.csv`` (the angle at which each DEM run's windowed camera u_top first reached
 each u_t of ``--continuum-ut``: the run is the same up to that sample, so this is the theta_start
@@ -27,7 +27,6 @@ import itertools
 import os
 import sys
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 
 def _mean_detected(v):
@@ -50,9 +49,9 @@ def _args(argv):
     ap.add_argument("--hold-s", type=float, default=4.0, help="the run goes on at most this after the ramp's "
                     "time to 30 deg [s]")
     ap.add_argument("--fit", default="0.3018,0.6919",
-                    help="mu_s,beta of the DEM at / 100 (docs/dem_calibration, steady loss)")
+                    help="mu_s,beta of the DEM at / 100 (studies/dem_calibration, steady loss)")
     ap.add_argument("--float32", action="store_true")
-    ap.add_argument("--out", default="docs/dem_erosion")
+    ap.add_argument("--out", default="studies/dem_erosion")
     ap.add_argument("--continuum-ut", default=None, help="the continuum's thresholds u_t [m/s] beside the DEM's "
                     "(default: --ut only)")
     ap.add_argument("--done-only", action="store_true", help="no DEM runs: tables from the stages already done")
@@ -69,20 +68,18 @@ SERIES = ("t_s", "theta_deg", "u_top_m_s", "h_cam_over_d", "u_x_m_s", "h_x_over_
 def figure(out: str, tag: str, member: int = 0) -> str:
     """OUT/<tag>.png from the series and result of one erosion stage: the DEM run's theta and
     camera u_top, u_s(x, t) (the paper's Fig. 5c) and the deposit (``dem plot``'s erosion figure)."""
-    import pickle
-
     import matplotlib
     import numpy as np
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     from granular_jax.dem.plot import _erosion_figure
+    from granular_jax.dem.stages import read_stage_info
     from granular_jax.io import atomic_write
     from granular_jax.params import Material
 
     z = np.load(os.path.join(out, f"series_{tag}.npz"))
-    with open(os.path.join(out, "state", f"{tag}.pkl"), "rb") as f:
-        res = pickle.load(f)[1]["result"]
+    res = read_stage_info(os.path.join(out, "state", f"{tag}.npz"))["result"]
     one = {k: (v[member] if isinstance(v, list) else v) for k, v in res.items()}
     pick = lambda a: a[:, member] if a.ndim >= 2 else a  # noqa: E731
     n = z["u_x_m_s"].shape[-1]
@@ -135,9 +132,9 @@ def main(argv=None):
     import jax.numpy as jnp
     import numpy as np
 
-    from _stages import Stages, resumable
+    from granular_jax.dem.stages import Stages, resumable
     from granular_jax.dem.open_chute import erosion, erosion_protocol, open_series_si, prepare_open
-    from granular_jax.dem.runs import batch_sims, stack_members
+    from granular_jax.dem.batch import batch_sims, stack_members
     from granular_jax.dem.settings import Settings
     from granular_jax.dem.system import Units
     from granular_jax.io import write_csv
@@ -176,7 +173,7 @@ def main(argv=None):
             ramp = stack_members([erosion_protocol(rate, a.ut)] * b)
             res = erosion(sim, ramp, a.u_stop, (30.0 - 14.3) / rate + a.hold_s, on_chunk=cb,
                           resume=dict(series=sim.series) if resumed else None)
-            s = open_series_si(sim)  # the stage pickle keeps no series: the spatio-temporal record here
+            s = open_series_si(sim)  # the stage file keeps no series: the spatio-temporal record here
             np.savez_compressed(os.path.join(a.out, f"series_{tag}_erosion_{rate:g}.npz"),
                                 **{k: np.asarray(s[k], np.float32) for k in SERIES})
             return sim, dict(result=res)

@@ -1,13 +1,13 @@
-"""DEM start and stop angles at the paper's rates for Fig. 3 (issue 10, section 5): ``docs/dem_fig3/``.
+"""DEM start and stop angles at the paper's rates for Fig. 3 (issue 10, section 5): ``studies/dem_fig3/``.
 
-    python benchmarks/dem_fig3.py --h 10,20,30,40 --rates 10 --packings 4 --lx 40 --float32
-    python benchmarks/dem_fig3.py --table          # mean +- std per (protocol, h, rate) of angles.csv
+    python studies/dem_fig3/dem_fig3.py --h 10,20,30,40 --rates 10 --packings 4 --lx 40 --float32
+    python studies/dem_fig3/dem_fig3.py --table          # mean +- std per (protocol, h, rate) of angles.csv
 
 Per thickness h, ``--packings`` packings (seeds 0, 1000, ...) run as one vmapped batch at the
 default stiffness (``Settings.stiffness_scale``), the paper's protocol (Section II.B):
 
 1. ``pour``: random pour at theta = 0 until at rest (at most --pour-s);
-2. ``s24``: flow at 24 deg until steady (:func:`granular_jax.dem.runs.flow_until_steady`, the
+2. ``s24``: flow at 24 deg until steady (:func:`granular_jax.dem.steady.flow_until_steady`, the
    steadiness test of steady runs over a trailing ``Settings.steady_window_s``, at most
    --preflow-s; NotSteadyError past it);
 3. ``stop_R``: per rate R, a stop ramp from that steady flow: 24 deg, -R deg/s, detected when
@@ -17,8 +17,8 @@ default stiffness (``Settings.stiffness_scale``), the paper's protocol (Section 
 5. ``start_R``: per rate R, a start ramp from rest at 8 deg, +R deg/s, detected when the
    windowed u_top > u_t = 0.1 m/s.
 
-Every stage's end state is pickled to ``OUT/state/`` (committed: small) so the campaign
-resumes at its first missing stage, in this or a later session (``_stages.Stages``);
+Every stage's end state is an npz record in ``OUT/state/`` so the campaign
+resumes at its first missing stage, in this or a later session (:class:`granular_jax.dem.stages.Stages`);
 ``OUT/angles.csv`` (:data:`granular_jax.tables.ANGLES`: one row per packing and detected
 ramp, with ``ramp_start_u_top_m_s``, ``preflow_s_used``, ``cpu_s`` of the ramp stage) is
 rewritten from the stages done after every stage, so ``granular-jax compare --dem-angles
@@ -35,7 +35,6 @@ import math
 import os
 import sys
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 
 def _args(argv):
@@ -49,7 +48,7 @@ def _args(argv):
     ap.add_argument("--pour-s", type=float, default=0.4)
     ap.add_argument("--preflow-s", type=float, default=15.0)
     ap.add_argument("--settle-s", type=float, default=2.0)
-    ap.add_argument("--out", default="docs/dem_fig3")
+    ap.add_argument("--out", default="studies/dem_fig3")
     ap.add_argument("--table", action="store_true", help="print the summary of OUT/angles.csv and exit")
     ap.add_argument("--quiet", action="store_true")
     return ap.parse_args(argv)
@@ -88,9 +87,13 @@ def main(argv=None):
     import jax.numpy as jnp
     import numpy as np
 
-    from _stages import Stages, resumable
+    from granular_jax.dem.stages import Stages, resumable
     from granular_jax.dem.prepare import at_rest, pour
-    from granular_jax.dem.runs import advance, batch_sims, flow_until_steady, ramp, restart, series_si, stack_members
+    from granular_jax.dem.batch import batch_sims, stack_members
+    from granular_jax.dem.driver import advance, restart
+    from granular_jax.dem.ramps import ramp
+    from granular_jax.dem.series import series_si
+    from granular_jax.dem.steady import flow_until_steady
     from granular_jax.dem.settings import Settings
     from granular_jax.dem.system import Units
     from granular_jax.params import Material

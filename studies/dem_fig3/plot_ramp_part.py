@@ -1,11 +1,11 @@
-"""u_top(theta) of a DEM ramp stage still running, from its checkpoint (``benchmarks/_stages.py``).
+"""u_top(theta) of a DEM ramp stage still running, from its checkpoint (``granular_jax/dem/stages.py``).
 
-    python benchmarks/plot_ramp_part.py docs/dem_fig3/state/h10_100_float32_stop_0.1.part.pkl \
-        --out docs/dem_fig3/stop_0.1_h10_u_top.png
+    python studies/dem_fig3/plot_ramp_part.py studies/dem_fig3/state/h10_100_float32_stop_0.1.part.npz \
+        --out studies/dem_fig3/stop_0.1_h10_u_top.png
 
 A stage's part file holds the sim's snapshot and the series recorded so far; the sim is
-restored from it (``_stages.restore``) and its series read in SI by
-:func:`granular_jax.dem.runs.series_si`, as the campaign's own detection does. One line per
+restored from it (:func:`granular_jax.dem.stages.read_part`) and its series read in SI by
+:func:`granular_jax.dem.series.series_si`, as the campaign's own detection does. One line per
 member (packing) on a log axis, with the protocol's threshold. Prints ``key: value`` lines: the
 simulated time, the angle reached, and per member the first angle at which u_top crossed the
 threshold, the fraction of the samples past it since then (an intermittent arrest: > 0 and
@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import pickle
 import sys
 
 import numpy as np
@@ -26,7 +25,7 @@ import numpy as np
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("part", help="a stage's .part.pkl")
+    ap.add_argument("part", help="a stage's .part.npz")
     ap.add_argument("--out", required=True, help="PNG to write")
     ap.add_argument("--windows", default="0.01,0.1,1", help="detection windows [s], comma-separated")
     a = ap.parse_args(argv)
@@ -40,19 +39,15 @@ def main(argv=None) -> int:
     if not os.path.isfile(a.part):
         print(f"error: part file {a.part!r} not found", file=sys.stderr)
         return 2
-    with open(a.part, "rb") as f:
-        snap, series, *_ = pickle.load(f)
-    if not len(series.get("u_top", ())):
+    from granular_jax.dem.stages import read_part
+
+    sim, _, _ = read_part(a.part)
+    if not len(sim.series.get("u_top", ())):
         print(f"error: {a.part!r} has no u_top series", file=sys.stderr)
         return 2
-    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-    from _stages import restore
-
-    from granular_jax.dem.runs import series_si
+    from granular_jax.dem.series import series_si
     from granular_jax.protocol import first_detection
 
-    sim = restore(snap)
-    sim.series = {k: list(v) for k, v in series.items()}
     si = series_si(sim)
     t, theta, u = (si[k] if si[k].ndim == 2 else si[k][:, None] for k in ("t_s", "theta_deg", "u_top_m_s"))
     m = u.shape[1]

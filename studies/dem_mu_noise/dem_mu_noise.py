@@ -1,14 +1,14 @@
 """How well one steady DEM run resolves the momentum balance: the bulk mean mu - tan(theta)
 against the layer's dU/dt / (g cos theta), per window length. Prints `key: value` lines.
 
-    python benchmarks/dem_mu_noise.py [--h 10] [--duration 4] [--packings 2] [--state docs/dem_fig3/state]
+    python studies/dem_mu_noise/dem_mu_noise.py [--h 10] [--duration 4] [--packings 2] [--state studies/dem_fig3/state]
 
 From the steady flow at 24 deg of the Fig. 3 campaign (its s24 stage, float32, / 100, L_x = 40 d)
 it flows on at 24 deg for ``--duration`` s, takes the profile sums after every chunk, and for
 windows of 0.25, 0.5, 1 and 2 s prints the spread (standard deviation over windows and members)
 of the bulk mu - tan(theta) and of dU/dt / (g cos theta) (U: the layer's mass-weighted mean
 downslope velocity, least-squares slope). Both are 0 in steady uniform flow; the spread is what
-one run of that length can resolve (granular_jax.dem.runs.flow_until_balanced tests the second).
+one run of that length can resolve (granular_jax.dem.steady.flow_until_balanced tests the second).
 """
 
 from __future__ import annotations
@@ -16,10 +16,8 @@ from __future__ import annotations
 import argparse
 import functools
 import os
-import pickle
 import sys
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 
 def main(argv=None):
@@ -27,23 +25,22 @@ def main(argv=None):
     ap.add_argument("--h", type=float, default=10.0)
     ap.add_argument("--duration", type=float, default=4.0)
     ap.add_argument("--packings", type=int, default=2)
-    ap.add_argument("--state", default="docs/dem_fig3/state")
+    ap.add_argument("--state", default="studies/dem_fig3/state")
     a = ap.parse_args(argv)
     import jax
     import numpy as np
 
-    from _stages import restore
+    from granular_jax.dem.stages import read_stage
     from granular_jax.dem.measure import accel_over_g_cos, add_sums, bulk, mean_velocity, profile_sums_batch_jit
-    from granular_jax.dem.runs import (advance, batch_sims, member, profile_edges, restart, stack_members,
-                                       window_profiles)
+    from granular_jax.dem.batch import batch_sims, member, stack_members
+    from granular_jax.dem.driver import advance, restart
+    from granular_jax.dem.steady import profile_edges, window_profiles
     from granular_jax.protocol import Protocol
 
-    src = os.path.join(a.state, f"h{a.h:g}_100_float32_s24.pkl")
+    src = os.path.join(a.state, f"h{a.h:g}_100_float32_s24.npz")
     if not os.path.isfile(src):
-        raise SystemExit(f"state: {src} is missing (run benchmarks/dem_fig3.py --h {a.h:g} --float32 first)")
-    with open(src, "rb") as f:
-        snap, _ = pickle.load(f)
-    full = restore(snap)
+        raise SystemExit(f"state: {src} is missing (run studies/dem_fig3/dem_fig3.py --h {a.h:g} --float32 first)")
+    full = read_stage(src)[0]
     sim = batch_sims([member(full, k) for k in range(a.packings)])
     restart(sim, stack_members([Protocol.constant(24.0)] * a.packings))
     edges = profile_edges(sim, 1.0)

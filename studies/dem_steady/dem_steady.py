@@ -1,7 +1,7 @@
 """Steady chute flow on the small chute (L_x = 20 d, h = 20 d): u_top at 22 and 24 deg, its
 stiffness sensitivity and the Bagnold exponent of the 24 deg profile. Prints `key: value`.
 
-    python benchmarks/dem_steady.py [--duration 4] [--members 2] [--stiffness 1000]
+    python studies/dem_steady/dem_steady.py [--duration 4] [--members 2] [--stiffness 1000]
         [--compare-stiffness 100] [--h 20] [--lx 20]
 
 Each member is poured (seed s, theta = 0) and then run at the angle, the members of one
@@ -43,7 +43,8 @@ def main(argv=None):
     from granular_jax.dem.measure import bagnold_fit, surface_height
     from granular_jax.io import write_csv
     from granular_jax.dem.prepare import pour
-    from granular_jax.dem.runs import ensemble_steady, steady_measure
+    from granular_jax.dem.batch import ensemble_steady
+    from granular_jax.dem.steady import steady_measure
     from granular_jax.dem.system import Law, Units
     from granular_jax.protocol import Protocol
     import copy

@@ -1,14 +1,14 @@
-"""Stiffness convergence of the DEM (issue 10, section 2): one table, ``docs/dem_stiffness/``.
+"""Stiffness convergence of the DEM (issue 10, section 2): one table, ``studies/dem_stiffness/``.
 
-    python benchmarks/dem_stiffness.py --scales 1e4,1e3,1e2 [--float32] [--out docs/dem_stiffness]
-    python benchmarks/dem_stiffness.py --table            # the markdown table of the CSV
+    python studies/dem_stiffness/dem_stiffness.py --scales 1e4,1e3,1e2 [--float32] [--out studies/dem_stiffness]
+    python studies/dem_stiffness/dem_stiffness.py --table            # the markdown table of the CSV
 
 On L_x = 20 d, h = 20 d, two packings (seeds 0 and 1000) run as one vmapped batch, for each
 stiffness scale (Table I's k_n, k_t divided by it, gamma by its square root), in this order:
 
 1. ``pour``: random pour at theta = 0 (until at rest, at most --pour-s);
 2. ``s24``: steady run at 24 deg from rest for --steady24-s; window the last half
-   (:func:`granular_jax.dem.runs.steady_measure`: u_top mean, drift between the window's
+   (:func:`granular_jax.dem.steady.steady_measure`: u_top mean, drift between the window's
    halves, steady = flowing and |drift| < 5 %), bulk profiles (margin 2 d, phi >= 0.3);
 3. ``s22``: steady run at 22 deg from the end of s24 for --steady22-s (a descending ladder,
    as ``dem flow-curve``), window the last half;
@@ -25,7 +25,7 @@ the Gauss-Newton covariance).
 Output: ``stiffness.csv`` gets one row per (stiffness, precision, quantity) as soon as it is
 measured (value, the two packings' values, their sample standard deviation, steadiness,
 wall and CPU time of the stages that made it); a rerun skips the rows already there
-(resume), each stage's state is pickled in ``OUT/state/`` so a resumed run restarts at the
+(resume), each stage's state is an npz record in ``OUT/state/`` so a resumed run restarts at the
 first missing stage. Prints ``key: value`` lines; tqdm progress per stage on stderr.
 """
 
@@ -56,7 +56,7 @@ def _args(argv):
     ap.add_argument("--steady22-s", type=float, default=3.0)
     ap.add_argument("--rate", type=float, default=10.0, help="deg/s")
     ap.add_argument("--settle-s", type=float, default=1.0)
-    ap.add_argument("--out", default="docs/dem_stiffness")
+    ap.add_argument("--out", default="studies/dem_stiffness")
     ap.add_argument("--table", action="store_true", help="print the markdown table of OUT/stiffness.csv and exit")
     ap.add_argument("--quiet", action="store_true")
     return ap.parse_args(argv)
@@ -134,11 +134,14 @@ def main(argv=None):
     import jax.numpy as jnp
     import numpy as np
 
-    from _stages import Stages
+    from granular_jax.dem.stages import Stages
     from granular_jax.calibrate import least_squares, local_guess, local_term
     from granular_jax.dem.measure import bulk
     from granular_jax.dem.prepare import at_rest, pour
-    from granular_jax.dem.runs import advance, batch_sims, ramp, restart, stack_members, steady_measure
+    from granular_jax.dem.batch import batch_sims, stack_members
+    from granular_jax.dem.driver import advance, restart
+    from granular_jax.dem.ramps import ramp
+    from granular_jax.dem.steady import steady_measure
     from granular_jax.dem.system import Law, Units
     from granular_jax.params import Contact, Material
     from granular_jax.protocol import STOP_U_DEM, START_U_T, Protocol

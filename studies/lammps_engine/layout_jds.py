@@ -1,7 +1,7 @@
 """The grain-pair kernel in a jagged-diagonal (JDS) layout against the slot-major half table
 (issue 10, section 1: a measurement, not a layout the package uses). Prints ``key: value``.
 
-    python benchmarks/layout_jds.py [--lx 200] [--reps 300]
+    python studies/lammps_engine/layout_jds.py [--lx 200] [--reps 300]
 
 The half table (W, N) is ``fill`` full. JDS: grains relabelled by owned-pair count
 (descending), so that slot q of the first C_q grains holds a pair: owner fields are static
@@ -14,14 +14,11 @@ springs carried), alternating.
 from __future__ import annotations
 
 import argparse
-import os
-import sys
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 
 def main(argv=None):
@@ -31,7 +28,7 @@ def main(argv=None):
     a = ap.parse_args(argv)
     import equinox as eqx
 
-    from bench_dem import _loop_time, single_sim
+    from granular_jax.dem.timing import loop_time, single_sim
     from granular_jax.dem import integrate as ig
     from granular_jax.dem.contact import contact_forces
     from granular_jax.dem.system import wrap_x
@@ -108,8 +105,8 @@ def main(argv=None):
     print(f"slots_jds: {int(off[-1])}")
     print(f"forces_max_abs_diff: {diff:.3g}")
     for r in range(2):
-        t_ref = _loop_time(k_ref, (c, st.pos, zero), a.reps)
-        t_jds = _loop_time(k_jds, (shear, pos_p, zero), a.reps)
+        t_ref = loop_time(k_ref, (c, st.pos, zero), a.reps)
+        t_jds = loop_time(k_jds, (shear, pos_p, zero), a.reps)
         print(f"grain_pairs_half_table_us_{r}: {1e6 * t_ref:.1f}")
         print(f"grain_pairs_jds_us_{r}: {1e6 * t_jds:.1f}", flush=True)
 

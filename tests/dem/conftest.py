@@ -15,7 +15,7 @@ STIFFNESS = 1000.0
 
 @pytest.fixture(scope="session")
 def small_packing(tmp_path_factory):
-    from granular_jax.dem.io import packing_meta, save_state
+    from granular_jax.dem.files import packing_meta, save_state
     from granular_jax.dem.prepare import prepare
     mat, con = Material(), Contact()
     law = Law.from_si(con, mat, 0.1, STIFFNESS)

@@ -1,8 +1,8 @@
-"""A batch spread over two host devices by member (``runs.new_sim``) runs the trajectories it
+"""A batch spread over two host devices by member (``sim.new_sim``) runs the trajectories it
 runs on one device: bit for bit where each device holds what the one device held (XLA
 compiles the same program for the same local shape; a batch of 2 on two devices, one member
-each, differs from it in rounding only: 1e-16 grew to 1e-6 over 2000 steps). Slow (a minute:
-two compilations of a small batch, one in a two-device process), so skipped by default:
+each, differs from it in rounding only: 1e-16 grew to 1e-6 over 2000 steps). A minute: two
+compilations of a small batch, one in a two-device process (this file run as a script);
 ``benchmarks/bench_dem.py --devices 2`` makes the same check (``devices_check``)."""
 
 import os
@@ -10,19 +10,31 @@ import pathlib
 import subprocess
 import sys
 
+import jax
 import numpy as np
-import pytest
 
-HERE = pathlib.Path(__file__).parent
-sys.path.insert(0, str(HERE))
-from batch_worker import run  # noqa: E402
+from granular_jax.dem.batch import batch_sims
+from granular_jax.dem.driver import advance
+from granular_jax.dem.files import load_sim
+from granular_jax.protocol import Protocol
 
 
-@pytest.mark.slow
+def run(packing: str, angles) -> dict:
+    """A batch of the packing at each of ``angles`` [deg] advanced three chunks of two blocks
+    (of a fixed length: one compilation): positions, velocities, step counters and the number
+    of devices holding the batch."""
+    sim = load_sim(packing)[0]
+    b = batch_sims([sim] * len(angles), [Protocol.constant(float(a)) for a in angles])
+    b.blocks_per_chunk, b.max_block_steps = 2, b.block_steps
+    advance(b, 3)
+    return dict(pos=np.asarray(b.state.pos), vel=np.asarray(b.state.vel), step=np.asarray(b.state.step),
+                devices=len(b.state.pos.sharding.device_set))
+
+
 def test_batch_over_two_devices_is_the_one_device_batch(small_packing, tmp_path):
     out = tmp_path / "two.npz"
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
-    p = subprocess.Popen([sys.executable, str(HERE / "batch_worker.py"), small_packing[0], str(out), "24,26,24,26"],
+    p = subprocess.Popen([sys.executable, str(pathlib.Path(__file__)), small_packing[0], str(out), "24,26,24,26"],
                          env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     one = run(small_packing[0], [24.0, 26.0])  # this process: one device
     _, err = p.communicate(timeout=300)
@@ -35,3 +47,8 @@ def test_batch_over_two_devices_is_the_one_device_batch(small_packing, tmp_path)
     for key in ("pos", "vel"):
         np.testing.assert_array_equal(two[key][:2], one[key])  # device 0
         np.testing.assert_array_equal(two[key][2:], one[key])  # device 1
+
+
+if __name__ == "__main__":  # the two-device process: python test_batch_devices.py PACKING.npz OUT.npz ANGLES
+    jax.config.update("jax_enable_x64", True)
+    np.savez(sys.argv[2], **run(sys.argv[1], sys.argv[3].split(",")))

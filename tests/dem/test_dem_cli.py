@@ -62,7 +62,6 @@ def _checkpoint_step(ck):
         return -1
 
 
-@pytest.mark.out_of_ci
 def test_sigkill_and_resume_gives_the_same_final_state(small_packing, tmp_path):
     """The interrupted run (a subprocess, a checkpoint after every chunk) is killed once a
     checkpoint lies in the steady window (the second half of 0.06 s), and resumed in a new
@@ -70,8 +69,8 @@ def test_sigkill_and_resume_gives_the_same_final_state(small_packing, tmp_path):
     meanwhile (the same program on the same machine). Final state, time series and the
     steady profiles (summed before and after the kill) must agree bit for bit."""
     path, _ = small_packing
-    from granular_jax.dem.io import load_sim
-    from granular_jax.dem.runs import steps_for
+    from granular_jax.dem.files import load_sim
+    from granular_jax.dem.sim import steps_for
     total = steps_for(load_sim(path)[0], 0.06)
     common = ["dem", "run", path, "--protocol", "steady", "--angle", "22", "--duration", "0.06", "--quiet"]
     cache = tmp_path / "jax_cache"
@@ -107,7 +106,7 @@ def test_blowup_exits_3_naming_the_checkpoint(small_packing, tmp_path, capsys):
     checkpoint of the last good chunk; no result, series or final state is written."""
     import equinox as eqx
 
-    from granular_jax.dem.io import load_checkpoint, load_sim, save_state
+    from granular_jax.dem.files import load_checkpoint, load_sim, save_state
     path, _ = small_packing
     sim, meta, _ = load_sim(path)
     sim.state = eqx.tree_at(lambda s: s.vel, sim.state, sim.state.vel.at[-1, 1].set(20.0))

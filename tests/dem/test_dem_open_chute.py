@@ -23,7 +23,7 @@ def open_packing(tmp_path_factory):
 
 
 def _load(path):
-    from granular_jax.dem.io import load_sim
+    from granular_jax.dem.files import load_sim
     return load_sim(path)[0]
 
 
@@ -38,7 +38,7 @@ def test_fill_gives_h_at_the_camera_and_the_closed_chute_stays_exactly_at_rest(o
     """h at the camera (window mass / rho phi_ref d w) is the thickness that fixed the grain count
     (N = phi_ref L h / E[m]) to within the layer's unevenness; with the gate closed the layer
     at 14.3 deg (below its start angle) stays put, nothing is removed."""
-    from granular_jax.dem.runs import advance, restart
+    from granular_jax.dem.driver import advance, restart
     from granular_jax.protocol import Protocol
 
     sim = _load(open_packing)
@@ -94,10 +94,10 @@ def test_open_end_removes_grains_and_the_accounting_is_exact(open_packing):
 def _erosion_run(path, out=None):
     """An erosion run from 26 deg (it flows at once: detected within a few chunks, then held),
     0.06 s; with ``out``: checkpointed there one chunk after the detection, reloaded, resumed."""
-    from granular_jax.dem.io import load_checkpoint, save_checkpoint
+    from granular_jax.dem.files import load_checkpoint, save_checkpoint
     from granular_jax.dem.open_chute import erosion, erosion_protocol
 
-    from granular_jax.dem.io import load_sim
+    from granular_jax.dem.files import load_sim
 
     ramp = erosion_protocol(5.0, 0.01, 26.0)
     sim, meta, _ = load_sim(path)

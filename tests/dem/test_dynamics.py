@@ -9,10 +9,12 @@ from granular_jax.params import Contact, Material
 from granular_jax.dem.integrate import energy, initial_state, run_blocks_jit
 from granular_jax.dem.measure import observe, profile_sums_jit, add_sums, profiles
 from granular_jax.dem.neighbors import allocate, match_dense
-from granular_jax.dem.runs import advance, new_sim, series_si
+from granular_jax.dem.driver import advance
+from granular_jax.dem.series import series_si
+from granular_jax.dem.sim import new_sim
 from granular_jax.protocol import Protocol
 from granular_jax.dem.system import Chute, Law, Units
-from granular_jax.dem.io import load_sim
+from granular_jax.dem.files import load_sim
 
 MAT = Material()
 U = Units.of(MAT)
@@ -124,7 +126,6 @@ def test_history_continuous_across_forced_rebuilds(small_packing):
                                atol=1e-9 * np.abs(np.asarray(b.state.force)).max())
 
 
-@pytest.mark.out_of_ci
 def test_overflow_reallocates_and_redoes_the_chunk():
     """Pouring: the loose lattice has few neighbours, the deposit many. A table sized to the
     lattice (multiplier 1.0) overflows and is reallocated; the trajectory equals that of a
@@ -211,21 +212,20 @@ BAGNOLD_CASE = dict(h=20.0, lx=20.0, stiffness=1000.0, members=2, duration_s=4.0
 BAGNOLD_TOL = 0.15  # on the exponent p (3/2 +- 0.15)
 
 
-@pytest.mark.slow
 def test_steady_profile_at_24_deg_is_bagnold():
     """Steady flow at 24 deg on the small chute (h = 20 d, L_x = 20 d, stiffness / 1000, two
     poured packings as one vmapped batch, 4 s; the window is the second half).
     Fit (:func:`granular_jax.dem.measure.bagnold_fit`): u = u_s - A x^p over 20-80 % of the
     overburden depth x on the ensemble profile; Bagnold: p = 3/2. MEASURED on this very case
-    (benchmarks/dem_steady.py, 2026-12-14): steady (drift 2 %), u_top 0.768 m/s, p = 1.424,
-    r^2 0.9999; the test passes with --runslow (6 min). (The earlier fit, log-log against
+    (studies/dem_steady/dem_steady.py, 2026-12-14): steady (drift 2 %), u_top 0.768 m/s, p = 1.424,
+    r^2 0.9999; the test takes about 6 min. (The earlier fit, log-log against
     h - z with u read at the half-phi surface, gives 1.27 on this same profile: the dilute
     top layer moves 0.03 m/s faster than the fitted u_s and bent it.) The same case runs in
-    benchmarks/dem_steady.py (``bagnold_exponent_24deg_k1000``)."""
+    studies/dem_steady/dem_steady.py (``bagnold_exponent_24deg_k1000``)."""
     import copy
     from granular_jax.dem.prepare import pour
     from granular_jax.dem.measure import bagnold_fit
-    from granular_jax.dem.runs import ensemble_steady
+    from granular_jax.dem.batch import ensemble_steady
     c = BAGNOLD_CASE
     law = Law.from_si(Contact(), MAT, 0.1, c["stiffness"])
     sims = [pour(c["h"], c["lx"], s, law, U, pour_s=0.4, log=lambda m: None)[0] for s in range(c["members"])]
@@ -240,7 +240,8 @@ def test_steady_profile_at_24_deg_is_bagnold():
 def test_preflow_that_does_not_steady_fails_naming_the_limit_and_drift(small_packing):
     """A ramp never starts from an unsteady flow: the settled packing at 8 deg does not flow,
     so the pre-flow hits its limit and raises NotSteadyError naming it and the drift."""
-    from granular_jax.dem.runs import NotSteadyError, run_protocol
+    from granular_jax.dem.errors import NotSteadyError
+    from granular_jax.dem.protocol_run import run_protocol
     path, _ = small_packing
     sim, _, _ = load_sim(path)
     msg = r"not steady within its limit of 0\.05 s: the drift .*\(tolerance 0\.05\)"
@@ -253,7 +254,6 @@ STOP_TOL_DEG = 3.5  # |theta_stop(steady pre-flow) - theta_stop(pre-flow forced 
 START_U_RTOL = 0.15  # the ramps start from the same measured steady u_top
 
 
-@pytest.mark.out_of_ci
 def test_stop_angle_does_not_depend_on_the_preflow_once_steady():
     """``dem run --protocol stop`` flows at its start angle until the steadiness test passes
     (drift of u_top between the halves of the trailing 1 s < 5 %, the default window), then ramps. Two runs
@@ -281,7 +281,7 @@ def test_stop_angle_does_not_depend_on_the_preflow_once_steady():
     tolerance stays the scatter measured at 8 d (twice as many grains scatter less)."""
     import dataclasses
     from granular_jax.dem.prepare import pour
-    from granular_jax.dem.runs import run_protocol
+    from granular_jax.dem.protocol_run import run_protocol
     c = STOP_CASE
     law = Law.from_si(Contact(), MAT, 0.1, c["stiffness"])
     base, _ = pour(c["h"], c["lx"], c["seed"], law, U, pour_s=0.3, log=lambda m: None)

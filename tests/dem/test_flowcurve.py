@@ -77,7 +77,6 @@ def test_momentum_balance_column(campaign):
     assert "steady_momentum" in cols
 
 
-@pytest.mark.out_of_ci
 def test_flow_until_balanced_window_is_steady_measures(campaign):
     """flow_until_balanced's trailing window is the measurement steady_measure makes over the
     same window of the same run (the same state gives the same trajectory): the same profiles
@@ -86,7 +85,9 @@ def test_flow_until_balanced_window_is_steady_measures(campaign):
     computed from the states themselves. A tolerance no run meets runs it to
     max_s, flagged; tolerances every run meets stop it at the first chunk that completes two
     windows, then measure_s more is measured."""
-    from granular_jax.dem.runs import flow_until_balanced, restart, stack_members, steady_measure
+    from granular_jax.dem.batch import stack_members
+    from granular_jax.dem.driver import restart
+    from granular_jax.dem.steady import flow_until_balanced, steady_measure
     from granular_jax.protocol import Protocol
 
     _, _, _, kept = campaign
@@ -130,7 +131,6 @@ def test_flow_until_balanced_window_is_steady_measures(campaign):
     assert easy["window_s"][1] - easy["window_s"][0] == pytest.approx(0.03)
 
 
-@pytest.mark.out_of_ci
 def test_flow_until_balanced_resumes_where_it_stood(campaign):
     """A run until steady cut off after a chunk and resumed from a copy of its sim and carry
     (what a checkpoint keeps) ends as the uninterrupted run: before the test passes, at the very
@@ -138,7 +138,9 @@ def test_flow_until_balanced_resumes_where_it_stood(campaign):
     u_top, bulk mu and momentum balance."""
     import copy
 
-    from granular_jax.dem.runs import flow_until_balanced, restart, stack_members
+    from granular_jax.dem.batch import stack_members
+    from granular_jax.dem.driver import restart
+    from granular_jax.dem.steady import flow_until_balanced
     from granular_jax.protocol import Protocol
 
     _, _, _, kept = campaign
@@ -238,7 +240,6 @@ def test_roundtrip_and_calibrate(campaign, tmp_path):
     assert c["mu_s"] > 0 and c["beta"] > 0 and c["data"]["local_bins_used"] >= 2
 
 
-@pytest.mark.out_of_ci
 def test_start_stop_angles(campaign, tmp_path):
     _, _, _, kept = campaign
     # stop ramps from a measured steady flow at the top angle (30 deg; steady_tol = 1 here, so

@@ -13,9 +13,9 @@ from jax import lax
 
 from granular_jax.dem.contact import contact_forces
 from granular_jax.dem.integrate import _rebuild_state, forces, gravity_vector, motion_ratio, run_blocks, verlet_step
-from granular_jax.dem.io import load_sim
+from granular_jax.dem.files import load_sim
 from granular_jax.dem.neighbors import allocate, capacities
-from granular_jax.dem.runs import advance
+from granular_jax.dem.driver import advance
 from granular_jax.dem.system import wrap_x
 from granular_jax.protocol import Protocol
 

@@ -11,7 +11,7 @@ gran/hooke/history's projection of the spring (module docstring of
 on matches to a factor e, up to the first step at which a contact forms or ends in one engine
 only (a near-tie met 1e-7 d apart; beyond step 1000 on the packing above, step 801 on another).
 
-The statistics, protocol and MPI checks are slow (``--runslow``; benchmarks/bench_lammps.py
+The statistics, protocol and MPI checks take minutes (benchmarks/bench_lammps.py
 runs the same cases).
 """
 
@@ -28,9 +28,9 @@ import pytest
 from granular_jax.dem import lammps as L
 from granular_jax.dem.contact import contact_forces
 from granular_jax.dem.integrate import initial_state_jit, run_blocks_jit
-from granular_jax.dem.io import load_sim
+from granular_jax.dem.files import load_sim
 from granular_jax.dem.measure import kinetic_energy, u_top
-from granular_jax.dem.runs import new_sim
+from granular_jax.dem.sim import new_sim
 from granular_jax.dem.system import Chute, wrap_x
 from granular_jax.protocol import Protocol
 
@@ -246,7 +246,7 @@ def test_import_writes_the_files_of_dem_run(trajectories, tmp_path):
     np.testing.assert_allclose(ts["u_top_m_s"], t["series"]["u_top"] * u["length"] / u["time"], rtol=1e-9)
     assert r["parameters"]["engine"] == "lammps" and r["stages"] == ["steady"] and res["u_top_m_s"] > 0
     assert ts["t_s"].size == STEPS + 1
-    # n_sliding is not measured inside LAMMPS: an empty optional column (docs/lammps/README.md)
+    # n_sliding is not measured inside LAMMPS: an empty optional column (studies/lammps_engine/README.md)
     assert "n_sliding" not in ts or np.all(np.isnan(ts["n_sliding"]))
 
 
@@ -353,7 +353,6 @@ def _bench(*args):
     return dict(line.split(": ", 1) for line in r.stdout.splitlines() if ": " in line)
 
 
-@pytest.mark.slow
 def test_same_statistics_and_mpi():
     """Steady 24 deg, L_x = h = 20 d, stiffness / 100, two packings: u_top of the two engines
     within two combined standard errors; LAMMPS with 2 MPI ranks against 1 likewise."""
@@ -362,7 +361,6 @@ def test_same_statistics_and_mpi():
     assert float(kv["mpi_np2_vs_np1_diff_over_se"]) < 2.0, kv
 
 
-@pytest.mark.slow
 def test_same_protocol():
     """A start ramp at 10 deg/s from rest at 8 deg on one packing: both engines detect within 0.5 deg."""
     kv = _bench("--case", "start", "--packings", "1")
@@ -379,7 +377,7 @@ def test_campaign_on_lammps_writes_the_tables_of_ours(small_packing, tmp_path):
     the readers ``calibrate`` and ``compare`` use; rows come in our campaign's order; each
     row's u_top is the mean of LAMMPS's own samples after half the stage (recomputed here from
     the series file); the start angle is theta0 + rate t at the halt; the pre-flow halted
-    inside LAMMPS exactly when the steadiness test of ``runs.trailing_steady``, evaluated
+    inside LAMMPS exactly when the steadiness test of ``steady.trailing_steady``, evaluated
     here on its series, first passes (at its 1000-step checks)."""
     import dataclasses
 
@@ -429,10 +427,9 @@ def test_campaign_on_lammps_writes_the_tables_of_ours(small_packing, tmp_path):
     assert rows[1]["preflow_s_used"] == pytest.approx(t[-1]) and rows[1]["ramp_start_u_top_m_s"] > 0
 
 
-@pytest.mark.slow
 def test_same_statistics_over_seconds():
     """Steady 24 deg, L_x = h = 20 d, stiffness / 100, the two steady packings of
-    docs/dem_stiffness, 0.5 s discarded then 3 s measured: the two-packing mean u_top of the
+    studies/dem_stiffness, 0.5 s discarded then 3 s measured: the two-packing mean u_top of the
     engines within two combined standard errors (block averages over 0.1 s blocks; the
     benchmark prints other block lengths). About an hour of one core for ours."""
     kv = _bench("--steady", "--transient", "0.5", "--window", "3.0", "--block-s", "0.1")

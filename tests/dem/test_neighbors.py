@@ -4,10 +4,9 @@ tables built at the reference positions; and it catches motions that break them.
 
 import jax.numpy as jnp
 import numpy as np
-import pytest
 
 from granular_jax.dem.integrate import motion_ratio
-from granular_jax.dem.io import load_sim
+from granular_jax.dem.files import load_sim
 from granular_jax.dem.neighbors import allocate
 
 SKIN = 0.3
@@ -108,7 +107,6 @@ def test_affine_shear_bound_is_exact_and_holds_every_contact(small_packing):
     assert accepted_far >= 3
 
 
-@pytest.mark.out_of_ci
 def test_flowing_layer_keeps_every_contact_with_the_driver_schedule(small_packing):
     """Real dynamics: the settled layer flowing at 30 deg under the driver's block schedule
     (blocks sized by the motion bound). At the end of every chunk (its last block's tables, the
@@ -117,7 +115,7 @@ def test_flowing_layer_keeps_every_contact_with_the_driver_schedule(small_packin
     that 60 of the 240 blocks are checked (which blocks outgrow the common shift depends on
     the trajectory, chaotic at the rounding level)."""
     from granular_jax.dem.integrate import motion_ratio
-    from granular_jax.dem.runs import advance
+    from granular_jax.dem.driver import advance
     from granular_jax.dem.system import wrap_x
     from granular_jax.protocol import Protocol
 
@@ -145,7 +143,7 @@ def test_packings_of_one_size_law_share_the_tables_functions(small_packing):
     0.5996 and 0.5948 d) get the very same jax-md functions, hence the same compiled chunks; and a
     loaded packing keeps the capacities it was saved with (the shapes of the run that made it)
     when they hold it."""
-    from granular_jax.dem.io import read_npz
+    from granular_jax.dem.files import read_npz
     from granular_jax.dem.neighbors import capacities, grain_cutoff
     from granular_jax.dem.prepare import build_chute
 

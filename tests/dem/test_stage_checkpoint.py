@@ -1,20 +1,20 @@
-"""Mid-stage checkpoints of the campaign stages (benchmarks/_stages.py): a resumable stage
+"""Mid-stage checkpoints of the campaign stages (granular_jax.dem.stages): a resumable stage
 interrupted after a checkpoint and rerun ends bit for bit as the uninterrupted stage, with the
-stage's own carry restored, and its part file is gone once the stage's pickle is written."""
+stage's own carry restored, and its part file is gone once the stage's file is written; a
+finished stage reloads from its npz (no pickle) bit for bit."""
 
 import os
-import pathlib
-import sys
+import zipfile
 
 import numpy as np
 import pytest
 
-from granular_jax.dem.io import load_sim
-from granular_jax.dem.runs import ramp, restart, series_si
+from granular_jax.dem.files import load_sim
+from granular_jax.dem.driver import restart
+from granular_jax.dem.ramps import ramp
+from granular_jax.dem.series import series_si
 from granular_jax.protocol import Protocol
-
-sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[2] / "benchmarks"))
-from _stages import Stages, resumable  # noqa: E402
+from granular_jax.dem.stages import Stages, read_stage, resumable
 
 DURATION_S = 0.1  # about 6 chunks of 4000 steps (0.018 s) at stiffness / 1000
 
@@ -58,13 +58,13 @@ def test_interrupted_stage_resumes_bit_for_bit(small_packing, tmp_path):
     d = str(tmp_path / "cut")
     with pytest.raises(Interrupted):
         Stages(d, "t", tree(packing, series, stop_after=3), kv, quiet=True, checkpoint_s=0.0)["ramp"]
-    part = os.path.join(d, "t_ramp.part.pkl")
-    assert os.path.isfile(part) and not os.path.isfile(os.path.join(d, "t_ramp.pkl"))
+    part = os.path.join(d, "t_ramp.part.npz")
+    assert os.path.isfile(part) and not os.path.isfile(os.path.join(d, "t_ramp.npz"))
     lines = []
     sim, info = Stages(d, "t", tree(packing, series), lambda k, v: lines.append(k), quiet=True,
                        checkpoint_s=0.0)["ramp"]
     assert "stage_t_ramp_resumed" in lines
-    assert not os.path.isfile(part) and os.path.isfile(os.path.join(d, "t_ramp.pkl"))
+    assert not os.path.isfile(part) and os.path.isfile(os.path.join(d, "t_ramp.npz"))
     assert sim.time_s == ref.time_s and sim.time_s >= DURATION_S
     for a, b in ((sim.state.pos, ref.state.pos), (sim.state.vel, ref.state.vel), (sim.state.omega, ref.state.omega),
                  (sim.state.contacts.shear, ref.state.contacts.shear), (sim.state.contacts.bshear,
@@ -75,3 +75,13 @@ def test_interrupted_stage_resumes_bit_for_bit(small_packing, tmp_path):
         np.testing.assert_array_equal(series[1][key], series[0][key])
     assert info["cpu_s"] > 0
     assert info["chunks"] == ref_info["chunks"] == len(series[0]["t_s"]) // sim.blocks_per_chunk
+
+    # the finished stage as a later run loads it: the same state, its info, no pickle in the file
+    path = os.path.join(d, "t_ramp.npz")
+    with zipfile.ZipFile(path) as z:
+        assert all(n.endswith(".npy") for n in z.namelist())
+    again, again_info = read_stage(path)
+    for a, b in ((again.state.pos, sim.state.pos), (again.state.force, sim.state.force),
+                 (again.state.contacts.shear, sim.state.contacts.shear), (again.chute.radius, sim.chute.radius)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert again.time_s == sim.time_s and again_info == info

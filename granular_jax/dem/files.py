@@ -1,11 +1,17 @@
-"""Files of the particle model: packings and checkpoints (.npz, written atomically), snapshots
-(extended XYZ) and ``profiles.csv`` (the tables ``timeseries.csv`` and ``result.json`` are
-written by :mod:`granular_jax.tables`).
+"""Files of the particle model: packings, checkpoints and records (.npz, written atomically,
+read with ``allow_pickle=False``), snapshots (extended XYZ) and ``profiles.csv`` (the tables
+``timeseries.csv`` and ``result.json`` are written by :mod:`granular_jax.tables`).
 
 A packing/checkpoint .npz holds, in internal units (length d, time sqrt(d/g), mass rho d^3;
 the SI values of d, g, rho are in ``meta``): pos (N, 2), vel (N, 2), omega (N,),
 diameter (N,), force, torque, the contact history (idx, shear, bi, bk, bshear) and the
 table capacities, plus ``meta`` (JSON: kind, all parameters, package version).
+
+A record .npz (:func:`save_record`, :func:`load_record`; the campaign stages of
+:mod:`granular_jax.dem.stages`) holds a tree of dicts, lists, numbers, strings, arrays and the
+package's modules (a whole (batched) :class:`~granular_jax.dem.sim.Sim` by
+:func:`sim_record`): its structure as JSON in ``meta["record"]``, its arrays as entries
+``r<k>`` of the npz.
 """
 
 from __future__ import annotations
@@ -14,23 +20,22 @@ import dataclasses
 import json
 import os
 
+import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .. import __version__
 from ..io import atomic_write, write_csv
 from ..params import Contact, Material
 from ..protocol import START_THETA0_DEG, Protocol
 from .measure import ProfileSums
 from .neighbors import History, capacities
-from .runs import MAX_BLOCK_STEPS, Sim, new_sim
+from .open_chute import OpenEnd
+from .sim import MAX_BLOCK_STEPS, Sim, new_sim
 from .system import Chute, Law, Units
 
 FORMAT = "granular_jax.dem/1"
-
-
-def _version() -> str:
-    from .. import __version__
-    return __version__
 
 
 def save_state(path: str, sim: Sim, meta: dict, kind: str = "packing", extra: dict | None = None) -> None:
@@ -41,7 +46,7 @@ def save_state(path: str, sim: Sim, meta: dict, kind: str = "packing", extra: di
         raise ValueError("save_state takes a single system; save batch members one by one")
     st, c = sim.state, sim.state.contacts
     k, p, cc, w = capacities(c)
-    meta = dict(meta, format=FORMAT, kind=kind, version=_version(), n_base=sim.chute.n_base, lx=sim.chute.lx,
+    meta = dict(meta, format=FORMAT, kind=kind, version=__version__, n_base=sim.chute.n_base, lx=sim.chute.lx,
                 lz=sim.chute.lz, capacities=[k, p, cc, w], block_steps=sim.block_steps, skin=sim.skin,
                 max_block_steps=sim.max_block_steps,
                 blocks_per_chunk=sim.blocks_per_chunk, chunk=sim.chunk)
@@ -138,7 +143,6 @@ def load_sim(path: str, *, dtype=jnp.float64, protocol=None, stiffness_scale=Non
     if exact:
         sim.chunk = int(meta.get("chunk", 0))
     if "open_end" in meta:
-        from .open_chute import OpenEnd
         sim.open_end = OpenEnd.from_meta(meta["open_end"])
     return sim, meta, a
 
@@ -146,7 +150,7 @@ def load_sim(path: str, *, dtype=jnp.float64, protocol=None, stiffness_scale=Non
 def load_checkpoint(path: str, *, dtype=jnp.float64):
     """A run's checkpoint (:func:`save_state` with ``kind="checkpoint"``, the series as
     ``extra``, ``meta["run_stage"]``), restored bit for bit. Returns (sim, meta, resume)
-    with resume = dict(stage, series, sums) for :func:`granular_jax.dem.runs.run_protocol`."""
+    with resume = dict(stage, series, sums) for :func:`granular_jax.dem.protocol_run.run_protocol`."""
     sim, meta, arrays = load_sim(path, dtype=dtype, exact=True)
     if "run_stage" not in meta:
         raise ValueError(f"resume: {path!r} is not a checkpoint of a run (no run stage)")
@@ -200,3 +204,99 @@ def write_profiles(path: str, pr: dict, units: Units) -> None:
     out["I"] = pr["I"]
     out["mu"] = pr["mu"]
     write_csv(path, out)
+
+
+# ------------------------------------------------------------------ records
+
+
+_MODULES = {c.__name__: c for c in (Chute, Law, Protocol, Units, History, ProfileSums)}
+
+
+def _encode(obj, arrays: dict):
+    """The JSON description of ``obj``; its arrays go into ``arrays`` (``r<k>``)."""
+    if obj is None or isinstance(obj, (bool, int, float, str)):
+        return {"value": obj}
+    if isinstance(obj, dict):
+        return {"dict": [[k, _encode(v, arrays)] for k, v in obj.items()]}
+    if isinstance(obj, (list, tuple)):
+        return {"list" if isinstance(obj, list) else "tuple": [_encode(v, arrays) for v in obj]}
+    if isinstance(obj, OpenEnd):
+        return {"open_end": obj.to_meta()}
+    if isinstance(obj, eqx.Module) and _MODULES.get(type(obj).__name__) is type(obj):
+        return {"module": type(obj).__name__,
+                "fields": {f.name: _encode(getattr(obj, f.name), arrays) for f in dataclasses.fields(obj)}}
+    if isinstance(obj, (np.ndarray, np.generic, jax.Array)):
+        key = f"r{len(arrays)}"
+        arrays[key] = np.asarray(jax.device_get(obj))
+        return {"array": key}
+    raise TypeError(f"record: cannot store a {type(obj).__name__}")
+
+
+def _decode(d: dict, arrays: dict):
+    if "value" in d:
+        return d["value"]
+    if "dict" in d:
+        return {k: _decode(v, arrays) for k, v in d["dict"]}
+    if "list" in d:
+        return [_decode(v, arrays) for v in d["list"]]
+    if "tuple" in d:
+        return tuple(_decode(v, arrays) for v in d["tuple"])
+    if "open_end" in d:
+        return OpenEnd.from_meta(d["open_end"])
+    if "module" in d:
+        fields = {k: _decode(v, arrays) for k, v in d["fields"].items()}
+        fields = {k: jnp.asarray(v) if isinstance(v, np.ndarray) else v for k, v in fields.items()}
+        return _MODULES[d["module"]](**fields)
+    a = arrays[d["array"]]
+    return a[()] if a.ndim == 0 else a
+
+
+def save_record(path: str, record, meta: dict, kind: str = "record") -> None:
+    """Write ``record`` (see the module docstring) atomically to ``path`` (.npz), ``meta`` beside it."""
+    arrays = {}
+    desc = _encode(record, arrays)
+    arrays["meta"] = np.array(json.dumps(dict(meta, format=FORMAT, kind=kind, version=__version__, record=desc)))
+
+    def w(tmp):
+        with open(tmp, "wb") as f:
+            np.savez(f, **arrays)
+    atomic_write(path, w)
+
+
+def load_record(path: str):
+    """(record, meta) of a file of :func:`save_record`; ValueError with one line otherwise."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+        meta = json.loads(str(arrays.pop("meta")))
+    except Exception:
+        raise ValueError(f"record: {path!r} is not a granular_jax DEM record (.npz with meta)") from None
+    if meta.get("format") != FORMAT or "record" not in meta:
+        raise ValueError(f"record: {path!r} is not a granular_jax DEM record (format {meta.get('format')!r})")
+    return _decode(meta.pop("record"), arrays), meta
+
+
+def sim_record(sim: Sim) -> dict:
+    """The record of a (batched) Sim: arrays, modules and the contact history, everything
+    :func:`sim_from_record` needs to restore it bit for bit (not its series)."""
+    st, c = sim.state, sim.state.contacts
+    get = jax.device_get
+    return dict(pos=get(st.pos), vel=get(st.vel), omega=get(st.omega), force=get(st.force),
+                torque=get(st.torque), n_sliding=get(st.n_sliding), step=int(np.asarray(st.step).reshape(-1)[0]),
+                chute=get(sim.chute), law=get(sim.law), protocol=get(sim.protocol), units=sim.units,
+                history=get(History(c.nbrs.idx, c.shear, c.bi, c.bk, c.bshear)),
+                capacities=list(capacities(c)), skin=sim.skin, block_steps=sim.block_steps,
+                blocks_per_chunk=sim.blocks_per_chunk, max_block_steps=sim.max_block_steps,
+                schedule=sim.schedule, open_end=sim.open_end)
+
+
+def sim_from_record(d: dict) -> Sim:
+    """The Sim of :func:`sim_record`, bit for bit (forces, step counter and capacities included)."""
+    j = lambda x: jax.tree_util.tree_map(jnp.asarray, x)  # noqa: E731
+    sim = new_sim(jnp.asarray(d["pos"]), jnp.asarray(d["vel"]), jnp.asarray(d["omega"]), j(d["chute"]),
+                  j(d["law"]), j(d["protocol"]), d["units"], skin=d["skin"], block_steps=d["block_steps"],
+                  blocks_per_chunk=d["blocks_per_chunk"], schedule=d["schedule"], history=j(d["history"]),
+                  step=d["step"], max_block_steps=d["max_block_steps"], min_capacity=tuple(d["capacities"]),
+                  exact_capacity=True, force=d["force"], torque=d["torque"], n_sliding=d["n_sliding"])
+    sim.open_end = d.get("open_end")
+    return sim
