@@ -28,6 +28,7 @@ PACKAGE = "granular_jax"
 # files of a study folder that travel with its page (figures and small tables / scripts)
 STUDY_ASSETS = {".png", ".svg", ".jpg", ".jpeg", ".gif", ".csv", ".txt", ".json", ".py", ".sh"}
 STUDY_ASSET_MAX_BYTES = 2_000_000
+GENERATED_PREFIXES = ("api/", "studies/", "notebooks/")
 SKIP_DIRS = {"state", "__pycache__", ".ipynb_checkpoints"}
 
 _LINK = re.compile(r"(!?)\[([^\]]*)\]\(([^)\s]+)(\s+\"[^\"]*\")?\)")
@@ -126,11 +127,15 @@ def on_files(files: Files, config) -> Files:
 
 
 def on_page_markdown(markdown: str, page, config, files: Files) -> str:
-    """On a study page, turn links to targets that are not on the site into plain text."""
+    """Turn links to targets that are not on the site into plain text: every relative link of a
+    study page (its README is written for the repository), and on the other pages the links into
+    the generated sections (api/, studies/, notebooks/), whose pages come and go with the
+    repository's modules, study folders and notebooks."""
     src = page.file.src_uri
-    if not src.startswith("studies/"):
-        return markdown
+    if not src.endswith(".md"):
+        return markdown  # notebooks: mkdocs-jupyter renders them
     here = posixpath.dirname(src)
+    only = None if src.startswith("studies/") else GENERATED_PREFIXES
     on_site = {f.src_uri for f in files}
     in_fence = False
     out = []
@@ -138,12 +143,12 @@ def on_page_markdown(markdown: str, page, config, files: Files) -> str:
         if line.lstrip().startswith(("```", "~~~")):
             in_fence = not in_fence
         if not in_fence:
-            line = _LINK.sub(lambda m: _fix_link(m, here, on_site), line)
+            line = _LINK.sub(lambda m: _fix_link(m, here, on_site, only), line)
         out.append(line)
     return "".join(out)
 
 
-def _fix_link(m: re.Match, here: str, on_site: set[str]) -> str:
+def _fix_link(m: re.Match, here: str, on_site: set[str], only) -> str:
     bang, text, target, _title_part = m.groups()
     if re.match(r"^[a-z][a-z0-9+.-]*:", target) or target.startswith(("#", "/")):
         return m.group(0)
@@ -151,6 +156,10 @@ def _fix_link(m: re.Match, here: str, on_site: set[str]) -> str:
     resolved = posixpath.normpath(posixpath.join(here, path)) if path else ""
     if not path or resolved in on_site or (resolved + "/README.md") in on_site:
         return m.group(0)
+    if only is not None and not resolved.startswith(only):
+        return m.group(0)  # a hand-written page's own link: let mkdocs judge it
+    if only is not None:
+        return text  # a generated page that is gone: keep the words
     # not on the site: keep the words, name the repository path
     repo_path = resolved if not resolved.startswith("..") else path
     if bang:
