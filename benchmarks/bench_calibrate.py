@@ -23,6 +23,7 @@ jax.config.update("jax_enable_x64", True)
 
 from granular_jax import Material, Protocol, Rheology, steady_surface_velocity  # noqa: E402
 from granular_jax import calibrate as C  # noqa: E402
+from granular_jax import fitting as F  # noqa: E402
 from granular_jax.continuum import SolverOptions, surface_velocity  # noqa: E402
 
 TRUE = dict(mu_s=0.274, beta=0.93)
@@ -40,14 +41,9 @@ def report(prefix, r, t):
 
 
 def nonlocal_main(quick: bool):
-    """The NGF lines; the transient cases are tests/test_calibrate.py's slow ones."""
-    import os
-    import sys
-
-    sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests"))
-    import test_calibrate as T
-
+    """The NGF lines (data: :mod:`granular_jax.synthetic`); the transient cases are tests/test_calibrate.py's."""
     from granular_jax.rheology import Nonlocal
+    from granular_jax.synthetic import nonlocal_steady_flows, nonlocal_transient_series
 
     true = dict(mu_s=0.274, beta=0.93, A=0.48)
     opt32, ngf = SolverOptions(n_cells=32), Nonlocal(g_min=0.0)
@@ -59,7 +55,7 @@ def nonlocal_main(quick: bool):
             print(f"{prefix}_{k}: {r.values[k]:.6f} +- {r.stderr[k]:.3g} (rel error {r.values[k] / true[k] - 1:+.2e})")
 
     t = time.perf_counter()
-    data = T._ngf_steady_data()
+    data = nonlocal_steady_flows()
     print(f"nonlocal_steady_data_s: {time.perf_counter() - t:.2f} ({data['h_m'].size} flows, n_cells 32)")
     t = time.perf_counter()
     r = C.calibrate(steady=data, model="nonlocal", x0=dict(A=0.3), options=opt32, nonlocal_rheology=ngf)
@@ -94,12 +90,12 @@ def nonlocal_main(quick: bool):
     print(f"nonlocal_steady_trials_s: {time.perf_counter() - t:.1f}")
 
     opt16 = SolverOptions(n_cells=16)
-    series = T._ngf_transient_series(opt=opt16)
+    series = nonlocal_transient_series(options=opt16)
     print("nonlocal_transient_series: start 10 d + stop 12 d at 10 deg/s, 64 times each, n_cells 16")
     t = time.perf_counter()
     r = C.calibrate(transient=series, model="nonlocal", x0=dict(mu_s=0.3, beta=0.8, A=0.3), options=opt16)
     rep("nonlocal_transient_noiseless", r, time.perf_counter() - t)
-    noisy = T._ngf_transient_series(0.05, seed=2, opt=opt16)
+    noisy = nonlocal_transient_series(0.05, seed=2, options=opt16)
     t = time.perf_counter()
     rn = C.calibrate(transient=noisy, model="nonlocal", x0=dict(mu_s=0.3, beta=0.8, A=0.3), options=opt16)
     rep("nonlocal_transient_noise5pct", rn, time.perf_counter() - t)
@@ -108,16 +104,16 @@ def nonlocal_main(quick: bool):
           f"(local fit mu_s {rl.mu_s:.4f}, beta {rl.beta:.4f})")
 
     opt = SolverOptions(n_cells=16, rtol=1e-7, atol=1e-9, max_steps=65536)  # the slow gradient test's case
-    terms = [C.transient_term(T._ngf_transient_series(0.05, seed=4, opt=opt16), Material(), opt, max_points=16,
+    terms = [C.transient_term(nonlocal_transient_series(0.05, seed=4, options=opt16), Material(), opt, max_points=16,
                               ngf=Nonlocal())]
     p, names = dict(mu_s=0.28, beta=0.9, A=0.45), ("mu_s", "beta", "A")
     t = time.perf_counter()
-    _, grad, _, _ = C.evaluate(terms, p, fit=names)
+    _, grad, _, _ = F.evaluate(terms, p, fit=names)
     fd = []
     for k in names:
         eps = 1e-4 * p[k]
-        fd.append((C.evaluate(terms, dict(p, **{k: p[k] + eps}), fit=names)[0]
-                   - C.evaluate(terms, dict(p, **{k: p[k] - eps}), fit=names)[0]) / (2 * eps))
+        fd.append((F.evaluate(terms, dict(p, **{k: p[k] + eps}), fit=names)[0]
+                   - F.evaluate(terms, dict(p, **{k: p[k] - eps}), fit=names)[0]) / (2 * eps))
     print("nonlocal_transient_grad_mu_s_beta_A: " + " ".join(f"{g:.6g}" for g in grad)
           + " (finite differences " + " ".join(f"{g:.6g}" for g in fd) + ")")
     print(f"nonlocal_transient_grad_s: {time.perf_counter() - t:.1f}")

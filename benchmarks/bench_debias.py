@@ -8,19 +8,16 @@ and with 0.2 deg noise. Times include compilation (a fresh process, as the CLI r
 """
 
 import argparse
-import os
-import sys
 import time
 
 import jax
 import numpy as np
 
 jax.config.update("jax_enable_x64", True)
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tests"))
 
 from granular_jax.continuum import SolverOptions  # noqa: E402
 from granular_jax.debias import debias  # noqa: E402
-from test_debias import synthetic  # noqa: E402
+from granular_jax.synthetic import model_angles  # noqa: E402
 
 TRUE = dict(mu_s=0.3, beta=0.8)
 
@@ -31,7 +28,7 @@ def main():
     a = ap.parse_args()
     opt = SolverOptions(n_cells=32 if a.quick else 64)
     hs = (10.0, 40.0, 120.0) if a.quick else (10.0, 20.0, 40.0, 80.0, 120.0)
-    data = synthetic(hs=hs, options=opt)
+    data = model_angles(hs=hs, options=opt)
     n = len(data["theta_deg"])
     print(f"measurements: {n} (n_cells {opt.n_cells})")
     for name, d in (("noiseless", data),

@@ -125,16 +125,20 @@ def gradient():
 
 
 def notebook():
-    """notebooks/05_erosion.ipynb at its small size (the case of tests/test_notebook_05.py)."""
+    """notebooks/05_erosion.ipynb executed at its small size (GRANULAR_JAX_SMALL=1, the case of
+    tests/test_notebook_05.py)."""
+    import os
     import pathlib
-    import sys
     import tempfile
 
-    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "tests"))
-    from test_notebook_05 import run_notebook
+    import nbformat  # the test extra
+    from nbclient import NotebookClient
 
+    os.environ["GRANULAR_JAX_SMALL"] = "1"
+    nb = nbformat.read(pathlib.Path(__file__).resolve().parents[1] / "notebooks" / "05_erosion.ipynb", as_version=4)
     with tempfile.TemporaryDirectory() as tmp:
-        text = run_notebook(tmp)
+        NotebookClient(nb, timeout=900, kernel_name="python3", resources={"metadata": {"path": tmp}}).execute()
+    text = "".join(o.get("text", "") for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", []))
     print(f"notebook_ok: {'thresholds alone' in text}")
 
 

@@ -8,6 +8,7 @@ from granular_jax import Material, Protocol, Rheology, steady_surface_velocity
 from granular_jax import calibrate as C
 from granular_jax import fitting as F
 from granular_jax.continuum import SolverOptions, surface_velocity
+from granular_jax.synthetic import NGF_TRUE, nonlocal_steady_flows, nonlocal_steady_u, nonlocal_transient_series
 
 TRUE = dict(mu_s=0.274, beta=0.93)
 D = 0.75e-3
@@ -141,35 +142,6 @@ def test_transient_gradient_matches_finite_differences():
 
 # ----------------------------------------------------------------------------- the nonlocal (NGF) model (issue 13)
 
-NGF_TRUE = dict(mu_s=0.274, beta=0.93, A=0.48)
-
-
-def _ngf_u(params, angle_deg, h_m, n_cells=32):
-    """Steady NGF u_top [m/s] (the steady loss's model, jitted once per shape): d = 0.75 mm, phi = 0.52,
-    t0 = 1e-3 s, g_min = 0 (a layer below h_stop is then exactly at rest)."""
-    from granular_jax.rheology import Nonlocal
-
-    m = np.size(h_m)
-    one = lambda x: np.full(m, x)  # noqa: E731
-    return np.asarray(_NGF_U(params, np.deg2rad(angle_deg), np.asarray(h_m, float), one(D), one(0.52), one(9.81),
-                             Nonlocal(g_min=0.0), n_cells))
-
-
-def _jit_ngf_u():
-    import jax
-
-    return jax.jit(C.nonlocal_steady_model, static_argnums=(6, 7))
-
-
-_NGF_U = _jit_ngf_u()
-
-
-def _ngf_steady_data():
-    """Steady u_top of thin layers (8-40 d, 21-26 deg: h / h_stop = 2.5-35) from the NGF model itself."""
-    ang = np.repeat(np.arange(21.0, 27.0), 4)
-    h = np.tile([8.0, 12.0, 20.0, 40.0], 6) * D
-    return dict(angle_deg=ang, h_m=h, u_top_m_s=_ngf_u(NGF_TRUE, ang, h), d_m=D, phi=0.52)
-
 
 def test_nonlocal_steady_model_against_closed_forms():
     """Independent checks of the steady NGF loss's model: A = 0 is eq 6 (to the 32-cell grid's
@@ -179,9 +151,9 @@ def test_nonlocal_steady_model_against_closed_forms():
 
     ang, h = np.array([21.0, 24.0, 26.0]), np.array([8.0, 20.0, 40.0]) * D
     u6 = np.asarray(steady_surface_velocity(np.deg2rad(ang), h, Rheology(), Material()))
-    np.testing.assert_allclose(_ngf_u(dict(NGF_TRUE, A=0.0), ang, h), u6, rtol=2e-3)
+    np.testing.assert_allclose(nonlocal_steady_u(dict(NGF_TRUE, A=0.0), ang, h), u6, rtol=2e-3)
     hs = float(h_stop(21.0)) / D  # 2.27 d
-    u = _ngf_u(NGF_TRUE, np.full(3, 21.0), np.array([0.9 * hs, 1.2 * hs, 8.0]) * D)
+    u = nonlocal_steady_u(NGF_TRUE, np.full(3, 21.0), np.array([0.9 * hs, 1.2 * hs, 8.0]) * D)
     assert u[0] == 0.0 and u[1] > 1e-3
     assert 0.6 < u[2] / u6[0] < 0.7
 
@@ -196,7 +168,7 @@ def test_nonlocal_steady_recovers_A_and_bic_says_whether_it_is_needed():
     from granular_jax.rheology import Nonlocal
 
     opt, ngf = SolverOptions(n_cells=32), Nonlocal(g_min=0.0)
-    data = _ngf_steady_data()
+    data = nonlocal_steady_flows()
     r = C.calibrate(steady=data, model="nonlocal", x0=dict(A=0.3), options=opt, nonlocal_rheology=ngf)
     assert r.converged and r.names == ("mu_s", "beta", "A") and r.model == "nonlocal"
     for k, v in NGF_TRUE.items():
@@ -215,7 +187,8 @@ def test_nonlocal_steady_recovers_A_and_bic_says_whether_it_is_needed():
     sigma = np.abs(noisy["u_top_m_s"])  # the steady loss's default sigma (relative residuals)
     for i, k in enumerate(("mu_s", "beta", "A")):
         eps = 1e-6 * rn.values[k]
-        up, um = (_ngf_u(dict(rn.values, **{k: rn.values[k] + s}), data["angle_deg"], data["h_m"]) for s in (eps, -eps))
+        up, um = (nonlocal_steady_u(dict(rn.values, **{k: rn.values[k] + s}), data["angle_deg"], data["h_m"])
+                  for s in (eps, -eps))
         np.testing.assert_allclose(rn.jacobian[:, i], (up - um) / (2 * eps) / sigma, rtol=1e-5, atol=1e-6)
     u6 = np.asarray(steady_surface_velocity(np.deg2rad(data["angle_deg"]), data["h_m"], Rheology(), Material()))
     loc = dict(data, u_top_m_s=u6 * (1 + 0.02 * rng.normal(size=u6.size)))
@@ -248,33 +221,18 @@ def test_nonlocal_bad_input():
         C.calibrate(steady=st, model="nonlocal", x0=dict(A=0.0))
 
 
-def _ngf_transient_series(noise=0.0, seed=0, opt=None):
-    """u_top(t) of a start ramp (h = 10 d) and a stop ramp (12 d) at 10 deg/s from the NGF model."""
-    from granular_jax.rheology import Nonlocal
-
-    rng = np.random.default_rng(seed)
-    out = []
-    for prot, h, t_end in (("start", 10.0, 1.5), ("stop", 12.0, 1.2)):
-        ts = np.linspace(0.0, t_end, 65)[1:]
-        u = np.asarray(surface_velocity(ts, h * D, Protocol.make(prot, 10.0), Nonlocal(), Material(), opt))
-        sig = 0.05 * np.max(np.abs(u))
-        out.append(dict(t_s=ts, u_top_m_s=u + noise * np.max(np.abs(u)) * rng.normal(size=u.size), h_m=h * D,
-                        protocol=prot, rate_deg_s=10.0, sigma_m_s=sig))
-    return out
-
-
 @pytest.mark.slow
 def test_nonlocal_transient_recovers_A():
     """The transient NGF loss (benchmarks/bench_calibrate.py --nonlocal runs the same): noiseless
     series recovered to 1e-6 from (0.3, 0.8, 0.3) (measured 3e-10, 2e-9, 1e-8); 5 % noise within 2.5
     standard errors, BIC prefers NGF over mu(I) fitted to the same series."""
     opt = SolverOptions(n_cells=16)
-    r = C.calibrate(transient=_ngf_transient_series(opt=opt), model="nonlocal", x0=dict(mu_s=0.3, beta=0.8, A=0.3),
-                    options=opt)
+    r = C.calibrate(transient=nonlocal_transient_series(options=opt), model="nonlocal",
+                    x0=dict(mu_s=0.3, beta=0.8, A=0.3), options=opt)
     assert r.converged
     for k, v in NGF_TRUE.items():
         assert abs(r.values[k] / v - 1) < 1e-6, (k, r.values[k])
-    noisy = _ngf_transient_series(0.05, seed=2, opt=opt)
+    noisy = nonlocal_transient_series(0.05, seed=2, options=opt)
     rn = C.calibrate(transient=noisy, model="nonlocal", x0=dict(mu_s=0.3, beta=0.8, A=0.3), options=opt)
     rl = C.calibrate(transient=noisy, model="local", x0=dict(mu_s=0.3, beta=0.8), options=opt)
     for k, v in NGF_TRUE.items():
@@ -287,8 +245,8 @@ def test_nonlocal_transient_gradient_matches_finite_differences():
     from granular_jax.rheology import Nonlocal
 
     opt = SolverOptions(n_cells=16, rtol=1e-7, atol=1e-9, max_steps=65536)
-    terms = [C.transient_term(_ngf_transient_series(0.05, seed=4, opt=SolverOptions(n_cells=16)), Material(), opt,
-                              max_points=16, ngf=Nonlocal())]
+    series = nonlocal_transient_series(0.05, seed=4, options=SolverOptions(n_cells=16))
+    terms = [C.transient_term(series, Material(), opt, max_points=16, ngf=Nonlocal())]
     p = dict(mu_s=0.28, beta=0.9, A=0.45)
     names = ("mu_s", "beta", "A")
     _, grad, _, _ = F.evaluate(terms, p, fit=names)

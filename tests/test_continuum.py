@@ -10,6 +10,7 @@ from scipy.optimize import brentq
 from granular_jax import Material, Protocol, Rheology, steady_surface_velocity, theta_start_qs
 from granular_jax.continuum import SolverOptions, history, implicit_step, relax, steady_state, threshold_angle
 from granular_jax.continuum.model import ChuteArgs, static_stress
+from granular_jax.continuum.numpy_reference import threshold_angle_numpy
 from granular_jax.sweep import sweep
 
 D = Material().d
@@ -169,13 +170,7 @@ def test_unreachable_threshold_is_reported_not_invented():
 
 
 def test_default_settings_agree_with_an_independent_numpy_solver():
-    """benchmarks/numpy_reference.py: separate NumPy code, fixed 0.002-deg steps."""
-    import os
-    import sys
-
-    sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "benchmarks"))
-    from numpy_reference import threshold_angle_numpy
-
+    """granular_jax.continuum.numpy_reference: separate NumPy code, fixed 0.002-deg steps."""
     cases = [("start", 1.0, 30.0), ("stop", 1.0, 30.0), ("stop", 10.0, 60.0)]
     solve = jax.jit(threshold_angle)
     for prot, rate, h in cases:

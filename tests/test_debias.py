@@ -5,12 +5,12 @@ differences, warnings for unconstrained data, input errors."""
 import numpy as np
 import pytest
 
-from granular_jax import Material, Protocol
+from granular_jax import Material
 from granular_jax import fitting as F
 from granular_jax.continuum import SolverOptions
 from granular_jax.debias import angle_term, debias
 from granular_jax.tables import validate_angles
-from granular_jax.sweep import solve_batch
+from granular_jax.synthetic import model_angles
 
 # the tests share the module fixture data: under xdist one worker builds it (pyproject's --dist loadgroup)
 pytestmark = pytest.mark.xdist_group("debias")
@@ -19,26 +19,9 @@ OPT = SolverOptions(n_cells=32)
 MAT = Material()
 
 
-def synthetic(hs=(10.0, 40.0, 120.0), rates=(1.0, 10.0), protocols=("start", "stop"), mu_s=0.3, beta=0.8,
-              options=OPT):
-    """Measurements made by the package's own continuum model (u_t = 0.1 m/s, arrest)."""
-    rows = [(p, r, h) for p in protocols for r in rates for h in hs]
-    cols = {k: [] for k in ("h", "theta0", "theta_dot", "u_threshold", "is_stop", "mu_s", "beta")}
-    for prot, rate, h in rows:
-        p = Protocol.make(prot, rate, 0.1 if prot == "start" else 0.0)
-        for k, v in (("h", h * MAT.d), ("theta0", p.theta0), ("theta_dot", p.theta_dot),
-                     ("u_threshold", p.u_threshold), ("is_stop", p.is_stop), ("mu_s", mu_s), ("beta", beta)):
-            cols[k].append(float(v))
-    th = solve_batch({k: np.asarray(v) for k, v in cols.items()}, MAT, options, progress=False)["theta_deg"]
-    assert np.all(np.isfinite(th))
-    return dict(h_over_d=np.array([r[2] for r in rows]), d_m=np.full(len(rows), MAT.d),
-                rate_deg_s=np.array([r[1] for r in rows]), protocol=np.array([r[0] for r in rows], dtype=object),
-                theta_deg=th, u_t_m_s=np.array([0.1 if r[0] == "start" else np.nan for r in rows]))
-
-
 @pytest.fixture(scope="module")
 def data():
-    return synthetic()
+    return model_angles()
 
 
 def test_noiseless_recovery_within_one_percent(data):
@@ -70,7 +53,7 @@ def test_noisy_recovery_within_two_stderr(data):
 def test_gradient_matches_finite_differences():
     # tight tolerances (FD through adaptive steps is noisy); a stop solve then needs ~6000 steps
     opt = SolverOptions(n_cells=16, rtol=1e-6, atol=1e-8)
-    m = validate_angles(synthetic(hs=(20.0, 60.0), rates=(10.0,), options=opt))
+    m = validate_angles(model_angles(hs=(20.0, 60.0), rates=(10.0,), options=opt))
     m["theta_deg"] = m["theta_deg"] + np.array([0.3, -0.2, 0.1, -0.4])
     terms = [angle_term(m, MAT, opt)]
     p = dict(mu_s=0.31, beta=0.75)
@@ -108,7 +91,7 @@ def test_bad_input(change, message):
 @pytest.mark.out_of_ci
 def test_unconstrained_data_warns():
     """One thickness, one rate, start only: mu_s and beta cannot both be inferred."""
-    d = synthetic(hs=(40.0,), rates=(1.0,), protocols=("start",))
+    d = model_angles(hs=(40.0,), rates=(1.0,), protocols=("start",))
     d = {k: np.concatenate([v, v]) for k, v in d.items()}
     d["theta_deg"] = d["theta_deg"] + np.array([0.1, -0.1])
     res = debias(d, options=OPT, max_iter=3)

@@ -41,9 +41,10 @@ class ChuteGeometry(eqx.Module):
     length_m: L, from the closed upper end to the open lower end [m]; camera_m: the camera
     window's centre x_c, measured from the upper end [m]; window_m: its width w [m] (the
     velocity is averaged over [x_c - w/2, x_c + w/2], h_stop too); n_cells: N; outlet: one of
-    :data:`~granular_jax.continuum.saint_venant.OUTLETS` (free outflow or a lip). Defaults: L = 1 m and x_c = 0.5 m (the issue's command; the paper
-    gives no length), w = 0.1 m (our choice: a camera field of a few cm to a decimetre),
-    N = 200 (dx = 5 mm = 6.7 d: h_stop converged to < 1 %, see tests).
+    :data:`~granular_jax.continuum.saint_venant.OUTLETS` (free outflow or a lip). Defaults:
+    L = 1 m and x_c = 0.5 m (the issue's command; the paper gives no length), w = 0.1 m (our
+    choice: a camera field of a few cm to a decimetre), N = 200 (dx = 5 mm = 6.7 d: h_stop
+    converged to < 1 %, see tests).
     """
 
     length_m: float = eqx.field(static=True, default=1.0)
@@ -158,8 +159,8 @@ def _solve(args, y0, t0, t1, geometry, options, saveat, cond_fn=None):
     event = None if cond_fn is None else dfx.Event(cond_fn, root_finder=finder, direction=True)
     dtmax = _dtmax(args, options)
     return dfx.diffeqsolve(
-        dfx.ODETerm(vector_field(geometry.outlet)), OpenChuteEuler(outlet=geometry.outlet), t0=t0, t1=t1, dt0=0.5 * dtmax,
-        y0=y0, args=args, saveat=saveat,
+        dfx.ODETerm(vector_field(geometry.outlet)), OpenChuteEuler(outlet=geometry.outlet), t0=t0, t1=t1,
+        dt0=0.5 * dtmax, y0=y0, args=args, saveat=saveat,
         stepsize_controller=dfx.PIDController(rtol=options.rtol, atol=options.atol, dtmax=dtmax),
         event=event, max_steps=options.max_steps, adjoint=dfx.RecursiveCheckpointAdjoint(), throw=False)
 

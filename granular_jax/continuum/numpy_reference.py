@@ -1,20 +1,25 @@
-"""An independent implicit NumPy solver of the same continuum model, for checks and timing.
+"""An independent implicit NumPy solver of the same continuum model (eqs 1-5), for checks and timing.
 
-Written separately from granular_jax.continuum (plain NumPy/SciPy, fixed angle steps,
-detection between steps): backward Euler with the exact yield law, solved per step by
-semismooth Newton on the face stresses with a banded (tridiagonal) solve. Dimensionless
-units as in granular_jax.continuum.model (d, sqrt(d/g), rho g d).
+Written separately from the diffrax solver of :mod:`granular_jax.continuum.ramps` (plain
+NumPy/SciPy, fixed angle steps, detection between steps): backward Euler with the exact yield
+law, solved per step by semismooth Newton on the face stresses with a banded (tridiagonal)
+solve. Dimensionless units as in :mod:`granular_jax.continuum.model` (d, sqrt(d/g), rho g d).
+Needs SciPy (the ``test`` extra).
 """
 
 from __future__ import annotations
 
 import numpy as np
-from scipy.linalg import solve_banded
 
 
 def threshold_angle_numpy(h_over_d, protocol, rate_deg_s, u_threshold_m_s=0.1, mu_s=0.274, beta=0.93, phi=0.52,
                           d=0.75e-3, g=9.81, n=64, dtheta_deg=0.002, theta_limit_deg=80.0):
-    """theta_start / theta_stop [deg] by fixed steps of dtheta_deg in the inclination."""
+    """theta_start / theta_stop [deg] of a ``protocol`` ("start" from 8 deg, "stop" from steady flow at
+    24 deg) ramped at rate_deg_s [deg/s], by fixed steps of dtheta_deg in the inclination; h_over_d
+    (layer thickness / d), n cells; NaN if the threshold u_threshold_m_s [m/s] is not crossed by
+    theta_limit_deg."""
+    from scipy.linalg import solve_banded  # SciPy is an optional dependency (the test extra)
+
     H = float(h_over_d)
     dz = H / n
     m = np.full(n, phi * dz)
