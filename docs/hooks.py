@@ -69,6 +69,23 @@ def _title(md_path: Path, fallback: str) -> str:
     return fallback
 
 
+def _notebook_title(path: Path) -> str:
+    """The first markdown heading of a notebook (its file name if it has none)."""
+    import json
+
+    try:
+        cells = json.loads(path.read_text(encoding="utf-8"))["cells"]
+    except (OSError, ValueError, KeyError):
+        return path.stem
+    for cell in cells:
+        if cell.get("cell_type") == "markdown":
+            for line in "".join(cell.get("source", "")).splitlines():
+                if line.startswith("#"):
+                    return line.lstrip("#").strip().replace("$", "").replace("\\", "")
+            break
+    return path.stem
+
+
 def _api_uri(module: str) -> str:
     return f"api/{module}.md"
 
@@ -80,7 +97,7 @@ def on_config(config):
     if (ROOT / "studies" / "README.md").is_file():
         studies.append({"Overview": "studies/README.md"})
     studies += [{_title(p / "README.md", p.name): f"studies/{p.name}/README.md"} for p in study_folders()]
-    nbs = [{p.stem: f"notebooks/{p.name}"} for p in notebooks()]
+    nbs = [{_notebook_title(p): f"notebooks/{p.name}"} for p in notebooks()]
     fill = {"API reference": api, "Studies": studies, "Notebooks": nbs}
     for i, entry in enumerate(nav):
         if isinstance(entry, dict):
