@@ -51,6 +51,24 @@ def public_modules() -> list[str]:
     return names
 
 
+def module_summary(module: str) -> str:
+    """The first sentence of a module's docstring, read from its source (nothing imported)."""
+    import ast
+
+    path = ROOT.joinpath(*module.split("."))
+    path = path / "__init__.py" if path.is_dir() else path.with_suffix(".py")
+    try:
+        doc = ast.get_docstring(ast.parse(path.read_text(encoding="utf-8"))) or ""
+    except (OSError, SyntaxError, ValueError):
+        return ""
+    para = " ".join(doc.split("\n\n", 1)[0].split())
+    first = re.split(r"(?<=[.:;])\s(?=[A-Z`])", para, maxsplit=1)[0].rstrip(":;")
+    first = re.sub(r":[a-z]+:`~?([^`]+)`", r"`\1`", first).replace("``", "`")  # reST roles, literals
+    if len(first) > 200:
+        first = first[:197].rsplit(" ", 1)[0] + " ..."
+    return first.replace("|", "\\|")
+
+
 def study_folders() -> list[Path]:
     base = ROOT / "studies"
     if not base.is_dir():
@@ -113,7 +131,8 @@ def on_files(files: Files, config) -> Files:
     # API reference
     mods = public_modules()
     lines = ["# API reference", "", "Generated from the docstrings at build time, one page per public module.", ""]
-    lines += [f"- [`{m}`]({m}.md)" for m in mods]
+    lines += ["| module | what it holds |", "|---|---|"]
+    lines += [f"| [`{m}`]({m}.md) | {module_summary(m)} |" for m in mods]
     files.append(File.generated(config, "api/index.md", content="\n".join(lines) + "\n"))
     for m in mods:
         body = f"# `{m}`\n\n::: {m}\n"
