@@ -66,7 +66,7 @@ def module_summary(module: str) -> str:
     first = re.sub(r":[a-z]+:`~?([^`]+)`", r"`\1`", first).replace("``", "`")  # reST roles, literals
     if len(first) > 200:
         first = first[:197].rsplit(" ", 1)[0] + " ..."
-    return first.replace("|", "\\|")
+    return first.replace("|", "/")  # a table cell: no pipes (an escaped one shows in code spans)
 
 
 def study_folders() -> list[Path]:
