@@ -48,17 +48,32 @@ def public_modules() -> list[str]:
                 walk(path / info.name, name)
 
     walk(ROOT / PACKAGE, PACKAGE)
-    return names
+    return [n for n in names if _parses(n)]
+
+
+def _source(module: str) -> Path:
+    path = ROOT.joinpath(*module.split("."))
+    return path / "__init__.py" if path.is_dir() else path.with_suffix(".py")
+
+
+def _parses(module: str) -> bool:
+    """A module caught half-edited (a syntax error) gets no page rather than failing the build;
+    the test suite reports the error itself."""
+    import ast
+
+    try:
+        ast.parse(_source(module).read_text(encoding="utf-8"))
+    except (OSError, SyntaxError, ValueError):
+        return False
+    return True
 
 
 def module_summary(module: str) -> str:
     """The first sentence of a module's docstring, read from its source (nothing imported)."""
     import ast
 
-    path = ROOT.joinpath(*module.split("."))
-    path = path / "__init__.py" if path.is_dir() else path.with_suffix(".py")
     try:
-        doc = ast.get_docstring(ast.parse(path.read_text(encoding="utf-8"))) or ""
+        doc = ast.get_docstring(ast.parse(_source(module).read_text(encoding="utf-8"))) or ""
     except (OSError, SyntaxError, ValueError):
         return ""
     para = " ".join(doc.split("\n\n", 1)[0].split())
