@@ -17,6 +17,7 @@ hooks:
 
 exclude_docs: |
   hooks.py
+  griffe_rst.py
   __pycache__/
 
 markdown_extensions:
@@ -46,6 +47,8 @@ plugins:
         python:
           paths: [.]
           options:
+            extensions:
+              - docs/griffe_rst.py:RstRoles   # reST roles in docstrings -> code spans
             docstring_style: null
             show_source: false
             show_root_heading: false
