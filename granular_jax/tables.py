@@ -422,6 +422,40 @@ def write_timeseries(path: str, series: dict) -> None:
     _write(path, series, TIMESERIES)
 
 
+def read_transient_series(path: str, d_default: float = D_DEFAULT) -> dict:
+    """A DEM run's ``timeseries.csv`` and the ``result.json`` beside it (protocol, rate, h, d,
+    phi) as a series of :func:`granular_jax.calibrate.transient_term`: t_s [s], u_top_m_s [m/s],
+    h_m [m], protocol, rate_deg_s, theta0_deg, d_m [m] (``d_default`` where the run gives none)
+    and phi where the run gives one. The ramp's initial angle is the series' own:
+    theta0 = theta(t_0) -/+ rate t_0."""
+    series = read_timeseries(path)
+    res_path = os.path.join(os.path.dirname(path), "result.json")
+    if not os.path.isfile(res_path):
+        raise ValueError(f"timeseries: {res_path}: no result.json beside the series (protocol, rate, h)")
+    res = read_result(res_path)
+    par = res["parameters"]
+    prot = par.get("protocol")
+    if prot not in ("start", "stop"):
+        raise ValueError(f"{res_path}: parameters.protocol must be start or stop, got {prot!r}")
+    rate = par.get("rate_deg_s")
+    if not isinstance(rate, (int, float)) or isinstance(rate, bool) or not rate > 0:
+        raise ValueError(f"{res_path}: parameters.rate_deg_s must be > 0, got {rate!r}")
+    pm = res.get("packing_meta") or {}
+    h = pm.get("h", par.get("h_over_d"))
+    if not isinstance(h, (int, float)) or isinstance(h, bool) or not h > 0:
+        raise ValueError(f"{res_path}: no layer thickness h (packing_meta.h, in d)")
+    grains = pm.get("material") or {}
+    d = float(grains.get("d", d_default))
+    phi = grains.get("phi")
+    t, theta = series["t_s"], series["theta_deg"]
+    sign = 1.0 if prot == "start" else -1.0
+    s = dict(t_s=t, u_top_m_s=series["u_top_m_s"], h_m=float(h) * d, protocol=prot, rate_deg_s=float(rate),
+             theta0_deg=float(theta[0] - sign * rate * t[0]), d_m=d)
+    if isinstance(phi, (int, float)) and 0 < phi < 1:
+        s["phi"] = float(phi)
+    return s
+
+
 # -------------------------------------------------------------------------------- erosion.csv
 
 

@@ -11,13 +11,12 @@ from __future__ import annotations
 
 import sys
 
+from .. import __version__
 from . import calibrate, continuum, debias, dem, erosion
 from .common import EXIT_BLOWUP, EXIT_USAGE, Parser, compile_cache
 
 
 def build_parser() -> Parser:
-    from .. import __version__
-
     parser = Parser(prog="granular-jax", description=__doc__.split("\n\n")[0])
     parser.add_argument("--version", action="version", version=f"granular-jax {__version__}")
     sub = parser.add_subparsers(dest="command", parser_class=Parser)

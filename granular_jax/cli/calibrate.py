@@ -23,6 +23,7 @@ import os
 import time
 
 from .. import tables
+from ..rheology import Nonlocal
 from .common import add_material, check_n_cells, check_out, enable_x64, material, prepare_out
 
 
@@ -37,8 +38,6 @@ def register(subparsers) -> None:
     add_material(p, rheology=False, table_defaults=True)
     p.add_argument("--n-cells", type=int, default=32,
                    help="grid cells of the transient solves and of the steady NGF solves (default 32)")
-    from ..rheology import Nonlocal
-
     r = Nonlocal()
     p.add_argument("--rheology", choices=("local", "nonlocal", "both"), default="local",
                    help="mu(I), the nonlocal granular fluidity model (fits A too) or both, compared by AIC / BIC")
@@ -51,41 +50,11 @@ def register(subparsers) -> None:
     p.set_defaults(func=cmd_calibrate)
 
 
-def read_series(path: str, d_default: float = tables.D_DEFAULT) -> dict:
-    """A DEM run's ``timeseries.csv`` and the ``result.json`` beside it (protocol, rate, h, d,
-    phi) as a series of :func:`granular_jax.calibrate.transient_term`. The ramp's initial angle
-    is the series' own: theta0 = theta(t_0) -/+ rate t_0."""
-    series = tables.read_timeseries(path)
-    res_path = os.path.join(os.path.dirname(path), "result.json")
-    if not os.path.isfile(res_path):
-        raise ValueError(f"timeseries: {res_path}: no result.json beside the series (protocol, rate, h)")
-    res = tables.read_result(res_path)
-    par = res["parameters"]
-    prot = par.get("protocol")
-    if prot not in ("start", "stop"):
-        raise ValueError(f"{res_path}: parameters.protocol must be start or stop, got {prot!r}")
-    rate = par.get("rate_deg_s")
-    if not isinstance(rate, (int, float)) or isinstance(rate, bool) or not rate > 0:
-        raise ValueError(f"{res_path}: parameters.rate_deg_s must be > 0, got {rate!r}")
-    pm = res.get("packing_meta") or {}
-    h = pm.get("h", par.get("h_over_d"))
-    if not isinstance(h, (int, float)) or isinstance(h, bool) or not h > 0:
-        raise ValueError(f"{res_path}: no layer thickness h (packing_meta.h, in d)")
-    grains = pm.get("material") or {}
-    d = float(grains.get("d", d_default))
-    phi = grains.get("phi")
-    t, theta = series["t_s"], series["theta_deg"]
-    sign = 1.0 if prot == "start" else -1.0
-    s = dict(t_s=t, u_top_m_s=series["u_top_m_s"], h_m=float(h) * d, protocol=prot, rate_deg_s=float(rate),
-             theta0_deg=float(theta[0] - sign * rate * t[0]), d_m=d)
-    if isinstance(phi, (int, float)) and 0 < phi < 1:
-        s["phi"] = float(phi)
-    return s
-
-
 def cmd_calibrate(args) -> int:
-    from ..calibrate import LOSSES
-    from ..rheology import Nonlocal
+    # the solver stack (diffrax, optax, matplotlib) loads only for the command that runs: --help stays fast
+    from ..calibrate import LOSSES, calibrate
+    from ..continuum.ramps import SolverOptions
+    from ..plotting import calibration_figure
 
     losses = [s.strip() for s in str(args.loss).split(",") if s.strip()]
     bad = [s for s in losses if s not in LOSSES]
@@ -112,17 +81,13 @@ def cmd_calibrate(args) -> int:
     n = len(fit) + (1 if ngf is not None and not args.fix_A else 0)
     runs = tables.read_runs(args.runs, min_points=n if "steady" in losses else 1)
     local = tables.read_local(args.local, min_points=n if "local" in losses else 1) if args.local else None
-    series = [read_series(p, mat.d) for p in args.timeseries] if "transient" in losses else []
+    series = [tables.read_transient_series(p, mat.d) for p in args.timeseries] if "transient" in losses else []
     steady = tables.steady_data(runs, mat.d, mat.phi)
     loc = None
     if local is not None:
         v = local["valid"]
         loc = dict(I=local["I"][v], mu=local["mu"][v])
     enable_x64()
-    from ..calibrate import calibrate
-    from ..continuum.ramps import SolverOptions
-    from ..plotting import calibration_figure
-
     t0 = time.perf_counter()
     results = {}
     for k in models:

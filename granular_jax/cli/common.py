@@ -12,6 +12,8 @@ from __future__ import annotations
 import argparse
 import os
 
+import jax
+
 from .._checks import check_range, parse_numbers
 from ..params import Material, Rheology
 
@@ -51,8 +53,6 @@ def compile_cache() -> str | None:
     imports; about 2 MB per run's shapes; JAX evicts nothing without the optional ``filelock``
     package: delete the directory to reclaim it). Call before any JAX array exists. Returns
     the directory or None."""
-    import jax
-
     if os.environ.get("JAX_COMPILATION_CACHE_DIR"):
         return os.environ["JAX_COMPILATION_CACHE_DIR"]
     path = os.environ.get(CACHE_ENV)
@@ -69,8 +69,6 @@ def compile_cache() -> str | None:
 def enable_x64(enabled: bool = True) -> None:
     """float64 for the computation (the library itself never flips this)."""
     if enabled:
-        import jax
-
         jax.config.update("jax_enable_x64", True)
 
 

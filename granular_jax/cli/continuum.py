@@ -15,8 +15,16 @@ import numpy as np
 
 from .. import tables
 from .._checks import check_nonnegative, check_positive, check_range, parse_numbers
-from ..io import write_csv
+from ..io import write_csv, write_netcdf
 from ..params import Material, Rheology
+from ..protocol import STOP_U_DEM
+from ..rheology import (
+    Nonlocal,
+    critical_thickness,
+    critical_thickness_deg_reading,
+    theta_start_qs,
+    theta_stop_qs,
+)
 from .common import add_material, check_n_cells, check_out, enable_x64, material, numbers, prepare_out
 
 RATES_DEG_S = [0.1, 1.0, 10.0]  # the paper's three ramp rates (Figs. 2, 3)
@@ -25,8 +33,6 @@ RATES_DEG_S = [0.1, 1.0, 10.0]  # the paper's three ramp rates (Figs. 2, 3)
 def add_rheology(p) -> None:
     """``--rheology local|nonlocal`` and the NGF flags ``--A --t0 --g-min``
     (:class:`granular_jax.rheology.Nonlocal`; defaults its own)."""
-    from ..rheology import Nonlocal
-
     r = Nonlocal()
     p.add_argument("--rheology", choices=("local", "nonlocal"), default="local",
                    help="mu(I) (local, the paper's) or nonlocal granular fluidity (Kamrin & Henann)")
@@ -40,8 +46,6 @@ def nonlocal_rheology(args, rheology: Rheology):
     None for ``--rheology local``."""
     if getattr(args, "rheology", "local") != "nonlocal":
         return None
-    from ..rheology import Nonlocal
-
     return Nonlocal(mu_s=rheology.mu_s, beta=rheology.beta, A=args.A, t0=args.t0, g_min=args.g_min).validate()
 
 
@@ -89,8 +93,6 @@ def register(subparsers) -> None:
 
 
 def cmd_sweep(args) -> int:
-    from ..protocol import STOP_U_DEM
-
     rheology, mat = material(args)
     ngf = nonlocal_rheology(args, rheology)
     check_positive("h", args.h, "grain diameters")
@@ -106,8 +108,8 @@ def cmd_sweep(args) -> int:
     n_cells = check_n_cells(args.n_cells)
     check_out(args.out)
     enable_x64()
+    # the solver stack (diffrax, optax, matplotlib) loads only for the command that runs: --help stays fast
     from ..continuum.ramps import SolverOptions
-    from ..io import write_netcdf
     from ..plotting import figure3, figure4
     from ..sweep import sweep, to_table
 
@@ -141,17 +143,13 @@ def cmd_history(args) -> int:
     check_range("profile_deg", args.profile_deg, -15.0, 25.0)
     check_out(args.out)
     enable_x64()
-    from ..continuum.ramps import flow_development
+    # the solver stack (diffrax, optax, matplotlib) loads only for the command that runs: --help stays fast
+    from ..continuum.ramps import flow_development, history_tables
     from ..plotting import figure2
 
     histories, qs = flow_development(args.h * mat.d, args.rate, rheology, mat, profile_at_deg=args.profile_deg)
     prepare_out(args.out)
-    rows, prof = [], []
-    for (prot, rate), hist in histories.items():
-        for t, th, u in zip(hist["t_s"], hist["theta_deg"], hist["u_top_m_s"]):
-            rows.append(dict(protocol=prot, rate_deg_s=rate, t_s=t, theta_deg=th, u_top_m_s=u))
-        for z, u in zip(hist.get("z_m", []), hist.get("u_profile_m_s", [])):
-            prof.append(dict(protocol=prot, rate_deg_s=rate, theta_deg=args.profile_deg, z_over_d=z / mat.d, u_m_s=u))
+    rows, prof = history_tables(histories, mat, args.profile_deg)
     write_csv(os.path.join(args.out, "history.csv"), rows)
     write_csv(os.path.join(args.out, "profiles.csv"), prof)
     figure2(histories, qs, os.path.join(args.out, "figure2.png"), args.profile_deg)
@@ -166,8 +164,6 @@ def cmd_quasi_static(args) -> int:
     check_positive("u_t", args.ut, "m/s")
     check_positive("rate", args.rate, "deg/s")
     enable_x64()
-    from ..rheology import critical_thickness, critical_thickness_deg_reading, theta_start_qs, theta_stop_qs
-
     hs = np.asarray(args.h, dtype=float)
     print(f"theta_stop (eq 6, u_t = 0) = arctan(mu_s) = {np.rad2deg(float(theta_stop_qs(rheology))):.3f} deg")
     header = "h/d".rjust(8) + "".join(f"   theta_start(u_t={u:g})".rjust(24) for u in args.ut)
@@ -202,6 +198,7 @@ def cmd_compare(args) -> int:
     tables.read_angles(args.dem_angles)  # validate before any work or output
     check_out(args.out)
     enable_x64()
+    # the solver stack (diffrax, optax, matplotlib) loads only for the command that runs: --help stays fast
     from ..compare import compare
     from ..plotting import figure3
 

@@ -18,6 +18,7 @@ import time
 
 from .. import tables
 from ..io import write_csv
+from ..rheology import Nonlocal
 from .common import add_material, check_n_cells, check_out, enable_x64, material, prepare_out
 
 
@@ -33,8 +34,6 @@ def register(subparsers) -> None:
     p.add_argument("--no-figure", action="store_true", help="skip the figure (it needs extra solves)")
     p.add_argument("--model", choices=("local", "nonlocal", "both"), default="local",
                    help="mu(I), nonlocal granular fluidity (fits A too) or both, compared by AIC / BIC")
-    from ..rheology import Nonlocal
-
     r = Nonlocal()
     p.add_argument("--A", type=float, default=r.A, help=f"NGF starting amplitude A (default {r.A})")
     p.add_argument("--t0", type=float, default=r.t0, help=f"NGF fluidity time scale [s], fixed (default {r.t0})")
@@ -51,11 +50,10 @@ def cmd_debias(args) -> int:
     if len(m["theta_deg"]) < len(fit):
         raise ValueError(f"{args.data}: {len(m['theta_deg'])} measurement(s), fewer than the {len(fit)} parameters")
     enable_x64()
+    # the solver stack (diffrax, optax, matplotlib) loads only for the command that runs: --help stays fast
     from ..continuum.ramps import SolverOptions
     from ..debias import debias, table
     from ..plotting import debias_figure
-
-    from ..rheology import Nonlocal
 
     models = ("local", "nonlocal") if args.model == "both" else (args.model,)
     ngf = Nonlocal(A=args.A, t0=args.t0, g_min=args.g_min).validate()

@@ -16,7 +16,8 @@ import time
 import numpy as np
 
 from .. import tables
-from .._checks import check_positive, parse_numbers
+from .._checks import check_positive, check_range, parse_numbers
+from ..io import write_netcdf
 from .common import add_material, check_out, enable_x64, material, numbers, prepare_out
 
 RATES_DEG_S = [0.1, 1.0]  # the paper's two rates (Section III.A)
@@ -61,6 +62,10 @@ def _history_choice(spec, args):
 
 
 def cmd_erosion(args) -> int:
+    # the solver stack (diffrax, optax, matplotlib) loads only for the command that runs: --help stays fast
+    from ..continuum.erosion import ChuteGeometry, ChuteOptions, erosion_dataset, erosion_sweep
+    from ..plotting import erosion_history_figure, figure6
+
     rheology, mat = material(args)
     check_positive("h_start", args.h_start, "grain diameters")
     check_positive("rate", args.rate, "deg/s")
@@ -71,43 +76,19 @@ def cmd_erosion(args) -> int:
             if us >= ut:
                 raise ValueError(f"u_stop must be < u_t (the run ends when the flow slows), got u_stop = {us:g} "
                                  f">= u_t = {ut:g} m/s")
-    from ..continuum.erosion import ChuteGeometry
-
     geometry = ChuteGeometry(length_m=args.length, camera_m=args.camera, window_m=args.window,
                              n_cells=args.n_cells, outlet=args.outlet)  # raises ValueError naming the flag
-    from .._checks import check_range
-
     check_range("theta0", args.theta0, 0.0, 90.0, "deg")
     check_positive("hold_max", args.hold_max, "s")
-    from ..continuum.erosion import ChuteOptions
-
     options = ChuteOptions(t_hold_max_s=float(args.hold_max))
     pick = _history_choice(args.history, args) if args.history else None
     check_out(args.out)
     enable_x64()
-    import xarray as xr
-
-    from ..continuum.erosion import erosion_sweep
-    from ..io import write_netcdf
-    from ..plotting import erosion_history_figure, figure6
-
     t0 = time.perf_counter()
     rows, hist = erosion_sweep(args.h_start, args.rate, args.ut, args.u_stop, rheology, mat, geometry, options,
                                theta0_deg=args.theta0, progress=None if not args.quiet else False)
     n = len(rows["h_start_over_d"])
-    ds = xr.Dataset(
-        {"h_over_d": (("run", "sample", "x_m"), hist["h_over_d"]),
-         "u_s_m_s": (("run", "sample", "x_m"), hist["u_s_m_s"]),
-         "t_s": (("run", "sample"), hist["t_s"]),
-         "theta_deg": (("run", "sample"), hist["theta_deg"]),
-         "u_camera_m_s": (("run", "sample"), hist["u_camera_m_s"]),
-         **{k: (("run",), np.asarray(v, dtype=float if k != "outlet" else str)) for k, v in rows.items()}},
-        coords={"run": np.arange(n), "x_m": hist["x_m"]},
-        attrs=dict(description="granular-jax erosion: depth-averaged mu(I) open chute (paper Section III)",
-                   h_units="grain diameters", x="distance from the closed upper end [m]",
-                   samples="60 on the ramp, every 0.1 deg of tilt from t = 0, then 100 on the hold at t_start + "
-                           "geomspace(0.01 s, hold-max); NaN past detection (ramp) or past t_stop (hold)"),
-    )
+    ds = erosion_dataset(rows, hist)
     prepare_out(args.out)
     tables.write_erosion(os.path.join(args.out, "erosion.csv"), rows)
     write_netcdf(os.path.join(args.out, "erosion.nc"), ds)

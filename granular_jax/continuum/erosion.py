@@ -488,3 +488,25 @@ def erosion_sweep(
         exhausted=np.asarray(res.exhausted, bool), outlet=np.full(n, geometry.outlet, dtype=object),
     )
     return rows, hist
+
+
+def erosion_dataset(rows: dict, hist: dict):
+    """The ``xarray.Dataset`` of an :func:`erosion_sweep` (erosion.nc): h_over_d and u_s_m_s
+    (run, sample, x_m), t_s, theta_deg, u_camera_m_s (run, sample), and every column of ``rows``
+    (run,); samples as :func:`erosion_history` saves them (60 on the ramp, 100 on the hold)."""
+    import xarray as xr  # slow to import; only the dataset writers need it (as sweep.sweep)
+
+    n = len(rows["h_start_over_d"])
+    return xr.Dataset(
+        {"h_over_d": (("run", "sample", "x_m"), hist["h_over_d"]),
+         "u_s_m_s": (("run", "sample", "x_m"), hist["u_s_m_s"]),
+         "t_s": (("run", "sample"), hist["t_s"]),
+         "theta_deg": (("run", "sample"), hist["theta_deg"]),
+         "u_camera_m_s": (("run", "sample"), hist["u_camera_m_s"]),
+         **{k: (("run",), np.asarray(v, dtype=float if k != "outlet" else str)) for k, v in rows.items()}},
+        coords={"run": np.arange(n), "x_m": hist["x_m"]},
+        attrs=dict(description="granular-jax erosion: depth-averaged mu(I) open chute (paper Section III)",
+                   h_units="grain diameters", x="distance from the closed upper end [m]",
+                   samples="60 on the ramp, every 0.1 deg of tilt from t = 0, then 100 on the hold at t_start + "
+                           "geomspace(0.01 s, hold-max); NaN past detection (ramp) or past t_stop (hold)"),
+    )

@@ -340,6 +340,20 @@ def flow_development(
     return histories, qs
 
 
+def history_tables(histories: dict, material: Material, profile_deg: float) -> tuple[list[dict], list[dict]]:
+    """The rows of history.csv and profiles.csv from :func:`flow_development`'s histories:
+    (protocol, rate_deg_s, t_s [s], theta_deg [deg], u_top_m_s [m/s]) per saved time, and
+    (protocol, rate_deg_s, theta_deg = profile_deg, z_over_d, u_m_s [m/s]) per node of the u(z)
+    snapshot."""
+    rows, prof = [], []
+    for (prot, rate), hist in histories.items():
+        for t, th, u in zip(hist["t_s"], hist["theta_deg"], hist["u_top_m_s"]):
+            rows.append(dict(protocol=prot, rate_deg_s=rate, t_s=t, theta_deg=th, u_top_m_s=u))
+        for z, u in zip(hist.get("z_m", []), hist.get("u_profile_m_s", [])):
+            prof.append(dict(protocol=prot, rate_deg_s=rate, theta_deg=profile_deg, z_over_d=z / material.d, u_m_s=u))
+    return rows, prof
+
+
 def steady_start_angle(h, u_t, rheology: Nonlocal = Nonlocal(), material: Material = Material(),
                        options: SolverOptions = SolverOptions()):
     """The NGF quasi-static starting angle [deg]: where the steady NGF flow's u_top reaches u_t [m/s]
