@@ -221,7 +221,6 @@ def test_nonlocal_bad_input():
         C.calibrate(steady=st, model="nonlocal", x0=dict(A=0.0))
 
 
-@pytest.mark.slow
 def test_nonlocal_transient_recovers_A():
     """The transient NGF loss (benchmarks/bench_calibrate.py --nonlocal runs the same): noiseless
     series recovered to 1e-6 from (0.3, 0.8, 0.3) (measured 3e-10, 2e-9, 1e-8); 5 % noise within 2.5
@@ -240,7 +239,6 @@ def test_nonlocal_transient_recovers_A():
     assert rl.bic - rn.bic > 10, (rl.bic, rn.bic)
 
 
-@pytest.mark.slow
 def test_nonlocal_transient_gradient_matches_finite_differences():
     from granular_jax.rheology import Nonlocal
 

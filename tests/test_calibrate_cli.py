@@ -49,7 +49,6 @@ def _write_dem_run(root, prot="start"):
     return str(run / "timeseries.csv")
 
 
-@pytest.mark.out_of_ci
 def test_calibrate_transient_from_dem_run_dirs(tmp_path):
     ts = [_write_dem_run(tmp_path, "start"), _write_dem_run(tmp_path, "stop")]
     out = tmp_path / "cal"
@@ -116,7 +115,6 @@ def test_calibrate_bad_input(tmp_path, capsys, case, message):
     assert not (tmp_path / "cal").exists()
 
 
-@pytest.mark.out_of_ci
 def test_debias_cli(tmp_path, capsys):
     out = tmp_path / "deb"
     # the figure (extra solves for the curves) is exercised by the notebook test

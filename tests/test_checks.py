@@ -99,7 +99,6 @@ def test_threshold_angle_valid_under_jit_vmap_matches_eager_and_concrete_bad_rai
         threshold_angle(0.03, START, gj.Rheology(), gj.Material(phi=1.2), OPTS)
 
 
-@pytest.mark.out_of_ci
 def test_threshold_angle_gradient_wrt_mu_s_is_finite():
     f = lambda m: threshold_angle(0.03, START, gj.Rheology(mu_s=m), gj.Material(), OPTS).theta_deg
     g = jax.grad(f)(0.274)

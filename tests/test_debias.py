@@ -37,7 +37,6 @@ def test_noiseless_recovery_within_one_percent(data):
     assert np.all(res.rows["bias_deg"][~stop] > 0) and np.all(res.rows["bias_deg"][stop] < 0)
 
 
-@pytest.mark.out_of_ci
 def test_noisy_recovery_within_two_stderr(data):
     rng = np.random.default_rng(1)
     noisy = dict(data, theta_deg=data["theta_deg"] + 0.2 * rng.normal(size=data["theta_deg"].size),
@@ -49,7 +48,6 @@ def test_noisy_recovery_within_two_stderr(data):
     assert res.theta_repose_stderr_deg == pytest.approx(np.degrees(res.mu_s_stderr / (1 + res.mu_s**2)))
 
 
-@pytest.mark.out_of_ci
 def test_gradient_matches_finite_differences():
     # tight tolerances (FD through adaptive steps is noisy); a stop solve then needs ~6000 steps
     opt = SolverOptions(n_cells=16, rtol=1e-6, atol=1e-8)
@@ -88,7 +86,6 @@ def test_bad_input(change, message):
     assert message in str(e.value) and "\n" not in str(e.value)
 
 
-@pytest.mark.out_of_ci
 def test_unconstrained_data_warns():
     """One thickness, one rate, start only: mu_s and beta cannot both be inferred."""
     d = model_angles(hs=(40.0,), rates=(1.0,), protocols=("start",))

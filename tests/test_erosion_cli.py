@@ -45,7 +45,6 @@ def test_out_must_not_be_a_file(tmp_path, capsys):
     assert "not a directory" in capsys.readouterr().err
 
 
-@pytest.mark.slow
 def test_tiny_run_writes_the_tables_and_figures(tmp_path):
     out = tmp_path / "out"
     rc = main(["erosion", "--h-start", "20", "--rate", "1", "--ut", "0.1", "--n-cells", "40", "--length", "0.5",

@@ -2,7 +2,7 @@
 limit, its exact rest, the closed-form stopping height against the discrete stability threshold and
 the solver, steady flows against eq 6, convergence and gradients (float64).
 
-Slow cases (``--runslow``) are also run by ``benchmarks/bench_continuum.py --nonlocal``.
+``benchmarks/bench_continuum.py --nonlocal`` runs the longer cases too and prints their numbers.
 """
 
 import jax
@@ -210,7 +210,6 @@ def test_local_limit_step_is_the_local_step():
         np.testing.assert_allclose(u_ngf, u_loc, rtol=1e-12, atol=1e-13)
 
 
-@pytest.mark.slow
 def test_local_limit_is_the_local_model():
     """A = 0, t0 = 0 (g = g_loc, algebraic): start and stop angles equal the local model's to 1e-6 deg
     (measured: 6e-12 deg start, 1.4e-7 deg stop) on thin and thick layers, slow and fast ramps."""
@@ -237,7 +236,6 @@ def _batch(rows, **common):
     return cols
 
 
-@pytest.mark.slow
 def test_slow_stop_ramp_arrests_where_h_is_h_stop():
     """h = 10 d from 17 deg, u_stop = 1e-5 m/s: theta_stop -> the angle where h = h_stop(theta) as the
     ramp slows (inertia is negligible this thin). The lag behind it depends on t0 |theta_dot| only
@@ -259,7 +257,6 @@ def test_slow_stop_ramp_arrests_where_h_is_h_stop():
     assert 0.5 < exponent < 0.7
 
 
-@pytest.mark.slow
 def test_layer_held_just_above_h_stop_flows_and_just_below_stays():
     """Held at the angle where h_stop = 10 d, from rest at the seed: h = 10.5 d grows to its steady
     NGF flow (u_top within 1 % of the steady solver's), h = 9.5 d keeps only the floor's creep."""
@@ -273,7 +270,6 @@ def test_layer_held_just_above_h_stop_flows_and_just_below_stays():
     assert float(u_above[-1]) > 1e-4 and abs(float(u_below[-1])) < 1e-6
 
 
-@pytest.mark.slow
 def test_start_angle_depends_only_weakly_on_the_seed():
     """The floor g_min seeds start ramps (a layer at g = 0 never starts). theta_start (h = 20 d,
     u_t = 0.1 m/s, t0 = 1e-3 s) is later for a smaller seed, but only logarithmically: from
@@ -291,7 +287,6 @@ def test_start_angle_depends_only_weakly_on_the_seed():
     assert np.ptp(th[1]) < 1e-5
 
 
-@pytest.mark.slow
 def test_local_limit_surface_velocity():
     """A = 0, t0 = 0: u_top(t) of a start and a stop ramp equals the local model's (to 1e-9 m/s)."""
     ts = np.linspace(0.5, 12.0, 24)
@@ -301,7 +296,6 @@ def test_local_limit_surface_velocity():
         np.testing.assert_allclose(nl, local, rtol=0, atol=1e-9)
 
 
-@pytest.mark.slow
 def test_grid_and_step_convergence():
     """h = 20, 60 d at 1, 10 deg/s, start and stop: doubling the cells and a tenfold tighter step
     control move the NGF angles by less than 0.02 deg (measured: 0.0094 deg for 128 cells, 0.0062 for
@@ -315,7 +309,6 @@ def test_grid_and_step_convergence():
     np.testing.assert_allclose(out[0], out[1], rtol=0, atol=0.02)
 
 
-@pytest.mark.slow
 @pytest.mark.parametrize("protocol", ["start", "stop"])
 def test_gradients_match_finite_differences(protocol):
     """d theta / d (mu_s, beta, A) by reverse mode through the NGF solve (implicit function theorem
@@ -381,7 +374,6 @@ def _ngf_angles(rheology, hs=(10.0, 20.0, 40.0), rate=1.0):
                 theta_deg=th, u_t_m_s=np.array([r["threshold"] for r in rows]), theta_std_deg=np.full(len(rows), 0.05))
 
 
-@pytest.mark.slow
 def test_debias_nonlocal_recovers_A_and_bic_prefers_it():
     """Angles made by the NGF model (A = 0.48; h = 10, 20, 40 d, 1 deg/s, start and stop, sigma =
     0.05 deg): the nonlocal fit from A = 0.3 recovers mu_s, beta and A, and its BIC is far below the

@@ -3,13 +3,11 @@
 import pathlib
 
 import nbformat
-import pytest
 from nbclient import NotebookClient
 
 NB = pathlib.Path(__file__).resolve().parents[1] / "notebooks" / "01_continuum_start_stop.ipynb"
 
 
-@pytest.mark.out_of_ci
 def test_notebook_01_runs_small(monkeypatch, tmp_path):
     monkeypatch.setenv("GRANULAR_JAX_SMALL", "1")
     nb = nbformat.read(NB, as_version=4)

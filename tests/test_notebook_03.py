@@ -4,14 +4,12 @@ DEM flow-curve table -> calibrate (local, steady) -> continuum -> comparison wit
 import pathlib
 
 import nbformat
-import pytest
 from nbclient import NotebookClient
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 NB = ROOT / "notebooks" / "03_calibration.ipynb"
 
 
-@pytest.mark.out_of_ci
 def test_notebook_03_runs_small(monkeypatch, tmp_path):
     monkeypatch.setenv("GRANULAR_JAX_SMALL", "1")
     monkeypatch.setenv("GRANULAR_JAX_REPO", str(ROOT))

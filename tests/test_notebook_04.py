@@ -7,13 +7,11 @@ this file fails to collect instead of skipping.
 import pathlib
 
 import nbformat
-import pytest
 from nbclient import NotebookClient
 
 NB = pathlib.Path(__file__).resolve().parents[1] / "notebooks" / "04_debias.ipynb"
 
 
-@pytest.mark.out_of_ci
 def test_notebook_04_runs(tmp_path, monkeypatch):
     monkeypatch.setenv("GRANULAR_JAX_SMALL", "1")
     nb = nbformat.read(NB, as_version=4)

@@ -1,13 +1,12 @@
 """Executes notebooks/05_erosion.ipynb at its small size (GRANULAR_JAX_SMALL=1).
 
-Slow (--runslow): its two compiled open-chute batches take about two minutes on one core, far past
-the test-time budget; ``python benchmarks/bench_erosion.py --only notebook`` runs the same.
+Its two compiled open-chute batches take about two minutes on one core;
+``python benchmarks/bench_erosion.py --only notebook`` times the same run.
 """
 
 import pathlib
 
 import nbformat
-import pytest
 from nbclient import NotebookClient
 
 NB = pathlib.Path(__file__).resolve().parents[1] / "notebooks" / "05_erosion.ipynb"
@@ -23,7 +22,6 @@ def run_notebook(path):
     return "".join(o.get("text", "") for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", []))
 
 
-@pytest.mark.slow
 def test_notebook_05_runs(tmp_path, monkeypatch):
     monkeypatch.setenv("GRANULAR_JAX_SMALL", "1")
     text = run_notebook(tmp_path)

@@ -1,8 +1,7 @@
 """Executes notebooks/06_inertia_vs_nonlocal.ipynb at its small size (GRANULAR_JAX_SMALL=1: h/d = 10, 40 at
 1 deg/s, the four models at A = 0.48 and A = 0).
 
-Slow (--runslow): its NGF sweeps take longer than the test-time budget on one core;
-``python benchmarks/bench_continuum.py --nonlocal`` runs the same (line ``notebook_06_ok``).
+``python benchmarks/bench_continuum.py --nonlocal --only notebook`` times the same run.
 """
 
 import pathlib
@@ -54,7 +53,6 @@ def check_output(text, path):
     assert (pathlib.Path(path) / "figures" / "inertia_vs_nonlocal.png").stat().st_size > 10000
 
 
-@pytest.mark.slow
 def test_notebook_06_runs(tmp_path, monkeypatch):
     monkeypatch.setenv("GRANULAR_JAX_SMALL", "1")
     check_output(run_notebook(tmp_path), tmp_path)

@@ -2,8 +2,8 @@
 
 Fast cases share two compiled, vmapped calls (the drainage of a layer released at a fixed angle,
 and the full protocol on a coarse grid). The grid/step convergence, chute-length, slow-rate,
-depth-resolved and gradient cases are slow (--runslow); benchmarks/bench_erosion.py runs the
-same cases and prints their numbers.
+depth-resolved and gradient cases take longer; benchmarks/bench_erosion.py runs the same cases
+and prints their numbers.
 """
 
 import jax
@@ -150,7 +150,6 @@ def _batch(geometry, options=ChuteOptions(), runs=CONV_RUNS):
     return jax.device_get(jax.jit(jax.vmap(one))(jnp.asarray(runs)))
 
 
-@pytest.mark.slow
 def test_grid_and_step_convergence():
     """N = 200 -> 400 cells: theta_start within 0.05 deg, h_stop within 1 %; rtol 1e-3 -> 1e-4 the same."""
     a = _batch(ChuteGeometry(n_cells=200))
@@ -161,7 +160,6 @@ def test_grid_and_step_convergence():
         assert np.all(np.abs(other.h_stop_over_d / a.h_stop_over_d - 1) < 0.01)
 
 
-@pytest.mark.slow
 def test_h_stop_independent_of_chute_length():
     """L = 1 -> 2 m at fixed x_c / L (same cells per metre, same window). Held at one angle, the
     deposit does not depend on the chute (drainage from rest: within 5 %). In the protocol h_stop
@@ -190,7 +188,6 @@ def test_h_stop_independent_of_chute_length():
 LONG = ChuteGeometry(length_m=20.0, camera_m=10.0, window_m=0.5, n_cells=100)  # the camera far from both ends
 
 
-@pytest.mark.slow
 def test_slow_rate_limit_is_eq7():
     """Far from both ends the layer is the infinite one: as the rate -> 0, theta_start -> eq 7
     at h_start (measured: 0.004 deg above it at 0.01 deg/s, 0.005 at 0.02, 0.24 at 1 deg/s)."""
@@ -201,7 +198,6 @@ def test_slow_rate_limit_is_eq7():
     assert excess[2] > 10 * excess[1]
 
 
-@pytest.mark.slow
 def test_upstream_agrees_with_the_depth_resolved_model():
     """Far from the ends, theta_start of the open chute against the depth-resolved model
     (``threshold_angle``, same ramp from 14.3 deg, same u_t). They differ because the depth
@@ -217,7 +213,6 @@ def test_upstream_agrees_with_the_depth_resolved_model():
         assert -tol < th - ref < 0
 
 
-@pytest.mark.slow
 def test_gradients_match_finite_differences():
     """d theta_start / d mu_s (through the detection event) and d t_stop / d mu_s (through both
     events and the hold) in reverse mode against central differences (eps = 3e-4; the

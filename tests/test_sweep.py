@@ -59,7 +59,6 @@ def _run_worker(out, env_extra=None, args=()):
                             stderr=subprocess.PIPE, text=True)
 
 
-@pytest.mark.out_of_ci
 def test_four_devices_give_the_same_numbers(single_device, tmp_path):
     out = tmp_path / "four.json"
     p = _run_worker(out, {"XLA_FLAGS": "--xla_force_host_platform_device_count=4"})
