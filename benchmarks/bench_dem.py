@@ -73,8 +73,7 @@ def devices_check(n_dev, dtype, chunks=3, out=print):
         held = len(sim.state.pos.sharding.device_set)
         if held != where:
             raise SystemExit(f"devices check: the {label} batch of {b} is on {held} devices, not {where}")
-        sim.blocks_per_chunk, sim.max_block_steps = 2, sim.block_steps
-        advance(sim, chunks)
+        sim = advance(sim.replace(blocks_per_chunk=2, max_block_steps=sim.block_steps), chunks)
         res[label] = np.concatenate([np.asarray(sim.state.pos), np.asarray(sim.state.vel)], axis=-1)
     diff = max(float(np.max(np.abs(res["spread"][m * k:m * (k + 1)] - res["one"]))) for k in range(n_dev))
     out(f"devices_check_max_abs_diff: {diff:.3g} ({n_dev} devices against one, {chunks} chunks, 0 = bit for bit)")

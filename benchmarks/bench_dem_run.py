@@ -79,26 +79,27 @@ def main(argv=None):
     # fine for its few thousand steps, not for these phases), then flowing at 24 deg
     law = Law.from_si(Contact(), Material(), 0.1, 100.0)
     sim, _ = pour(a.h, a.lx, 0, law, Units.of(Material()), pour_s=0.4, dtype=dtype, log=lambda m: None)
-    restart(sim, Protocol.constant(24.0))
+    sim = restart(sim, Protocol.constant(24.0))
     n_mob = sim.chute.n_mobile
     kv("grains_mobile", n_mob)
     kv("dtype", "float64" if a.float64 else "float32")
-    advance(sim, 6)  # compile, compaction, reallocations
+    sim = advance(sim, 6)  # compile, compaction, reallocations
     jax.block_until_ready(sim.state.pos)
     dt_s = float(sim.law.dt) * sim.units.time
     chunk_s = sim.steps_per_chunk * dt_s
+    cur = [sim]  # the state every phase goes on from (a Sim is immutable: each step returns the next)
 
     def timed(fn):
         """(CPU s, wall s, particle-steps) of fn(), redone if a reallocation (a recompile) fell in it."""
         for _ in range(3):
-            jax.block_until_ready(sim.state.pos)
-            n0, s0, t0, c0 = sim.n_realloc, steps_done(sim), time.perf_counter(), time.process_time()
+            jax.block_until_ready(cur[0].state.pos)
+            n0, s0, t0, c0 = cur[0].n_realloc, steps_done(cur[0]), time.perf_counter(), time.process_time()
             fn()
-            jax.block_until_ready(sim.state.pos)
+            jax.block_until_ready(cur[0].state.pos)
             wall, cpu = time.perf_counter() - t0, time.process_time() - c0
-            if sim.n_realloc == n0:
+            if cur[0].n_realloc == n0:
                 break
-        return cpu, wall, n_mob * (steps_done(sim) - s0)
+        return cpu, wall, n_mob * (steps_done(cur[0]) - s0)
 
     # kernel: the chunk alone, at the state, block length and table capacities of the phase it is
     # compared with, alternating with it (--rounds times a share of --chunks each): the layer
@@ -108,6 +109,7 @@ def main(argv=None):
         """n chunks back to back on a copy of the state, discarded: this loop checks no flags
         (a stale table is not redone here), so its end state is not one to go on from.
         Returns (CPU s, wall s, particle-steps)."""
+        sim = cur[0]
         kw = dict(observe=observe, n_blocks=sim.blocks_per_chunk, block_steps=sim.block_steps, skin=sim.skin,
                   schedule=sim.schedule)
         st = sim.state
@@ -120,22 +122,29 @@ def main(argv=None):
         return time.process_time() - c0, time.perf_counter() - t0, n_mob * n * sim.steps_per_chunk
 
     per = max(1, a.chunks // a.rounds)
+    def go(step):
+        """A phase's set-up or step as a call that moves ``cur`` on."""
+        def run(*args):
+            cur[0] = step(cur[0], *args)
+        return run
+
     phases = dict(  # (set-up, fn(chunks)); each fn runs once untimed first (compiles at the phase's shapes)
-        advance=(lambda: None, lambda n: advance(sim, n)),
-        steady=(lambda: restart(sim, Protocol.constant(24.0)),
-                lambda n: steady_measure(sim, n * chunk_s, transient_fraction=0.0)),
-        ramp=(lambda: (restart(sim, Protocol.stop(1e-6, 1e-9, 24.0)), advance(sim, a.ramp_history)),  # never detects
-              lambda n: ramp(sim, max_duration_s=n * chunk_s)))  # after a long recorded series
+        advance=(lambda: None, go(advance)),
+        steady=(go(lambda s: restart(s, Protocol.constant(24.0))),
+                go(lambda s, n: steady_measure(s, n * chunk_s, transient_fraction=0.0)[0])),
+        ramp=(go(lambda s: advance(restart(s, Protocol.stop(1e-6, 1e-9, 24.0)), a.ramp_history)),  # never detects
+              go(lambda s, n: ramp(s, max_duration_s=n * chunk_s)[0])))  # after a long recorded series
     rows, kernels = {}, {}
     for k, (setup, fn) in phases.items():
         setup()
         fn(2)
-        b0, st0 = sim.block_steps, sim.n_stale
+        b0, st0 = cur[0].block_steps, cur[0].n_stale
         tk, tp = np.zeros(3), np.zeros(3)
         for _ in range(a.rounds):
             tk += kernel(per)
             tp += timed(lambda fn=fn: fn(per))
         kernels[k], rows[k] = tk, tp
+        sim = cur[0]
         kv(f"block_steps_{k}", f"{b0} -> {sim.block_steps} (tables (K, P, cell, W) {capacities(sim.state.contacts)}, "
            f"reallocations so far {sim.n_realloc}, chunks redone with shorter blocks (stale tables) "
            f"{sim.n_stale - st0})")
@@ -154,7 +163,7 @@ def main(argv=None):
     if a.no_cli:
         return 0
     with tempfile.TemporaryDirectory() as tmp:
-        restart(sim, Protocol.constant(24.0))
+        sim = restart(cur[0], Protocol.constant(24.0))
         info = dict(h=a.h, lx=a.lx, seed=0, n_mobile=int(sim.chute.n_mobile), n_base=int(sim.chute.n_base))
         pk = os.path.join(tmp, "packing.npz")
         save_state(pk, sim, packing_meta(info, Material(), Contact(), 100.0, 0.1))

@@ -147,7 +147,7 @@ def _ours_steady(sims, duration):
 
     batch = batch_sims(sims, Protocol.constant(24.0))
     t0 = time.perf_counter()
-    steady_measure(batch, duration)
+    batch, _ = steady_measure(batch, duration)
     wall = time.perf_counter() - t0
     s = series_si(batch)
     t = s["t_s"][:, 0]
@@ -166,7 +166,7 @@ def _lammps_steady(sim, duration, np_=1):
     d, wall, _ = lammps_run(sim, Protocol.constant(24.0), duration, np_=np_)
     with open(os.path.join(d, "export.json")) as f:
         desc = json.load(f)
-    ts = L.series_si(desc, L.read_series(os.path.join(d, "series_run.txt")))
+    ts = L.lammps_series_si(desc, L.read_series(os.path.join(d, "series_run.txt")))
     w = ts["t_s"] > 0.5 * duration
     return block_se(ts["u_top_m_s"][w]), wall, np.asarray(ts["u_top_m_s"])
 
@@ -236,14 +236,13 @@ def case_start(a):
     sims = f64_members("100_float32_settle")[: a.packings]
     prot = Protocol.start(10.0, u_t=0.1, theta0_deg=8.0)
     lmp = []
-    for i, sim in enumerate(sims):  # first: our ramp below advances the sims in place
+    for i, sim in enumerate(sims):
         d, wall, _ = lammps_run(sim, prot, 8.0)
         lmp.append(L.import_run(d, os.path.join(d, "imported"))["theta_start_deg"])
         out(f"start_lammps_{i}_wall_s", f"{wall:.1f}")
-    batch = batch_sims(sims, prot) if len(sims) > 1 else sims[0]
-    batch.protocol = batch.protocol if len(sims) > 1 else prot
+    batch = batch_sims(sims, prot) if len(sims) > 1 else sims[0].replace(protocol=prot)
     t0 = time.perf_counter()
-    r = ramp(batch, max_duration_s=8.0)
+    batch, r = ramp(batch, max_duration_s=8.0)
     out("start_ours_wall_s", f"{time.perf_counter() - t0:.1f}")
     diffs = []
     for i in range(len(sims)):
@@ -283,7 +282,7 @@ def steady_long(a):
     out("steady_window_s", a.window)
     series = {}
     lmp = []
-    for i, sim in enumerate(sims):  # LAMMPS first: ours advances the sims in place
+    for i, sim in enumerate(sims):
         _, wall, _ = _lammps_steady(sim, total)
         d = _LAST_DIR[0]
         import json
@@ -291,7 +290,7 @@ def steady_long(a):
         from granular_jax.dem import lammps as L
         with open(os.path.join(d, "export.json")) as f:
             desc = json.load(f)
-        ts = L.series_si(desc, L.read_series(os.path.join(d, "series_run.txt")))
+        ts = L.lammps_series_si(desc, L.read_series(os.path.join(d, "series_run.txt")))
         series[f"lammps_{i}_t"], series[f"lammps_{i}_u"] = ts["t_s"], ts["u_top_m_s"]
         out(f"steady_lammps_{i}_wall_s", f"{wall:.1f}")
         lmp.append((ts["t_s"], ts["u_top_m_s"]))
@@ -299,11 +298,10 @@ def steady_long(a):
     from granular_jax.dem.driver import advance
     from granular_jax.dem.series import series_si
     from granular_jax.protocol import Protocol
-    batch = batch_sims(sims, Protocol.constant(24.0)) if len(sims) > 1 else sims[0]
-    if len(sims) == 1:
-        batch.protocol = Protocol.constant(24.0)
+    batch = (batch_sims(sims, Protocol.constant(24.0)) if len(sims) > 1
+             else sims[0].replace(protocol=Protocol.constant(24.0)))
     t0 = time.perf_counter()
-    advance(batch, duration_s=total)
+    batch = advance(batch, duration_s=total)
     out("steady_ours_wall_s", f"{time.perf_counter() - t0:.1f}")
     s = series_si(batch)
     t_o = s["t_s"] if s["t_s"].ndim == 1 else s["t_s"][:, 0]
@@ -349,15 +347,13 @@ def case_stop(a):
     prot = Protocol.stop(10.0, STOP_U_DEM, 24.0)
     out("stop_u_stop_m_s", STOP_U_DEM)
     lmp = []
-    for i, sim in enumerate(sims):  # first: our ramp below advances the sims in place
+    for i, sim in enumerate(sims):
         d, wall, _ = lammps_run(sim, prot, 2.4, preflow_s=0.0)
         lmp.append(L.import_run(d, os.path.join(d, "imported"))["theta_stop_deg"])
         out(f"stop_lammps_{i}_wall_s", f"{wall:.1f}")
-    batch = batch_sims(sims, prot) if len(sims) > 1 else sims[0]
-    if len(sims) == 1:
-        batch.protocol = prot
+    batch = batch_sims(sims, prot) if len(sims) > 1 else sims[0].replace(protocol=prot)
     t0 = time.perf_counter()
-    r = ramp(batch, max_duration_s=2.4)
+    batch, r = ramp(batch, max_duration_s=2.4)
     out("stop_ours_wall_s", f"{time.perf_counter() - t0:.1f}")
     diffs = []
     for i in range(len(sims)):
@@ -435,7 +431,7 @@ def case_fresh(a):
     names, sims = members(sim0, a.fresh_realisations)
     batch = batch_sims(sims, prot)
     t0, c0 = time.perf_counter(), time.process_time()
-    r = ramp(batch, max_duration_s=8.0)
+    batch, r = ramp(batch, max_duration_s=8.0)
     out("fresh_start_wall_s", f"{time.perf_counter() - t0:.1f}")
     out("fresh_start_cpu_s", f"{time.process_time() - c0:.1f}")
     th = dict(zip(names, np.asarray(r["theta_detect_deg"], float).reshape(-1)))
@@ -470,7 +466,7 @@ def case_fresh(a):
     batch = batch_sims(sims, Protocol.constant(24.0))
     total = a.fresh_transient + a.fresh_window
     t0, c0 = time.perf_counter(), time.process_time()
-    advance(batch, duration_s=total)
+    batch = advance(batch, duration_s=total)
     out("fresh_steady_wall_s", f"{time.perf_counter() - t0:.1f}")
     out("fresh_steady_cpu_s", f"{time.process_time() - c0:.1f}")
     s = series_si(batch)

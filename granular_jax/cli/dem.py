@@ -17,11 +17,10 @@ import sys
 import time
 
 from .._checks import check_choice, check_nonnegative, check_positive, check_range
-from ..dem import flowcurve
-from ..dem import lammps as dem_lammps
 from ..dem.errors import BlowUpError, NotSteadyError
 from ..dem.files import packing_meta, read_npz, save_state, write_profiles
-from ..dem.flowcurve import check_grid
+from ..dem.flowcurve import OurEngine, check_grid, flow_curve, packings_for_angles, start_stop_angles
+from ..dem.lammps import LammpsEngine, executable
 from ..dem.plot import plot_run
 from ..dem.prepare import check_geometry, prepare
 from ..dem.protocol_run import run_protocol
@@ -158,13 +157,14 @@ def cmd_run(args) -> int:
               f"dem run {args.protocol}")
     sim = run.sim
     try:
-        res = run_protocol(sim, protocol, args.duration, preflow_s=args.preflow, steady_window_s=args.steady_window,
-                           preflow_min_s=args.preflow_min, steady_tol=args.steady_tol, window_s=args.window,
-                           resume=run.resume, on_chunk=run.on_chunk)
+        sim, res = run_protocol(sim, protocol, args.duration, preflow_s=args.preflow,
+                                steady_window_s=args.steady_window, preflow_min_s=args.preflow_min,
+                                steady_tol=args.steady_tol, window_s=args.window, resume=run.resume,
+                                on_chunk=run.on_chunk)
     except BlowUpError as e:
         raise run.blew_up(e) from None
     except NotSteadyError as e:  # the pre-flow hit --preflow: a user limit, exit 2 (resumable with a larger one)
-        run.checkpoint(sim)
+        run.checkpoint(e.sim if e.sim is not None else run.sim)
         raise ValueError(f"{str(e).splitlines()[0]} (checkpoint: {run.ck}; --resume with a larger --preflow "
                          "continues it)") from None
     finally:
@@ -209,27 +209,24 @@ def _log(args):
 
 
 def _engine(args):
-    """(flow_curve, start_stop_angles, packings_for_angles, extra keywords) of --engine:
-    ours (:mod:`granular_jax.dem.flowcurve`) or lammps (:mod:`granular_jax.dem.lammps`, the
-    same campaign run through LAMMPS, ``--np`` MPI ranks; exit 2 naming the extra if LAMMPS
-    is missing)."""
+    """The campaign engine of --engine: ours (:class:`granular_jax.dem.flowcurve.OurEngine`)
+    or lammps (:class:`granular_jax.dem.lammps.LammpsEngine`, the same campaign run through
+    LAMMPS, ``--np`` MPI ranks; exit 2 naming the extra if LAMMPS is missing)."""
     check_choice("engine", args.engine, ("ours", "lammps"))
     if args.engine == "ours":
-        m = flowcurve
-        return m.flow_curve, m.start_stop_angles, m.packings_for_angles, {}
+        return OurEngine()
     if args.np < 1:
         raise ValueError(f"np must be >= 1, got {args.np}")
-    m = dem_lammps
-    m.executable("lmp", "lammps")
+    executable("lmp", "lammps")
     if args.np > 1:
-        m.executable("mpiexec", "mpich")
-    return m.flow_curve, m.start_stop_angles, m.packings_for_angles, dict(np_=args.np)
+        executable("mpiexec", "mpich")
+    return LammpsEngine(np_=args.np)
 
 
 def cmd_flow_curve(args) -> int:
     if (args.until_steady or 0) > 0 and args.engine != "ours":
         raise ValueError("until-steady: only with --engine ours (the LAMMPS ladder runs --duration per angle)")
-    flow_curve, start_stop_angles, _, kw = _engine(args)
+    engine = _engine(args)
     st, h_list = _campaign(args)
     _, angles = check_grid(h_list, args.angle)
     rates = args.rates or []
@@ -237,25 +234,25 @@ def cmd_flow_curve(args) -> int:
         check_positive("rates", rates, "deg/s")
     t0 = time.perf_counter()
     runs, local, kept = flow_curve(h_list, angles, st, out=args.out, progress=not args.quiet, log=_log(args),
-                                   keep=True, **kw)
+                                   keep=True, engine=engine)
     n_st = sum(r["steady"] for r in runs)
     n_fl = sum(r["flowing"] for r in runs)
     print(f"wrote {args.out}/runs.csv, local.csv, flowcurve.nc: {len(runs)} runs, {n_fl} flowing, {n_st} steady, "
           f"{len(local)} bulk bins ({time.perf_counter() - t0:.0f} s)")
     if rates:
-        rows = start_stop_angles(kept, rates, st, out=args.out, progress=not args.quiet, **kw)
+        rows = start_stop_angles(kept, rates, st, out=args.out, progress=not args.quiet, engine=engine)
         print(f"wrote {args.out}/angles.csv: {sum(r['detected'] for r in rows)} of {len(rows)} ramps detected")
     return 0
 
 
 def cmd_angles(args) -> int:
-    _, start_stop_angles, packings_for_angles, kw = _engine(args)
+    engine = _engine(args)
     check_positive("rates", args.rates, "deg/s")
     check_range("theta-top", args.theta_top, 0.0, 90.0, "deg")
     check_range("theta0", args.theta0, 0.0, 90.0, "deg")
     st, h_list = _campaign(args, theta_top_deg=args.theta_top, start_theta0_deg=args.theta0)
-    kept = packings_for_angles(h_list, st, log=_log(args))
-    rows = start_stop_angles(kept, args.rates, st, out=args.out, progress=not args.quiet, **kw)
+    kept = packings_for_angles(h_list, st, log=_log(args), engine=engine)
+    rows = start_stop_angles(kept, args.rates, st, out=args.out, progress=not args.quiet, engine=engine)
     print(f"wrote {args.out}/angles.csv: {sum(r['detected'] for r in rows)} of {len(rows)} ramps detected")
     return 0
 

@@ -82,16 +82,16 @@ def cmd_run_erosion(args) -> int:
                    resume=args.resume, float32=args.float32, stiffness_scale=args.stiffness_scale, dt_over_tcol=args.dt,
                    checkpoint_every_s=args.checkpoint_every, snapshot_every_s=args.snapshot_every,
                    progress=not args.quiet)
-    sim = run.sim
     if run.resume is None:
-        sim.open_end = sim.open_end.with_camera(args.camera, args.camera_width)
+        run.sim = run.sim.replace(open_end=run.sim.open_end.with_camera(args.camera, args.camera_width))
+    sim = run.sim
     oe = sim.open_end
     run.params.update(threshold_m_s=ut, u_stop_m_s=args.u_stop, angle_deg=theta0, camera_d=oe.camera,
                       camera_width_d=oe.window, length_d=oe.length)
     run.start(args.duration, f"dem run {args.protocol}")
     try:
-        res = erosion(sim, erosion_protocol(args.rate, ut, theta0), args.u_stop, args.duration, window_s=args.window,
-                      on_chunk=run.on_chunk, resume=run.resume)
+        sim, res = erosion(sim, erosion_protocol(args.rate, ut, theta0), args.u_stop, args.duration,
+                           window_s=args.window, on_chunk=run.on_chunk, resume=run.resume)
     except BlowUpError as e:
         raise run.blew_up(e) from None
     finally:

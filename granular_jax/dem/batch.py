@@ -74,8 +74,7 @@ def batch_sims(sims, protocols=None) -> Sim:
                   block_steps=min(s.block_steps for s in sims), blocks_per_chunk=s0.blocks_per_chunk,
                   schedule=s0.schedule, history=hist, max_block_steps=s0.max_block_steps,
                   min_capacity=(k, p, max(c[2] for c in caps), max(c[3] for c in caps)))
-    out.open_end = s0.open_end
-    return out
+    return out.replace(open_end=s0.open_end)
 
 
 def member(sim: Sim, i: int) -> Sim:
@@ -102,7 +101,8 @@ def ensemble_steady(sims, theta_deg: float, duration_s: float, *, transient_frac
     batch = sims if isinstance(sims, Sim) else batch_sims(sims)
     if not batch.batched:
         raise ValueError("ensemble_steady: needs a batch (a list of Sims or a batched Sim)")
-    batch.protocol = stack_members([Protocol.constant(theta_deg)] * np.asarray(batch.state.step).shape[0])
-    r = steady_measure(batch, duration_s, transient_fraction=transient_fraction, on_chunk=on_chunk)
+    n = np.asarray(batch.state.step).shape[0]
+    batch = batch.replace(protocol=stack_members([Protocol.constant(theta_deg)] * n))
+    batch, r = steady_measure(batch, duration_s, transient_fraction=transient_fraction, on_chunk=on_chunk)
     m, sd = _mean_std(r["u_top_m_s"])
     return dict(r, mean_m_s=m, std_m_s=sd, sim=batch)

@@ -59,12 +59,15 @@ def _blowup_message(sim: Sim, flags) -> str:
 
 
 def advance(sim: Sim, n_chunks: int | None = None, *, duration_s: float | None = None,
-            on_chunk: Callable | None = None, stop_when: Callable | None = None) -> Sim:
-    """Run ``n_chunks`` chunks, or (``duration_s``) chunks until the simulated time has grown
-    by at least duration_s: a chunk redone with shorter blocks is shorter, so a stage given
-    as a time is run by time, never by a chunk count. In place. ``on_chunk(sim,
-    series_chunk)`` after each good chunk (checkpoints, progress); ``stop_when(sim) -> bool``
-    ends the loop early."""
+            on_chunk: Callable | None = None, stop_when: Callable | None = None,
+            after_chunk: Callable | None = None) -> Sim:
+    """The Sim after ``n_chunks`` chunks, or (``duration_s``) after chunks until the simulated
+    time has grown by at least duration_s: a chunk redone with shorter blocks is shorter, so
+    a stage given as a time is run by time, never by a chunk count. ``after_chunk(sim) ->
+    sim`` after each good chunk, before anything else sees it (a driver's own bookkeeping:
+    series it records, a protocol it changes); then ``on_chunk(sim, series_chunk)``
+    (checkpoints, progress) and ``stop_when(sim) -> bool``, which ends the loop early. A
+    :class:`~granular_jax.dem.errors.BlowUpError` carries the last good Sim as ``.sim``."""
     if (n_chunks is None) == (duration_s is None):
         raise TypeError("advance: give exactly one of n_chunks and duration_s")
     tu = sim.units.time
@@ -87,29 +90,32 @@ def advance(sim: Sim, n_chunks: int | None = None, *, duration_s: float | None =
                             w + 1)
                 contacts, _ = allocate(sim.state.pos, sim.chute, sim.skin, old=sim.state.contacts,
                                        min_capacity=grow)
-                sim.state = eqx.tree_at(lambda s: s.contacts, sim.state, contacts)
-                sim.n_realloc += 1
+                sim = sim.replace(state=eqx.tree_at(lambda s: s.contacts, sim.state, contacts),
+                                  n_realloc=sim.n_realloc + 1)
                 continue
             if np.any(flags["stale"]):
                 if sim.block_steps <= 1:
-                    raise BlowUpError("grains move more than skin/2 in one step: blow-up or skin too small")
-                sim.block_steps = max(1, sim.block_steps // 2)
-                sim.n_stale += 1
+                    raise BlowUpError("grains move more than skin/2 in one step: blow-up or skin too small", sim)
+                sim = sim.replace(block_steps=max(1, sim.block_steps // 2), n_stale=sim.n_stale + 1)
                 continue
             if np.any(flags["nonfinite"]) or np.any(flags["escaped"]):
-                raise BlowUpError(_blowup_message(sim, flags))
+                raise BlowUpError(_blowup_message(sim, flags), sim)
             break
-        sim.state = new
-        sim.chunk += 1
+        good = sim
+        sim = sim.replace(state=new, chunk=sim.chunk + 1)
         if sim.open_end is not None:  # the grains past the open end leave the dynamics
-            sim.open_end.remove_outflow(sim)
-        sim.block_steps = next_block_steps(sim.block_steps, float(np.max(flags["motion"])), sim.max_block_steps)
+            sim = sim.open_end.remove_outflow(sim, last_good=good)
         ser = jax.device_get(ser)
+        series = dict(sim.series)
         for key, val in ser.items():
             val = np.asarray(val)
             if sim.batched:
                 val = np.swapaxes(val, 0, 1)  # (blocks, batch)
-            sim.series.setdefault(key, []).append(val)
+            series[key] = tuple(series.get(key, ())) + (val,)
+        sim = sim.replace(block_steps=next_block_steps(sim.block_steps, float(np.max(flags["motion"])),
+                                                       sim.max_block_steps), series=series)
+        if after_chunk is not None:
+            sim = after_chunk(sim)
         if on_chunk is not None:
             on_chunk(sim, ser)
         if stop_when is not None and stop_when(sim):
@@ -118,8 +124,6 @@ def advance(sim: Sim, n_chunks: int | None = None, *, duration_s: float | None =
 
 
 def restart(sim: Sim, protocol: Protocol) -> Sim:
-    """Begin a new stage (in place): ``protocol``, t = 0 (the step counter), empty series."""
-    sim.protocol = protocol
-    sim.state = eqx.tree_at(lambda s: s.step, sim.state, jnp.zeros_like(sim.state.step))
-    sim.series, sim.chunk = {}, 0
-    return sim
+    """A new stage of ``sim``: ``protocol``, t = 0 (the step counter), empty series."""
+    state = eqx.tree_at(lambda s: s.step, sim.state, jnp.zeros_like(sim.state.step))
+    return sim.replace(protocol=protocol, state=state, series={}, chunk=0)

@@ -141,9 +141,9 @@ def load_sim(path: str, *, dtype=jnp.float64, protocol=None, stiffness_scale=Non
     sim = new_sim(jnp.asarray(a["pos"], dtype), jnp.asarray(a["vel"], dtype), jnp.asarray(a["omega"], dtype),
                   chute, law, protocol, units, **kw)
     if exact:
-        sim.chunk = int(meta.get("chunk", 0))
+        sim = sim.replace(chunk=int(meta.get("chunk", 0)))
     if "open_end" in meta:
-        sim.open_end = OpenEnd.from_meta(meta["open_end"])
+        sim = sim.replace(open_end=OpenEnd.from_meta(meta["open_end"]))
     return sim, meta, a
 
 
@@ -154,8 +154,8 @@ def load_checkpoint(path: str, *, dtype=jnp.float64):
     sim, meta, arrays = load_sim(path, dtype=dtype, exact=True)
     if "run_stage" not in meta:
         raise ValueError(f"resume: {path!r} is not a checkpoint of a run (no run stage)")
-    sim.stage = int(meta["run_stage"])
-    series = {k[2:]: list(np.asarray(v)[None]) for k, v in arrays.items() if k.startswith("x_")}
+    sim = sim.replace(stage=int(meta["run_stage"]))
+    series = {k[2:]: tuple(np.asarray(v)[None]) for k, v in arrays.items() if k.startswith("x_")}
     return sim, meta, dict(stage=sim.stage, series=series, sums=_profile_sums_from(arrays))
 
 
@@ -298,5 +298,4 @@ def sim_from_record(d: dict) -> Sim:
                   blocks_per_chunk=d["blocks_per_chunk"], schedule=d["schedule"], history=j(d["history"]),
                   step=d["step"], max_block_steps=d["max_block_steps"], min_capacity=tuple(d["capacities"]),
                   exact_capacity=True, force=d["force"], torque=d["torque"], n_sliding=d["n_sliding"])
-    sim.open_end = d.get("open_end")
-    return sim
+    return sim.replace(open_end=d.get("open_end"))

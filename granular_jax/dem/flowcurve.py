@@ -43,9 +43,22 @@ Start/stop angles (:func:`start_stop_angles`): start ramps from the settled pack
 flow stage ran until steady) and stop ramps from a *measured* steady flow at the ladder's top
 angle (flowed on until the steadiness test passes, ``Settings.steady_window_s``; at most
 ``Settings.preflow_s``, else NotSteadyError; angles.csv records ``ramp_start_u_top_m_s``
-and ``preflow_s_used``), vmapped over packings x rates, written as
+and ``preflow_s_used``), over packings x rates, written as
 ``angles.csv`` (:data:`granular_jax.tables.ANGLES`, checked: one row per packing and detected
 ramp; undetected ramps go to ``angles_all.csv`` only).
+
+One campaign, two engines: :func:`flow_curve`, :func:`packings_for_angles` and
+:func:`start_stop_angles` take the engine that runs the flows as ``engine``: :class:`OurEngine`
+(the default: the packings of one thickness as one vmapped batch) or
+:class:`granular_jax.dem.lammps.LammpsEngine` (the same packings, angles, durations, windows,
+steadiness test and rows, the flows on LAMMPS; its rows add ``engine`` and ``lammps_dir``). An
+engine has ``started(out)`` (the engine ready to write under ``out``), ``ladder(settled, h,
+angles, st, keep=, progress=)`` (per angle, descending: (angle, one record per packing), and
+the state after the top angle when ``keep``), ``top_flow(settled, theta_top, st)`` (that state
+without a ladder), ``preflow(h, settled, top, theta_top, st, progress)`` (per packing: where
+its stop ramps start and dict(u, flowed_s) of the steady pre-flow) and ``ramps(h, kind,
+settled, starts, protocols, duration_s, st, progress)`` (per (rate, packing, protocol):
+(theta [deg], detected, extra row fields)).
 
 The command line (``granular-jax dem flow-curve``, ``dem angles``) is
 :mod:`granular_jax.cli.dem`; every default is in :class:`granular_jax.dem.settings.Settings`.
@@ -78,8 +91,8 @@ from .settings import Settings
 
 
 def steady_at(batched: Sim, angle_deg: float, duration_s: float, st: Settings, on_chunk=None,
-              carry: dict | None = None) -> dict:
-    """One steady run of a batch at a fixed angle from t = 0: :func:`steady_measure` over
+              carry: dict | None = None) -> tuple[Sim, dict]:
+    """One steady run of a batch at a fixed angle from t = 0, as (sim, statistics): :func:`steady_measure` over
     ``duration_s``, or with ``st.until_steady_s`` > 0 :func:`flow_until_balanced` (until steady
     by the drift test and the momentum balance over the trailing ``st.steady_window_s``, at
     most until_steady_s; then measured over ``duration_s``; ``carry`` as there: a non-empty
@@ -87,70 +100,111 @@ def steady_at(batched: Sim, angle_deg: float, duration_s: float, st: Settings, o
     b = int(np.asarray(batched.state.step).shape[0])
     if st.until_steady_s > 0:
         if not carry:
-            restart(batched, stack_members([Protocol.constant(angle_deg)] * b))
+            batched = restart(batched, stack_members([Protocol.constant(angle_deg)] * b))
         return flow_until_balanced(batched, st.until_steady_s, window_s=st.steady_window_s, measure_s=duration_s,
                                    momentum_tol=st.momentum_tol, steady_tol=st.steady_tol, u_flow=st.u_flow,
                                    dz=st.dz, margin=st.margin, phi_min=st.phi_min, on_chunk=on_chunk, carry=carry)
     if carry:
         raise ValueError("carry: only a run until steady (until_steady_s > 0) resumes mid-way")
-    restart(batched, stack_members([Protocol.constant(angle_deg)] * b))
+    batched = restart(batched, stack_members([Protocol.constant(angle_deg)] * b))
     return steady_measure(batched, duration_s, transient_fraction=st.transient_fraction, steady_tol=st.steady_tol,
                           u_flow=st.u_flow, dz=st.dz, on_chunk=on_chunk)
 
 
-def ladder(batched: Sim, h_over_d: float, angles_deg, st: Settings, *, first_run: int = 0, pbar=None,
-           keep_top=False):
-    """Descend the angle ladder with a batched sim. Returns (runs rows, local rows, top_state):
-    ``top_state`` is a copy of the batch's state after the top angle (for stop ramps)."""
-    units = batched.units
-    runs, local = [], []
-    top = None
-    for j, a in enumerate(sorted(angles_deg, reverse=True)):
-        dur = st.duration_s * (st.first_factor if j == 0 else 1.0)
-        cb = pbar
-        t0 = time.perf_counter()
-        res = steady_at(batched, a, dur, st, on_chunk=cb)
-        wall = time.perf_counter() - t0
-        if j == 0 and keep_top:
-            top = dataclasses.replace(batched, series={})
-        r, lo = run_rows(res, a, h_over_d, dur, wall, st, units, first_run=first_run + len(runs))
-        runs += r
-        local += lo
-    return runs, local, top
+class OurEngine:
+    """This package's DEM as the engine of the campaigns (see the module docstring): the packings
+    of one thickness run as one vmapped batch (:func:`granular_jax.dem.batch.batch_sims`)."""
+
+    name = "ours"
+
+    def started(self, out: str | None) -> OurEngine:
+        return self
+
+    def ladder(self, settled, h, angles, st: Settings, *, keep: bool = False, progress: bool = True):
+        """The batch of ``settled`` down the angle ladder (:func:`steady_at` per angle)."""
+        batched = batch_sims(settled)
+        total_s = sum(st.duration_s * (st.first_factor if j == 0 else 1.0) for j in range(len(angles)))
+        pbar = Progress(f"flow curve h = {h:g} d", total_s, disable=not progress)
+        out, top = [], None
+        for j, a in enumerate(sorted(angles, reverse=True)):
+            dur = st.duration_s * (st.first_factor if j == 0 else 1.0)
+            t0 = time.perf_counter()
+            batched, res = steady_at(batched, a, dur, st, on_chunk=pbar)
+            wall = time.perf_counter() - t0
+            if j == 0 and keep:
+                top = batched.replace(series={})
+            out.append((a, member_records(res, dur, wall)))
+        pbar.close()
+        return out, top
+
+    def top_flow(self, settled, theta_top: float, st: Settings):
+        """The batch of ``settled`` flowing at theta_top for ``st.duration_s``."""
+        b = restart(batch_sims(settled), stack_members([Protocol.constant(theta_top)] * len(settled)))
+        return advance(b, duration_s=st.duration_s)
+
+    def preflow(self, h, settled, top, theta_top: float, st: Settings, progress: bool = True):
+        """The members of ``top`` flowed on until steady (:func:`_steady_top`)."""
+        singles, pre = _steady_top(top, theta_top, st, progress, f"pre-flow of the stop ramps, h = {h:g} d")
+        return singles, [dict(u=float(pre["u"][i]), flowed_s=float(pre["flowed_s"])) for i in range(len(singles))]
+
+    def ramps(self, h, kind: str, settled, starts, protocols, duration_s: float, st: Settings, progress: bool = True):
+        """Every (rate, packing) ramp as one vmapped batch (:func:`granular_jax.dem.ramps.ramp`)."""
+        bsim = batch_sims([starts[i] for _, i, _ in protocols], [p for _, _, p in protocols])
+        pbar = Progress(f"{kind} ramps h = {h:g} d", duration_s, disable=not progress)
+        _, res = ramp(bsim, window_s=st.window_s, max_duration_s=duration_s, on_chunk=pbar)
+        pbar.close()
+        return [(float(th), bool(ok), {}) for th, ok in zip(res["theta_detect_deg"], res["detected"])]
 
 
-def run_rows(res: dict, angle_deg: float, h_over_d: float, duration_s: float, wall_s: float, st: Settings, units,
-             first_run: int = 0):
-    """The runs.csv and local.csv rows of one steady measurement of a batch (``res`` of
-    :func:`steady_measure` or :func:`flow_until_balanced`, with member_profiles) at
-    ``angle_deg``: one run per member, numbered from ``first_run``; bulk bins of the flowing
-    members (:func:`granular_jax.dem.measure.bulk`). wall_s: the batch's wall time."""
-    a = float(angle_deg)
+def member_records(res: dict, duration_s: float, wall_s: float) -> list[dict]:
+    """One record per member of a batch's steady measurement (``res`` of :func:`steady_measure`
+    or :func:`flow_until_balanced`, with member_profiles), as :func:`member_rows` reads them:
+    the u_top statistics, ``profiles``, ``duration_s`` (flowed), ``window_s`` (its length),
+    ``wall_s`` (the batch's wall time / members) and, after :func:`flow_until_balanced`,
+    ``balance`` (the momentum-balance columns)."""
     b = len(res["member_profiles"])
     window = np.broadcast_to(np.asarray(res["window_s"][1], float) - np.asarray(res["window_s"][0], float), (b,))
-    runs, local = [], []
+    out = []
     for i in range(b):
-        run = first_run + i
-        pr = res["member_profiles"][i]
-        bk = bulk(pr, st.margin, st.phi_min)
-        steady, flowing = bool(np.atleast_1d(res["steady"])[i]), bool(np.atleast_1d(res["flowing"])[i])
-        mu_minus_tan = float(bk["mu"] - np.tan(np.deg2rad(a)))  # NaN without bulk bins
         pick = lambda k, i=i: float(np.atleast_1d(res[k])[i])  # noqa: E731
+        r = dict(u_top_m_s=pick("u_top_m_s"), u_top_std_m_s=pick("u_top_std_m_s"),
+                 steady=bool(np.atleast_1d(res["steady"])[i]), flowing=bool(np.atleast_1d(res["flowing"])[i]),
+                 drift=pick("drift"), u_late_m_s=pick("u_late_m_s"), profiles=res["member_profiles"][i],
+                 duration_s=float(res.get("flowed_s", duration_s)), window_s=float(window[i]), wall_s=wall_s / b)
+        if "steady_balance" in res:
+            r["balance"] = dict(mu_minus_tan_se=pick("mu_minus_tan_se"), accel_over_g_cos=pick("accel_over_g_cos"),
+                                steady_balance=bool(np.atleast_1d(res["steady_balance"])[i]),
+                                passed_s=float(res["passed_s"]))
+        out.append(r)
+    return out
+
+
+def member_rows(records: list[dict], angle_deg: float, h_over_d: float, st: Settings, units, first_run: int = 0):
+    """The runs.csv and local.csv rows of the packings' records at ``angle_deg`` (any engine):
+    one run per packing, numbered from ``first_run``; bulk bins of the flowing ones
+    (:func:`granular_jax.dem.measure.bulk`; a record without profiles has no bulk: NaN)."""
+    a = float(angle_deg)
+    runs, local = [], []
+    for i, m in enumerate(records):
+        run = first_run + i
+        pr = m["profiles"]
+        bk = bulk(pr, st.margin, st.phi_min) if pr is not None else dict(
+            phi=np.nan, I=np.nan, mu=np.nan, n_bins=0, z_surface=np.nan, mask=np.zeros(0, bool))
+        steady, flowing = m["steady"], m["flowing"]
+        mu_minus_tan = float(bk["mu"] - np.tan(np.deg2rad(a)))  # NaN without bulk bins
         runs.append(dict(run=run, angle_deg=a, h_over_d=float(h_over_d), d_m=units.length,
-                         u_top_m_s=pick("u_top_m_s"), u_top_std_m_s=pick("u_top_std_m_s"),
-                         phi=bk["phi"], steady=steady, flowing=flowing, drift=pick("drift"),
-                         u_late_m_s=pick("u_late_m_s"), I_mean=bk["I"], mu_mean=bk["mu"],
+                         u_top_m_s=m["u_top_m_s"], u_top_std_m_s=m["u_top_std_m_s"],
+                         phi=bk["phi"], steady=steady, flowing=flowing, drift=m["drift"],
+                         u_late_m_s=m["u_late_m_s"], I_mean=bk["I"], mu_mean=bk["mu"],
                          mu_minus_tan=mu_minus_tan,
                          steady_momentum=bool(steady and abs(mu_minus_tan) < st.momentum_tol),
                          n_bulk_bins=bk["n_bins"], h_surface_over_d=bk["z_surface"] - Z_BASE,
-                         packing=i, duration_s=float(res.get("flowed_s", duration_s)),
-                         window_s=float(window[i]), lx_over_d=st.lx,
-                         stiffness_scale=st.stiffness_scale, wall_s=wall_s / b))
-        if "steady_balance" in res:  # flow_until_balanced: the momentum balance of the layer
-            runs[-1].update(mu_minus_tan_se=pick("mu_minus_tan_se"), accel_over_g_cos=pick("accel_over_g_cos"),
-                            steady_balance=bool(np.atleast_1d(res["steady_balance"])[i]),
-                            passed_s=float(res["passed_s"]), steady_window_s=float(st.steady_window_s))
-        if flowing:
+                         packing=i, duration_s=m["duration_s"], window_s=m["window_s"], lx_over_d=st.lx,
+                         stiffness_scale=st.stiffness_scale, wall_s=m["wall_s"]))
+        if "balance" in m:  # flow_until_balanced: the momentum balance of the layer
+            runs[-1].update(m["balance"], steady_window_s=float(st.steady_window_s))
+        runs[-1].update(m.get("extra", {}))
+        if flowing and pr is not None:
             for k in np.flatnonzero(bk["mask"]):
                 local.append(dict(run=run, z_over_d=float(pr["z"][k] - Z_BASE), I=float(pr["I"][k]),
                                   mu=float(pr["mu"][k]), phi=float(pr["phi"][k]),
@@ -158,6 +212,14 @@ def run_rows(res: dict, angle_deg: float, h_over_d: float, duration_s: float, wa
                                   sigma_zz_pa=float(pr["sigma_zz"][k] * units.stress),
                                   u_m_s=float(pr["u"][k] * units.velocity), steady=steady))
     return runs, local
+
+
+def run_rows(res: dict, angle_deg: float, h_over_d: float, duration_s: float, wall_s: float, st: Settings, units,
+             first_run: int = 0):
+    """The runs.csv and local.csv rows of one steady measurement of a batch (``res`` of
+    :func:`steady_measure` or :func:`flow_until_balanced`, with member_profiles) at
+    ``angle_deg``: :func:`member_rows` of :func:`member_records`. wall_s: the batch's wall time."""
+    return member_rows(member_records(res, duration_s, wall_s), angle_deg, h_over_d, st, units, first_run)
 
 
 def check_grid(h_list, angles):
@@ -175,28 +237,30 @@ def check_grid(h_list, angles):
 
 
 def flow_curve(h_list, angles, st: Settings = Settings(), out: str | None = None, progress=True, log=None,
-               keep=False):
-    """Steady runs over angles x thicknesses (see the module docstring).
+               keep=False, engine=None, packings: dict | None = None):
+    """Steady runs over angles x thicknesses (see the module docstring) on ``engine`` (default
+    :class:`OurEngine`).
 
-    h_list: thicknesses [d]; angles: [deg]. Writes runs.csv, local.csv, flowcurve.nc to
-    ``out`` when given. Returns (runs rows, local rows[, {h: (settled sims, top batched sim,
-    top angle)} with ``keep``]).
+    h_list: thicknesses [d]; angles: [deg]. The packings are prepared per h
+    (:func:`granular_jax.dem.prepare.prepare_packings`), or ``packings`` = {h: [single Sims]}.
+    Writes runs.csv, local.csv, flowcurve.nc to ``out`` when given (after every thickness).
+    Returns (runs rows, local rows[, {h: (settled sims, the engine's state after the top
+    angle, top angle)} with ``keep``]).
     """
+    engine = (engine or OurEngine()).started(out)
     h_list, angles = check_grid(h_list, angles)
     st.validate()
     for h in h_list:
         check_geometry(h, st.lx)
     runs, local, kept = [], [], {}
     for h in h_list:
-        sims = prepare_packings(h, st, Material(), log=log)
-        settled = [dataclasses.replace(s, series={}) for s in sims] if keep else None
-        bsim = batch_sims(sims)
-        total_s = sum(st.duration_s * (st.first_factor if j == 0 else 1.0) for j in range(len(angles)))
-        pbar = Progress(f"flow curve h = {h:g} d", total_s, disable=not progress)
-        r, lo, top = ladder(bsim, h, angles, st, first_run=len(runs), pbar=pbar, keep_top=keep)
-        pbar.close()
-        runs += r
-        local += lo
+        sims = list(packings[h]) if packings and h in packings else prepare_packings(h, st, Material(), log=log)
+        settled = [s.replace(series={}) for s in sims]
+        per_angle, top = engine.ladder(settled, h, angles, st, keep=keep, progress=progress)
+        for a, records in per_angle:
+            r, lo = member_rows(records, a, h, st, settled[0].units, first_run=len(runs))
+            runs += r
+            local += lo
         if keep:
             kept[h] = (settled, top, max(angles))
         if out is not None:  # after every thickness: a partial table survives an interruption
@@ -236,16 +300,19 @@ def write_tables(out: str, runs: list[dict], local: list[dict], st: Settings | N
 
 
 def start_stop_angles(kept: dict, rates, st: Settings = Settings(), *, start_theta0=None, u_start=START_U_T,
-                      u_stop=STOP_U_DEM, max_duration_s=None, out=None, progress=True):
-    """DEM start and stop ramps for several packings and rates; rows in the angles.csv format.
+                      u_stop=STOP_U_DEM, max_duration_s=None, out=None, progress=True, engine=None):
+    """DEM start and stop ramps for several packings and rates on ``engine`` (default
+    :class:`OurEngine`, the engine that made ``kept``); rows in the angles.csv format.
 
-    kept: {h: (settled single sims, batched sim flowing at theta_top, theta_top)} as
+    kept: {h: (settled single sims, the engine's state flowing at theta_top, theta_top)} as
     :func:`flow_curve` returns with ``keep=True`` (or :func:`packings_for_angles`). Start ramps
     begin at rest at ``start_theta0`` (default ``st.start_theta0_deg``; the settled packing,
-    tilted at once), stop ramps from the steady flow at theta_top; each (protocol, h) is one
-    batch of packings x rates, detected over ``st.window_s``. Writes angles.csv (detected
-    ramps) and angles_all.csv (all) to ``out``.
+    tilted at once), stop ramps from the steady flow at theta_top; each (protocol, h) runs
+    packings x rates, detected over ``st.window_s``. Writes angles.csv (detected ramps) and
+    angles_all.csv (all) to ``out``.
     """
+    engine = (engine or OurEngine()).started(out)
+    st.validate()
     rates = [float(r) for r in rates]
     check_positive("rate", rates, "deg/s")
     start_theta0 = st.start_theta0_deg if start_theta0 is None else float(start_theta0)
@@ -254,30 +321,24 @@ def start_stop_angles(kept: dict, rates, st: Settings = Settings(), *, start_the
         d_m = settled[0].units.length
         for prot in ("start", "stop"):
             if prot == "start":
-                members = [s for _ in rates for s in settled]
-                protos = [Protocol.start(r, u_start, start_theta0) for r in rates for _ in settled]
-                span = 90.0 - start_theta0
+                starts, pre, span = settled, None, 90.0 - start_theta0
             else:
-                singles, pre = _steady_top(top, theta_top, st, progress, f"pre-flow of the stop ramps, h = {h:g} d")
-                members = [s for _ in rates for s in singles]
-                protos = [Protocol.stop(r, u_stop, theta_top) for r in rates for _ in singles]
+                starts, pre = engine.preflow(h, settled, top, theta_top, st, progress)
                 span = theta_top
-            bsim = batch_sims(members, protos)
             dur = max_duration_s or min(60.0, span / min(rates))
-            pbar = Progress(f"{prot} ramps h = {h:g} d", dur, disable=not progress)
-            res = ramp(bsim, window_s=st.window_s, max_duration_s=dur, on_chunk=pbar)
-            pbar.close()
-            for k, (r, th, ok) in enumerate(zip([r for r in rates for _ in settled], res["theta_detect_deg"],
-                                               res["detected"])):
-                p_k = k % len(settled)
+            protocols = [(r, i, Protocol.start(r, u_start, start_theta0) if prot == "start"
+                          else Protocol.stop(r, u_stop, theta_top)) for r in rates for i in range(len(starts))]
+            res = engine.ramps(h, prot, settled, starts, protocols, dur, st, progress)
+            for (r, i, _), (th, ok, extra) in zip(protocols, res):
                 rows.append(dict(protocol=prot, h_over_d=float(h), d_m=d_m, rate_deg_s=r,
-                                 u_t_m_s=u_start if prot == "start" else u_stop, theta_deg=float(th),
-                                 detected=bool(ok), packing=p_k,
+                                 u_t_m_s=u_start if prot == "start" else u_stop, theta_deg=th,
+                                 detected=ok, packing=i,
                                  theta0_deg=start_theta0 if prot == "start" else float(theta_top),
-                                 ramp_start_u_top_m_s=float(pre["u"][p_k]) if prot == "stop" else float("nan"),
-                                 preflow_s_used=float(pre["flowed_s"]) if prot == "stop" else float("nan")))
+                                 ramp_start_u_top_m_s=float(pre[i]["u"]) if prot == "stop" else float("nan"),
+                                 preflow_s_used=float(pre[i]["flowed_s"]) if prot == "stop" else float("nan"),
+                                 **extra))
             if out is not None:
-                write_angles(out, rows)
+                write_angle_tables(out, rows)
     return rows
 
 
@@ -291,17 +352,16 @@ def _steady_top(top: Sim, theta_top: float, st: Settings, progress=True, desc="p
     if not st.steady_window_s:
         u = series_si(top)["u_top_m_s"] if top.series else np.full((1, b), np.nan)
         return [member(top, i) for i in range(b)], dict(u=np.mean(u[len(u) // 2:], axis=0), flowed_s=0.0)
-    pre = dataclasses.replace(top, series={})
-    restart(pre, stack_members([Protocol.constant(theta_top)] * b))
+    pre = restart(top, stack_members([Protocol.constant(theta_top)] * b))
     pbar = Progress(desc, st.preflow_s, disable=not progress)
-    res = flow_until_steady(pre, st.preflow_s, window_s=st.steady_window_s, steady_tol=st.steady_tol,
+    pre, res = flow_until_steady(pre, st.preflow_s, window_s=st.steady_window_s, steady_tol=st.steady_tol,
                             u_flow=st.u_flow, min_s=st.preflow_min_s, on_chunk=pbar,
                             what=f"the {desc} (all members)")
     pbar.close()
     return [member(pre, i) for i in range(b)], dict(u=np.atleast_1d(res["u_top_m_s"]), flowed_s=res["flowed_s"])
 
 
-def write_angles(out: str, rows: list[dict]) -> dict:
+def write_angle_tables(out: str, rows: list[dict]) -> dict:
     """angles_all.csv (every ramp) and angles.csv (the detected ones, checked by
     :func:`granular_jax.tables.write_angles`; not written if none) in ``out``."""
     os.makedirs(out, exist_ok=True)
@@ -313,17 +373,17 @@ def write_angles(out: str, rows: list[dict]) -> dict:
     return paths
 
 
-def packings_for_angles(h_list, st: Settings = Settings(), theta_top: float | None = None, log=None) -> dict:
-    """Settled packings and a batch flowing at theta_top (default ``st.theta_top_deg``) for
-    ``st.duration_s`` per h, for :func:`start_stop_angles` when no flow curve was run."""
+def packings_for_angles(h_list, st: Settings = Settings(), theta_top: float | None = None, log=None,
+                        engine=None, packings: dict | None = None) -> dict:
+    """Settled packings (prepared per h, or ``packings`` = {h: [single Sims]}) and ``engine``'s
+    flow at theta_top (default ``st.theta_top_deg``; :class:`OurEngine`: the batch flowing
+    ``st.duration_s``) per h, for :func:`start_stop_angles` when no flow curve was run."""
+    engine = engine or OurEngine()
     theta_top = st.theta_top_deg if theta_top is None else float(theta_top)
     kept = {}
     for h in h_list:
         check_geometry(h, st.lx)
-        sims = prepare_packings(h, st, Material(), log=log)
-        settled = [dataclasses.replace(s, series={}) for s in sims]
-        b = batch_sims(sims)
-        restart(b, stack_members([Protocol.constant(theta_top)] * len(sims)))
-        advance(b, duration_s=st.duration_s)
-        kept[h] = (settled, b, theta_top)
+        sims = list(packings[h]) if packings and h in packings else prepare_packings(h, st, Material(), log=log)
+        settled = [s.replace(series={}) for s in sims]
+        kept[h] = (settled, engine.top_flow(settled, theta_top, st), theta_top)
     return kept

@@ -122,9 +122,9 @@ class OpenEnd:
         idx = np.arange(pos.shape[0])
         return (idx >= self.n_base + self.n_wall) & (inv_mass == 0) & (pos[:, 1] >= self.park_z0 - 0.5)
 
-    def _park(self, sim: Sim, select) -> int:
-        """Park the grains ``select(b, pos, inv_mass) -> (N,) bool`` of every member; in place.
-        Returns how many were parked (all members)."""
+    def _park(self, sim: Sim, select) -> tuple[Sim, int]:
+        """Park the grains ``select(b, pos, inv_mass) -> (N,) bool`` of every member. Returns
+        (the Sim with them parked, how many were parked in all members)."""
         pos, vel, omega = (np.array(a) for a in (sim.state.pos, sim.state.vel, sim.state.omega))
         inv_m, inv_i = np.array(sim.chute.inv_mass), np.array(sim.chute.inv_inertia)
         one = pos.ndim == 2
@@ -142,27 +142,29 @@ class OpenEnd:
         if total:
             sq = (lambda a: a[0]) if one else (lambda a: a)  # noqa: E731
             dt = sim.state.pos.dtype
-            sim.state = eqx.tree_at(lambda s: (s.pos, s.vel, s.omega), sim.state,
-                                    tuple(jnp.asarray(sq(a), dt) for a in (pos, vel, omega)))
-            sim.chute = eqx.tree_at(lambda c: (c.inv_mass, c.inv_inertia), sim.chute,
-                                    (jnp.asarray(sq(inv_m), dt), jnp.asarray(sq(inv_i), dt)))
-        return total
+            sim = sim.replace(
+                state=eqx.tree_at(lambda s: (s.pos, s.vel, s.omega), sim.state,
+                                  tuple(jnp.asarray(sq(a), dt) for a in (pos, vel, omega))),
+                chute=eqx.tree_at(lambda c: (c.inv_mass, c.inv_inertia), sim.chute,
+                                  (jnp.asarray(sq(inv_m), dt), jnp.asarray(sq(inv_i), dt))))
+        return sim, total
 
-    def remove_outflow(self, sim: Sim) -> int:
+    def remove_outflow(self, sim: Sim, last_good: Sim | None = None) -> Sim:
         """Park every mobile grain whose centre has passed the open end (x >= L); raise
-        :class:`BlowUpError` if a mobile grain rose into the parking zone. Called by
-        :func:`granular_jax.dem.driver.advance` after every chunk. Returns the count removed."""
+        :class:`BlowUpError` (with ``last_good``) if a mobile grain rose into the parking
+        zone. Called by :func:`granular_jax.dem.driver.advance` after every chunk. Returns the
+        Sim with them parked."""
         z = np.asarray(sim.state.pos)[..., 1]
         act = np.asarray(sim.chute.inv_mass) > 0
         if np.any(act & (z > self.park_z0 - 2.0)):
             raise BlowUpError(f"DEM open chute at t = {sim.time_s:.4g} s: a grain rose above z = "
                               f"{self.park_z0 - 2:g} d into the parking zone of the removed grains (a violent "
-                              "collision? the time step too large for the stiffness?)")
+                              "collision? the time step too large for the stiffness?)", last_good)
         return self._park(sim, lambda b, pos, im: (im > 0) & (pos[:, 0] >= self.length)
-                          & (np.arange(pos.shape[0]) >= self.first_mobile))
+                          & (np.arange(pos.shape[0]) >= self.first_mobile))[0]
 
-    def open_gate(self, sim: Sim) -> int:
-        """Park the gate's grains (the lower end opens); in place. Returns how many moved."""
+    def open_gate(self, sim: Sim) -> tuple[Sim, int]:
+        """Park the gate's grains (the lower end opens). Returns (the Sim, how many moved)."""
         lo, hi = self.n_base + self.n_wall, self.first_mobile
         return self._park(sim, lambda b, pos, im: (np.arange(pos.shape[0]) >= lo) & (np.arange(pos.shape[0]) < hi)
                           & ~self._parked(pos, im))
@@ -270,12 +272,11 @@ def prepare_open(h: float, length: float, seed: int, law: Law, units: Units, *, 
     vel = jnp.asarray(np.where(mob[:, None], rng.normal(0, 0.1, size=(chute.n, 2)), 0.0), dtype)
     sim = new_sim(pos, vel, jnp.zeros(chute.n, dtype), chute, law.astype(dtype), Protocol.constant(0.0), units,
                   min_capacity=dense_capacities(chute, 0.3))
-    sim.open_end = oe
+    sim = sim.replace(open_end=oe)
     info = dict(h=float(h), length=float(length), lx=float(oe.lx), seed=int(seed), n_mobile=int(mob.sum()),
                 n_base=chute.n_base, open=True, fill_deg=float(theta_deg))
     for name, theta, dur, u in (("pour", 0.0, pour_s, 5e-3), ("settle", theta_deg, settle_s, rest_u)):
-        restart(sim, Protocol.constant(theta))
-        advance(sim, duration_s=dur, stop_when=at_rest(u), on_chunk=on_chunk)
+        sim = advance(restart(sim, Protocol.constant(theta)), duration_s=dur, stop_when=at_rest(u), on_chunk=on_chunk)
         s = series_si(sim)
         info[f"{name}_s"] = float(s["t_s"][-1])
         log(f"{name} at {theta:g} deg: {info[f'{name}_s']:.3f} s, u_top = {float(s['u_top_m_s'][-1]):.2e} m/s")
@@ -293,11 +294,12 @@ def erosion_protocol(rate_deg_s=1.0, u_t=0.1, theta0_deg=LAB_THETA0_DEG) -> Prot
 
 
 class _Erosion:
-    """The per-member state machine of :func:`erosion`, run after every chunk: it records
-    ``theta`` (the angle of every sample) and ``phase`` (:data:`PHASES` index) in
-    ``sim.series`` (so checkpoints carry it and a resumed run rebuilds it from them), detects,
-    holds the angle and ends the run. A ramp gives up past THETA_LIMIT_DEG, or once the
-    camera's thickness fell below DRAINED_FRACTION of its first sample."""
+    """The per-member state machine of :func:`erosion`, run after every chunk (the driver's
+    ``after_chunk``, returning the new Sim): it records ``theta`` (the angle of every sample)
+    and ``phase`` (:data:`PHASES` index) in ``sim.series`` (so checkpoints carry it and a
+    resumed run rebuilds it from them), detects, holds the angle and ends the run. A ramp gives
+    up past THETA_LIMIT_DEG, or once the camera's thickness fell below DRAINED_FRACTION of its
+    first sample."""
 
     def __init__(self, sim: Sim, ramp: Protocol, u_stop: float, window_s: float):
         self.ramp, self.u_stop, self.window_s = ramp, float(u_stop), float(window_s)
@@ -319,13 +321,14 @@ class _Erosion:
                            (jnp.asarray(th0.reshape(np.shape(p.theta0)), dt),
                             jnp.asarray(thd.reshape(np.shape(p.theta_dot)), dt)))
 
-    def __call__(self, sim: Sim, ser=None) -> None:
+    def __call__(self, sim: Sim) -> Sim:
         steps = np.asarray(sim.series["step"][-1])
         new = len(steps)
         dt_s = float(np.asarray(sim.law.dt).reshape(-1)[0]) * sim.units.time
         t_new = steps * (np.asarray(sim.law.dt) * sim.units.time if steps.ndim == 2 else dt_s)
         p = jax.tree_util.tree_map(lambda a: np.asarray(a, np.float64), sim.protocol)
-        sim.series.setdefault("theta", []).append(p.theta0 + p.theta_dot * t_new)  # the angle of each sample
+        theta_new = p.theta0 + p.theta_dot * t_new  # the angle of each sample
+        sim = sim.replace(series=dict(sim.series, theta=tuple(sim.series.get("theta", ())) + (theta_new,)))
         span = (steps[-1].reshape(-1)[0] - steps[0].reshape(-1)[0]) * dt_s + self.window_s
         s = series_si(sim, last_s=span)
         t = s["t_s"] if s["t_s"].ndim == 1 else s["t_s"][:, 0]
@@ -352,43 +355,38 @@ class _Erosion:
                     phase[:, b] = self.phase[b] = 3
             elif self.phase[b] == 1 and hit_stop[b] >= 0:
                 phase[hit_stop[b] - start:, b] = self.phase[b] = 2
-        sim.series.setdefault("phase", []).append(phase if steps.ndim == 2 else phase[:, 0])
-        sim.protocol = self.protocol_now(sim)
+        phase = phase if steps.ndim == 2 else phase[:, 0]
+        sim = sim.replace(series=dict(sim.series, phase=tuple(sim.series.get("phase", ())) + (phase,)))
+        return sim.replace(protocol=self.protocol_now(sim))
 
     def done(self, sim: Sim) -> bool:
         return bool(np.all(self.phase >= 2))
 
 
 def erosion(sim: Sim, ramp: Protocol, u_stop: float, max_s: float, *, window_s=DETECT_WINDOW_S, on_chunk=None,
-            resume: dict | None = None) -> dict:
+            resume: dict | None = None) -> tuple[Sim, dict]:
     """The laboratory protocol on an open chute (``sim.open_end``, gate closed, at rest at the
     ramp's initial angle; or ``resume`` = dict(series) of a checkpoint of this run): open the
     gate, tilt (``ramp``: :func:`erosion_protocol`, a (batched) start ramp that holds), hold
     each member's angle at its detection, run until every member's windowed camera u_top
     falls to ``u_stop`` [m/s] (or the ramp gives up: past THETA_LIMIT_DEG or drained at the
     camera), at most ``max_s`` of simulated time. ``on_chunk(sim, series_chunk)`` after the
-    driver's bookkeeping (checkpoints are consistent). Returns :func:`erosion_result`."""
+    driver's bookkeeping (checkpoints are consistent). Returns (the Sim at the end,
+    :func:`erosion_result`)."""
     oe = sim.open_end
     if oe is None:
         raise ValueError("erosion: the packing is not an open chute (dem prepare --open)")
     check_positive("u_stop", u_stop, "m/s")
     check_positive("duration", max_s, "s")
     if resume is None:
-        restart(sim, ramp)
-        oe.open_gate(sim)
+        sim, _ = oe.open_gate(restart(sim, ramp))
     else:
-        sim.series = resume["series"]
+        sim = sim.replace(series=resume["series"])
     drv = _Erosion(sim, ramp, u_stop, window_s)
-    sim.protocol = drv.protocol_now(sim)
-
-    def cb(s, ser):
-        drv(s, ser)
-        if on_chunk is not None:
-            on_chunk(s, ser)
-
+    sim = sim.replace(protocol=drv.protocol_now(sim))
     if not drv.done(sim) and sim.time_s < max_s:
-        advance(sim, duration_s=max_s - sim.time_s, on_chunk=cb, stop_when=drv.done)
-    return erosion_result(sim, u_stop, window_s)
+        sim = advance(sim, duration_s=max_s - sim.time_s, on_chunk=on_chunk, stop_when=drv.done, after_chunk=drv)
+    return sim, erosion_result(sim, u_stop, window_s)
 
 
 def open_series_si(sim: Sim) -> dict:

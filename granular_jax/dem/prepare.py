@@ -104,10 +104,11 @@ def build_chute(h: float, lx: float, seed: int, polydispersity=0.2, phi_ref=0.52
 
 
 def _run_stage(sim: Sim, theta_deg: float, duration_s: float, until=None, on_chunk=None):
-    """A stage at a fixed angle from t = 0 (:func:`~granular_jax.dem.driver.restart`)."""
-    restart(sim, Protocol.constant(theta_deg))
-    advance(sim, duration_s=duration_s, stop_when=until, on_chunk=on_chunk)
-    return series_si(sim)
+    """A stage at a fixed angle from t = 0 (:func:`~granular_jax.dem.driver.restart`): (sim,
+    its series in SI)."""
+    sim = advance(restart(sim, Protocol.constant(theta_deg)), duration_s=duration_s, stop_when=until,
+                  on_chunk=on_chunk)
+    return sim, series_si(sim)
 
 
 def at_rest(u_max_m_s):
@@ -136,7 +137,7 @@ def pour(h: float, lx: float, seed: int, law: Law, units: Units, *, pour_s=Setti
     sim = new_sim(pos, vel, jnp.zeros(chute.n, dtype), chute, law.astype(dtype), Protocol.constant(0.0), units,
                   min_capacity=dense_capacities(chute, 0.3))
     info = {}
-    s = _run_stage(sim, 0.0, pour_s, until=at_rest(5e-3), on_chunk=on_chunk)
+    sim, s = _run_stage(sim, 0.0, pour_s, until=at_rest(5e-3), on_chunk=on_chunk)
     info["pour_s"] = float(s["t_s"][-1])
     log(f"poured: t = {info['pour_s']:.3f} s, z_max = {s['z_max_m'][-1] / units.length:.1f} d")
     info.update(h=float(h), lx=float(lx), seed=int(seed), n_mobile=chute.n_mobile, n_base=chute.n_base)
@@ -161,19 +162,19 @@ def prepare(h: float, lx: float, seed: int, law: Law, units: Units, *, pour_s=Se
     sim, info = pour(h, lx, seed, law, units, pour_s=pour_s, polydispersity=polydispersity, dtype=dtype,
                      on_chunk=on_chunk, log=log)
     if steady_window_s:
-        restart(sim, Protocol.constant(flow_deg))
-        res = flow_until_steady(sim, flow_s, window_s=steady_window_s, steady_tol=steady_tol, u_flow=u_flow,
-                                min_s=min_flow_s, on_chunk=on_chunk, what="the flow stage of the packing")
+        sim, res = flow_until_steady(restart(sim, Protocol.constant(flow_deg)), flow_s, window_s=steady_window_s,
+                                     steady_tol=steady_tol, u_flow=u_flow, min_s=min_flow_s, on_chunk=on_chunk,
+                                     what="the flow stage of the packing")
         info["flow_s"] = sim.time_s
         info["flow_u_top_m_s"] = float(res["u_top_m_s"])
         info["flow_drift"] = float(res["drift"])
     else:
-        s = _run_stage(sim, flow_deg, flow_s, on_chunk=on_chunk)
+        sim, s = _run_stage(sim, flow_deg, flow_s, on_chunk=on_chunk)
         info["flow_s"] = float(s["t_s"][-1])
         info["flow_u_top_m_s"] = float(np.mean(s["u_top_m_s"][len(s["u_top_m_s"]) // 2:]))
     log(f"flowed at {flow_deg:g} deg: {info['flow_s']:.3f} s, u_top = {info['flow_u_top_m_s']:.3f} m/s"
         + (f" (steady: drift {info['flow_drift']:.3g})" if "flow_drift" in info else ""))
-    s = _run_stage(sim, rest_deg, settle_s, until=at_rest(rest_u), on_chunk=on_chunk)
+    sim, s = _run_stage(sim, rest_deg, settle_s, until=at_rest(rest_u), on_chunk=on_chunk)
     info["settle_s"] = float(s["t_s"][-1])
     info["settled_u_top_m_s"] = float(s["u_top_m_s"][-1])
     log(f"settled at {rest_deg:g} deg: {info['settle_s']:.3f} s, u_top = {info['settled_u_top_m_s']:.2e} m/s")

@@ -34,7 +34,7 @@ def _run_stages(protocol: Protocol, preflow_s: float = 0.0) -> list[str]:
 def run_protocol(sim: Sim, protocol: Protocol, duration_s: float, *, preflow_s: float = 0.0,
                  steady_window_s: float = 0.0, preflow_min_s: float = 0.0, window_s: float = DETECT_WINDOW_S,
                  steady_tol=STEADY_TOL, u_flow=U_FLOW, resume: dict | None = None,
-                 on_chunk: Callable | None = None) -> dict:
+                 on_chunk: Callable | None = None) -> tuple[Sim, dict]:
     """Run one DEM protocol from a packing, stage by stage (:func:`_run_stages`); each stage
     starts at t = 0 and runs by simulated time.
 
@@ -61,8 +61,8 @@ def run_protocol(sim: Sim, protocol: Protocol, duration_s: float, *, preflow_s: 
     ``t_detect_s`` (ramps); after a preflow ``ramp_start_u_top_m_s`` (the mean u_top over
     the trailing steadiness window the ramp started from; without the test: over the
     preflow's second half), ``preflow_s_used`` (how long it flowed) and ``preflow_drift``;
-    ``simulated_s`` (of the last stage), ``n_reallocations``, ``stages``.
-    ``sim`` holds the last stage's series (:func:`series_si`).
+    ``simulated_s`` (of the last stage), ``n_reallocations``, ``stages``; as (sim, result),
+    the Sim holding the last stage's series (:func:`series_si`).
     """
     stages = _run_stages(protocol, preflow_s)
     first = 0 if resume is None else int(resume["stage"])
@@ -71,26 +71,25 @@ def run_protocol(sim: Sim, protocol: Protocol, duration_s: float, *, preflow_s: 
         name = stages[i]
         stage_protocol = protocol.at_start() if name == "preflow" else protocol
         resumed = resume is not None and i == first
-        sim.stage = i
         if resumed:
-            sim.protocol, sim.series = stage_protocol, resume["series"]
+            sim = sim.replace(protocol=stage_protocol, series=resume["series"], stage=i)
         else:
-            restart(sim, stage_protocol)
+            sim = restart(sim, stage_protocol).replace(stage=i)
         dur = preflow_s if name == "preflow" else duration_s
         remaining = max(0.0, dur - sim.time_s)
         if name == "preflow" and steady_window_s > 0:
-            pre = flow_until_steady(sim, preflow_s, window_s=steady_window_s, steady_tol=steady_tol, u_flow=u_flow,
+            sim, pre = flow_until_steady(sim, preflow_s, window_s=steady_window_s, steady_tol=steady_tol, u_flow=u_flow,
                                     min_s=preflow_min_s, on_chunk=on_chunk, what="the pre-flow of the stop ramp")
             out.update(ramp_start_u_top_m_s=float(np.atleast_1d(pre["u_top_m_s"])[0]), preflow_s_used=sim.time_s,
                        preflow_drift=float(np.atleast_1d(pre["drift"])[0]), preflow_window_s=steady_window_s)
             continue
         if name == "steady":
-            res = steady_measure(sim, remaining, window_start_s=0.5 * dur, steady_tol=steady_tol, u_flow=u_flow,
+            sim, res = steady_measure(sim, remaining, window_start_s=0.5 * dur, steady_tol=steady_tol, u_flow=u_flow,
                                  sums=resume.get("sums") if resumed else None, on_chunk=on_chunk)
             out.update({k: v for k, v in res.items() if k != "sums"})
         elif remaining > 0:
-            advance(sim, duration_s=remaining, on_chunk=on_chunk,
-                    stop_when=RampDone(window_s) if name == "ramp" else None)
+            sim = advance(sim, duration_s=remaining, on_chunk=on_chunk,
+                          stop_when=RampDone(window_s) if name == "ramp" else None)
         if name == "preflow":  # fixed duration (steady_window_s = 0)
             u = series_si(sim)["u_top_m_s"]
             out.update(ramp_start_u_top_m_s=float(np.mean(u[len(u) // 2:])), preflow_s_used=sim.time_s)
@@ -105,4 +104,4 @@ def run_protocol(sim: Sim, protocol: Protocol, duration_s: float, *, preflow_s: 
     out["simulated_s"] = float(ss["t_s"][-1])
     out["n_reallocations"] = sim.n_realloc
     out["stages"] = stages
-    return out
+    return sim, out

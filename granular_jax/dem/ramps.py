@@ -46,12 +46,13 @@ class RampDone:
         return bool(np.all(self.seen)) or bool(past_limit(sim.theta_deg()))
 
 
-def ramp(sim: Sim, *, window_s=DETECT_WINDOW_S, max_duration_s=60.0, on_chunk=None) -> dict:
+def ramp(sim: Sim, *, window_s=DETECT_WINDOW_S, max_duration_s=60.0, on_chunk=None) -> tuple[Sim, dict]:
     """Start or stop run with ``sim.protocol``: advance until every member detects (windowed
     u_top crosses u_t / u_stop), theta passes +-THETA_LIMIT_DEG, or max_duration_s. Returns
-    theta at detection [deg] (NaN where not detected), detected, the windowed u_top."""
-    advance(sim, duration_s=max_duration_s, on_chunk=on_chunk, stop_when=RampDone(window_s))
+    (the Sim at the end, dict(theta_detect_deg: theta at detection [deg], NaN where not
+    detected; detected; u_top_window: the windowed u_top))."""
+    sim = advance(sim, duration_s=max_duration_s, on_chunk=on_chunk, stop_when=RampDone(window_s))
     first, u_win, s = detection(sim, window_s)
     th = s["theta_deg"] if s["theta_deg"].ndim == 2 else s["theta_deg"][:, None]
     theta_det = np.where(first >= 0, th[np.maximum(first, 0), np.arange(th.shape[1])], np.nan)
-    return dict(theta_detect_deg=theta_det, detected=first >= 0, u_top_window=u_win)
+    return sim, dict(theta_detect_deg=theta_det, detected=first >= 0, u_top_window=u_win)

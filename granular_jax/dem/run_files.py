@@ -86,7 +86,9 @@ class RunFiles:
             self.last_ck = time.time()
 
     def blew_up(self, error: BlowUpError) -> BlowUpError:
-        """The BlowUpError to raise: the last good chunk checkpointed, named in one line."""
+        """The BlowUpError to raise: the last good chunk (:attr:`sim`, as the last
+        :meth:`on_chunk` saw it: with a steady measurement's running sums) checkpointed,
+        named in one line."""
         self.checkpoint(self.sim)
         return BlowUpError(f"{str(error).splitlines()[0]} (last good checkpoint: {self.ck})")
 

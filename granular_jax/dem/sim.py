@@ -26,10 +26,13 @@ from .system import Chute, Law, Units
 
 MAX_BLOCK_STEPS = 200  # default cap on block_steps: bounds the spacing of the recorded series (and of the chunks)
 
-@dataclasses.dataclass
+@dataclasses.dataclass(frozen=True)
 class Sim:
     """Everything one (or a batch of) chute run needs; ``batched`` when leaves have a leading
-    batch axis. ``series`` collects the per-block observables (numpy, internal units)."""
+    batch axis. Immutable: the driver (:func:`granular_jax.dem.driver.advance`) and every run
+    return a new Sim, and :meth:`replace` makes a changed copy. ``series`` holds the per-block
+    observables (numpy, internal units) as {name: tuple of per-chunk arrays (blocks,) or
+    (blocks, batch)}."""
 
     state: State
     chute: Chute
@@ -49,6 +52,10 @@ class Sim:
     profile_sums: object = None  # running ProfileSums of a steady measurement (checkpointed)
     stage: int = 0  # the stage of run_protocol being run (checkpointed)
     open_end: object = None  # an open chute's layout (granular_jax.dem.open_chute.OpenEnd) or None: periodic
+
+    def replace(self, **changes) -> Sim:
+        """A copy with ``changes`` (fields by name)."""
+        return dataclasses.replace(self, **changes)
 
     @property
     def steps_per_chunk(self) -> int:

@@ -20,7 +20,6 @@ when the stage's file is written; its CPU time is added to the stage's.
 
 from __future__ import annotations
 
-import dataclasses
 import os
 import time
 
@@ -74,9 +73,8 @@ def read_part(path: str):
     rec, meta = load_record(path)
     if meta["kind"] != PART:
         raise ValueError(f"stage: {path!r} is a {meta['kind']!r} record, not a mid-stage checkpoint")
-    sim = sim_from_record(rec["sim"])
-    sim.series = rec["series"]
-    sim.chunk = len(sim.series.get("step", []))
+    series = {k: tuple(v) for k, v in rec["series"].items()}
+    sim = sim_from_record(rec["sim"]).replace(series=series, chunk=len(series.get("step", ())))
     return sim, rec["spent"], rec["carry"]
 
 
@@ -147,7 +145,7 @@ class Stages:
         info["simulated_s"] = float(ser["t_s"].reshape(len(ser["t_s"]), -1)[-1, 0]) if sim.series else 0.0
         self.kv(f"stage_{self.tag}_{name}", f"simulated {info['simulated_s']:.3f} s, wall {info['wall_s']:.1f} s, "
                 f"cpu {info['cpu_s']:.1f} s")
-        keep = dataclasses.replace(sim, series={}, profile_sums=None)
+        keep = sim.replace(series={}, profile_sums=None)
         write_stage(p, keep, info)
         if os.path.isfile(part):
             os.remove(part)

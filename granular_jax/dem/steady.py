@@ -39,7 +39,7 @@ from .sim import Sim, first_step, steps_for
 
 
 def steady_measure(sim: Sim, duration_s: float, *, transient_fraction=0.5, window_start_s: float | None = None,
-                   steady_tol=STEADY_TOL, u_flow=U_FLOW, dz=1.0, sums=None, on_chunk=None) -> dict:
+                   steady_tol=STEADY_TOL, u_flow=U_FLOW, dz=1.0, sums=None, on_chunk=None) -> tuple[Sim, dict]:
     """The steady measurement: advance ``duration_s`` of simulated time at ``sim.protocol``;
     the last (1 - transient_fraction) of it is the measurement window, by time.
 
@@ -52,27 +52,24 @@ def steady_measure(sim: Sim, duration_s: float, *, transient_fraction=0.5, windo
     resumed measurement has the same bins), empty bins above the layer trimmed; ``sums``
     the summed snapshots. ``window_start_s`` (simulated time of the window start,
     overriding transient_fraction) and ``sums`` (profile sums so far, kept in
-    ``sim.profile_sums`` after every chunk for checkpoints) continue an interrupted
-    measurement exactly (the window and the profiles then cover the whole run, not only
-    what follows the resume)."""
+    ``profile_sums`` of the Sim that ``on_chunk`` sees, for checkpoints) continue an
+    interrupted measurement exactly (the window and the profiles then cover the whole run,
+    not only what follows the resume). Returns (the Sim at the end, the statistics)."""
     t_start = sim.time_s
     t_window = t_start + transient_fraction * float(duration_s) if window_start_s is None else float(window_start_s)
     edges = profile_edges(sim, dz)
     acc = {"sums": sums}
     n_before = 0 if window_start_s is not None else sum(len(v) for v in sim.series.get("u_top", []))
-    sim.profile_sums = sums
 
     def cb(s, ser):
         if s.time_s > t_window * (1 + 1e-12):
             f = profile_sums_batch_jit if s.batched else profile_sums_jit
             acc["sums"] = add_sums(acc["sums"], f(s.state, s.chute, s.law, edges))
-            s.profile_sums = acc["sums"]
         if on_chunk is not None:
-            on_chunk(s, ser)
+            on_chunk(s.replace(profile_sums=acc["sums"]), ser)
 
     if duration_s > 0:
-        advance(sim, duration_s=duration_s, on_chunk=cb)
-    sim.profile_sums = None
+        sim = advance(sim.replace(profile_sums=None), duration_s=duration_s, on_chunk=cb)
     s = series_si(sim)
     t_rec = s["t_s"][n_before:] if s["t_s"].ndim == 1 else s["t_s"][n_before:, 0]
     i0 = n_before + int(np.searchsorted(t_rec, t_window * (1 + 1e-12), side="left"))
@@ -81,7 +78,7 @@ def steady_measure(sim: Sim, duration_s: float, *, transient_fraction=0.5, windo
     if acc["sums"] is not None:
         res["sums"] = sums = jax.device_get(acc["sums"])
         res.update(window_profiles(sim, sums, edges))
-    return res
+    return sim.replace(profile_sums=None), res
 
 
 def profile_edges(sim: Sim, dz: float = 1.0):
@@ -140,7 +137,7 @@ def trailing_steady(sim: Sim, window_s: float, steady_tol=STEADY_TOL, u_flow=U_F
 
 
 def flow_until_steady(sim: Sim, max_s: float, *, window_s: float, steady_tol=STEADY_TOL, u_flow=U_FLOW,
-                      min_s: float = 0.0, on_chunk=None, what: str = "the flow") -> dict:
+                      min_s: float = 0.0, on_chunk=None, what: str = "the flow") -> tuple[Sim, dict]:
     """Advance ``sim`` (at its protocol, from its current time) until the steadiness test of
     :func:`trailing_steady` passes (the test of a steady run: flowing, and the means of
     u_top over the two halves of the trailing ``window_s`` differ by less than steady_tol;
@@ -149,14 +146,14 @@ def flow_until_steady(sim: Sim, max_s: float, *, window_s: float, steady_tol=STE
     Raises :class:`NotSteadyError` naming the limit and the last drift if it is not steady
     by then (a ramp must never start from an unsteady flow). Returns the trailing-window
     statistics plus ``u_top_m_s`` (its mean u_top, per member for a batch) and
-    ``flowed_s`` (the stage time flowed)."""
+    ``flowed_s`` (the stage time flowed), with the Sim at the end: (sim, statistics)."""
     def check(s):
         return s.time_s >= min_s * (1 - 1e-9) and trailing_steady(s, window_s, steady_tol, u_flow)["all_steady"]
 
     if not (sim.series and check(sim)):
         remaining = float(max_s) - sim.time_s
         if remaining > 0:
-            advance(sim, duration_s=remaining, on_chunk=on_chunk, stop_when=check)
+            sim = advance(sim, duration_s=remaining, on_chunk=on_chunk, stop_when=check)
     res = trailing_steady(sim, window_s, steady_tol, u_flow)
     if not (res["all_steady"] and sim.time_s >= min_s * (1 - 1e-9)):
         drift = np.atleast_1d(res["drift"])
@@ -166,14 +163,15 @@ def flow_until_steady(sim: Sim, max_s: float, *, window_s: float, steady_tol=STE
             f"of u_top between the halves of the last {float(window_s):g} s is "
             f"{', '.join(f'{x:+.3g}' for x in drift)} (tolerance {steady_tol:g}), u_top "
             f"{', '.join(f'{x:.3g}' for x in u)} m/s (flowing above {u_flow:g}); raise the limit "
-            f"(dem run --preflow, dem prepare --flow-s) or check that the layer flows at this angle")
+            f"(dem run --preflow, dem prepare --flow-s) or check that the layer flows at this angle", sim)
     res["flowed_s"] = sim.time_s
-    return res
+    return sim, res
 
 
 def flow_until_balanced(sim: Sim, max_s: float, *, window_s: float, measure_s: float = 0.0,
                         momentum_tol=MOMENTUM_TOL, steady_tol=STEADY_TOL, u_flow=U_FLOW, dz=1.0, margin=2.0,
-                        phi_min=PHI_MIN, min_s: float = 0.0, on_chunk=None, carry: dict | None = None) -> dict:
+                        phi_min=PHI_MIN, min_s: float = 0.0, on_chunk=None,
+                        carry: dict | None = None) -> tuple[Sim, dict]:
     """Advance ``sim`` (at its protocol, from its current time) until every member is steady
     by the drift test of :func:`trailing_steady` over the trailing ``window_s`` *and* by the
     layer's momentum balance over the same window, |dU/dt| / (g cos theta) < momentum_tol,
@@ -200,7 +198,8 @@ def flow_until_balanced(sim: Sim, max_s: float, *, window_s: float, measure_s: f
     (bulk, :func:`granular_jax.dem.measure.bulk`, ``margin`` [d], ``phi_min``) and
     ``mu_minus_tan_se`` (from four sub-windows), ``accel_over_g_cos`` (dU/dt / (g cos theta)
     over the window), ``steady_balance`` (steady by both tests); ``window_s`` = (start, end),
-    ``flowed_s``, ``passed_s`` (stage time at which the test passed, NaN if it did not)."""
+    ``flowed_s``, ``passed_s`` (stage time at which the test passed, NaN if it did not).
+    Returns (the Sim at the end, the statistics)."""
     edges = profile_edges(sim, dz)
     f = profile_sums_batch_jit if sim.batched else profile_sums_jit
     carry = {} if carry is None else carry
@@ -249,7 +248,7 @@ def flow_until_balanced(sim: Sim, max_s: float, *, window_s: float, measure_s: f
     if "passed_s" not in carry:  # else resumed in the measurement
         remaining = float(max_s) - sim.time_s
         if remaining > 0 and not (snaps and check(sim)):  # (resumed at the chunk that passed: no more)
-            advance(sim, duration_s=remaining, on_chunk=cb, stop_when=check)
+            sim = advance(sim, duration_s=remaining, on_chunk=cb, stop_when=check)
         passed = bool(snaps) and check(sim)
         carry["passed_s"] = sim.time_s if passed else float("nan")
         carry["measure_end_step"] = first_step(sim) + steps_for(sim, measure_s)
@@ -260,7 +259,7 @@ def flow_until_balanced(sim: Sim, max_s: float, *, window_s: float, measure_s: f
         left = carry["measure_end_step"] - first_step(sim)
         if left > 0:
             dt_s = float(np.asarray(sim.law.dt).reshape(-1)[0]) * sim.units.time
-            advance(sim, duration_s=(left - 0.5) * dt_s, on_chunk=cb)  # (ceil: exactly `left` steps)
+            sim = advance(sim, duration_s=(left - 0.5) * dt_s, on_chunk=cb)  # (ceil: exactly `left` steps)
         w = float(measure_s)
     res, pr, m = stats(sim, w)
     if pr is not None:
@@ -271,4 +270,4 @@ def flow_until_balanced(sim: Sim, max_s: float, *, window_s: float, measure_s: f
                              & long_enough & passed)
     res["window_s"] = (res["window_s"][1] - w, res["window_s"][1])
     res["flowed_s"], res["passed_s"] = sim.time_s, passed_s
-    return res
+    return sim, res

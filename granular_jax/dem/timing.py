@@ -87,13 +87,13 @@ def batch_sim(b, h, lx, dtype, *, schedule="fixed", skin=0.3, stiffness_scale=10
 def timed(sim, n_mobile, label, *, steps=2000, warmup=30000, out=print):
     """Particle-steps/s of ``sim`` after a warm-up (compile, compaction, reallocations)."""
 
-    advance(sim, max(1, warmup // sim.steps_per_chunk))  # compile + compaction + reallocations
-    advance(sim, 1)  # compile of the final shapes
+    sim = advance(sim, max(1, warmup // sim.steps_per_chunk))  # compile + compaction + reallocations
+    sim = advance(sim, 1)  # compile of the final shapes
     jax.block_until_ready(sim.state.pos)
     for _attempt in range(4):  # a window with a reallocation times a recompile: redo it
         before, stale_before, s0 = sim.n_realloc, sim.n_stale, first_step(sim)
         t0 = time.perf_counter()
-        advance(sim, max(1, steps // sim.steps_per_chunk))
+        sim = advance(sim, max(1, steps // sim.steps_per_chunk))
         jax.block_until_ready(sim.state.pos)
         wall = time.perf_counter() - t0
         if sim.n_realloc == before:

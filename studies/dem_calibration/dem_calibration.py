@@ -240,7 +240,7 @@ def main(argv=None):
     def do_angle(angle):
         @resumable
         def fn(sim, cb, resumed, carry):  # carry: flow_until_balanced's window (resumed: from a checkpoint)
-            res = steady_at(sim, angle, a.measure, st, on_chunk=cb, carry=carry)  # st.until_steady_s = --max-s
+            sim, res = steady_at(sim, angle, a.measure, st, on_chunk=cb, carry=carry)  # st.until_steady_s = --max-s
             keep = {k: res[k] for k in KEEP if k in res}
             keep["member_profiles"] = [{k: np.asarray(v) for k, v in p.items()} for p in keep["member_profiles"]]
             return sim, dict(res=keep)

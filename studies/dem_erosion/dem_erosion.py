@@ -160,8 +160,7 @@ def main(argv=None):
             for k in range(b):
                 s, info = prepare_open(h, a.length, 1000 * k, law, units, pour_s=st.pour_s, settle_s=st.settle_s,
                                        dtype=dtype, on_chunk=cb, log=lambda m: None)
-                s.open_end = s.open_end.with_camera(cam, win)
-                sims.append(s)
+                sims.append(s.replace(open_end=s.open_end.with_camera(cam, win)))
             batch = batch_sims(sims)
             return batch, dict(n_mobile=info["n_mobile"], h_cam=[float(np.asarray(s.series["h_cam"][-1])[-1])
                                                                    for s in sims])
@@ -169,10 +168,10 @@ def main(argv=None):
 
     def do_erosion(rate, tag):
         @resumable
-        def fn(sim, cb, resumed):  # resumed: a mid-stage checkpoint of this run, with its series
+        def fn(sim, cb, resumed, carry):  # resumed: a mid-stage checkpoint of this run, with its series
             ramp = stack_members([erosion_protocol(rate, a.ut)] * b)
-            res = erosion(sim, ramp, a.u_stop, (30.0 - 14.3) / rate + a.hold_s, on_chunk=cb,
-                          resume=dict(series=sim.series) if resumed else None)
+            sim, res = erosion(sim, ramp, a.u_stop, (30.0 - 14.3) / rate + a.hold_s, on_chunk=cb,
+                               resume=dict(series=sim.series) if resumed else None)
             s = open_series_si(sim)  # the stage file keeps no series: the spatio-temporal record here
             np.savez_compressed(os.path.join(a.out, f"series_{tag}_erosion_{rate:g}.npz"),
                                 **{k: np.asarray(s[k], np.float32) for k in SERIES})

@@ -123,9 +123,9 @@ def main(argv=None):
         return fn
 
     def do_s24(sim, cb):
-        restart(sim, stack_members([Protocol.constant(24.0)] * b))
-        r = flow_until_steady(sim, a.preflow_s, window_s=st.steady_window_s, steady_tol=st.steady_tol,
-                              u_flow=st.u_flow, on_chunk=cb, what="the pre-flow")
+        sim = restart(sim, stack_members([Protocol.constant(24.0)] * b))
+        sim, r = flow_until_steady(sim, a.preflow_s, window_s=st.steady_window_s, steady_tol=st.steady_tol,
+                                   u_flow=st.u_flow, on_chunk=cb, what="the pre-flow")
         return sim, dict(u=[float(x) for x in np.atleast_1d(r["u_top_m_s"])], flowed_s=float(r["flowed_s"]),
                          drift=[float(x) for x in np.atleast_1d(r["drift"])])
 
@@ -137,16 +137,16 @@ def main(argv=None):
             else:
                 p, span = Protocol.start(rate, START_U_T, 8.0), 90.0 - 8.0
             if not resumed:  # else: a mid-stage checkpoint of this ramp (t = its time since the start)
-                restart(sim, stack_members([p] * b))
-            r = ramp(sim, window_s=st.window_s, max_duration_s=span / rate - sim.time_s, on_chunk=cb)
+                sim = restart(sim, stack_members([p] * b))
+            sim, r = ramp(sim, window_s=st.window_s, max_duration_s=span / rate - sim.time_s, on_chunk=cb)
             return sim, dict(theta=[float(x) for x in r["theta_detect_deg"]],
                              detected=[bool(x) for x in r["detected"]])
         return fn
 
     def do_settle(sim, cb):
-        restart(sim, stack_members([Protocol.constant(8.0)] * b))
+        sim = restart(sim, stack_members([Protocol.constant(8.0)] * b))
         m_tot = np.sum(np.asarray(sim.chute.mass)[:, sim.chute.n_base:], axis=1) * units.mass
-        advance(sim, duration_s=a.settle_s, on_chunk=cb, stop_when=at_rest(1e-4))
+        sim = advance(sim, duration_s=a.settle_s, on_chunk=cb, stop_when=at_rest(1e-4))
         ser = series_si(sim)
         v_rms = np.sqrt(2 * ser["ke_j"][-sim.blocks_per_chunk:].max(axis=0) / m_tot)
         return sim, dict(v_rms_m_s=[float(x) for x in v_rms])

@@ -42,10 +42,10 @@ def main(argv=None):
         raise SystemExit(f"state: {src} is missing (run studies/dem_fig3/dem_fig3.py --h {a.h:g} --float32 first)")
     full = read_stage(src)[0]
     sim = batch_sims([member(full, k) for k in range(a.packings)])
-    restart(sim, stack_members([Protocol.constant(24.0)] * a.packings))
+    sim = restart(sim, stack_members([Protocol.constant(24.0)] * a.packings))
     edges = profile_edges(sim, 1.0)
     snaps = []
-    advance(sim, duration_s=a.duration, on_chunk=lambda s, ser: snaps.append(
+    sim = advance(sim, duration_s=a.duration, on_chunk=lambda s, ser: snaps.append(
         (s.time_s, jax.device_get(profile_sums_batch_jit(s.state, s.chute, s.law, edges)))))
     theta = np.deg2rad(24.0)
     t = np.array([x[0] for x in snaps])

@@ -47,7 +47,6 @@ def main(argv=None):
     from granular_jax.dem.steady import steady_measure
     from granular_jax.dem.system import Law, Units
     from granular_jax.protocol import Protocol
-    import copy
 
     mat, con = Material(), Contact()
     units = Units.of(mat)
@@ -62,7 +61,7 @@ def main(argv=None):
     tag = f"{a.stiffness:g}"
     for ang in a.angles:
         t1 = time.time()
-        r = ensemble_steady([copy.deepcopy(m) for m in base], ang, a.duration)
+        r = ensemble_steady(base, ang, a.duration)
         k = f"u_top_{ang:g}deg_k{tag}"
         print(f"{k}_m_s: {r['mean_m_s']:.4g}")
         print(f"{k}_std_members_m_s: {r['std_m_s']:.3g}")
@@ -88,8 +87,7 @@ def main(argv=None):
     if not a.skip_compare and 24.0 in a.angles:
         t1 = time.time()
         sim = poured(a.compare_stiffness, 0)
-        sim.protocol = Protocol.constant(24.0)
-        r = steady_measure(sim, a.duration)
+        _, r = steady_measure(sim.replace(protocol=Protocol.constant(24.0)), a.duration)
         u2 = float(r["u_top_m_s"])
         tag2 = f"{a.compare_stiffness:g}"
         print(f"u_top_24deg_member0_k{tag}_m_s: {u_ref:.4g}")

@@ -172,8 +172,8 @@ def main(argv=None):
 
         def steady(theta, dur):
             def fn(sim, cb):
-                restart(sim, stack_members([Protocol.constant(theta)] * b))
-                r = steady_measure(sim, dur, transient_fraction=0.5, on_chunk=cb)
+                sim = restart(sim, stack_members([Protocol.constant(theta)] * b))
+                sim, r = steady_measure(sim, dur, transient_fraction=0.5, on_chunk=cb)
                 I, mu, mmt = [], [], []
                 for pr in r["member_profiles"]:
                     bk = bulk(pr, 2.0, 0.3)
@@ -192,15 +192,14 @@ def main(argv=None):
                 else:
                     p = Protocol.start(a.rate, START_U_T, 8.0)
                     span = 90.0 - 8.0
-                restart(sim, stack_members([p] * b))
-                r = ramp(sim, max_duration_s=span / a.rate, on_chunk=cb)
+                sim, r = ramp(restart(sim, stack_members([p] * b)), max_duration_s=span / a.rate, on_chunk=cb)
                 return sim, dict(theta=[float(x) for x in r["theta_detect_deg"]],
                                  detected=[bool(x) for x in r["detected"]])
             return fn
 
         def do_settle(sim, cb):
-            restart(sim, stack_members([Protocol.constant(8.0)] * b))
-            advance(sim, duration_s=a.settle_s, on_chunk=cb, stop_when=at_rest(1e-4))
+            sim = advance(restart(sim, stack_members([Protocol.constant(8.0)] * b)), duration_s=a.settle_s,
+                          on_chunk=cb, stop_when=at_rest(1e-4))
             return sim, {}
 
         tree = {"pour": (None, do_pour), "s24": ("pour", steady(24.0, a.steady24_s)),

@@ -25,8 +25,7 @@ def run(packing: str, angles) -> dict:
     of devices holding the batch."""
     sim = load_sim(packing)[0]
     b = batch_sims([sim] * len(angles), [Protocol.constant(float(a)) for a in angles])
-    b.blocks_per_chunk, b.max_block_steps = 2, b.block_steps
-    advance(b, 3)
+    b = advance(b.replace(blocks_per_chunk=2, max_block_steps=b.block_steps), 3)
     return dict(pos=np.asarray(b.state.pos), vel=np.asarray(b.state.vel), step=np.asarray(b.state.step),
                 devices=len(b.state.pos.sharding.device_set))
 

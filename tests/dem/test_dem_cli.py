@@ -109,7 +109,7 @@ def test_blowup_exits_3_naming_the_checkpoint(small_packing, tmp_path, capsys):
     from granular_jax.dem.files import load_checkpoint, load_sim, save_state
     path, _ = small_packing
     sim, meta, _ = load_sim(path)
-    sim.state = eqx.tree_at(lambda s: s.vel, sim.state, sim.state.vel.at[-1, 1].set(20.0))
+    sim = sim.replace(state=eqx.tree_at(lambda s: s.vel, sim.state, sim.state.vel.at[-1, 1].set(20.0)))
     bad = str(tmp_path / "launched.npz")
     save_state(bad, sim, meta)
     out = tmp_path / "r"

@@ -48,8 +48,7 @@ def test_fill_gives_h_at_the_camera_and_the_closed_chute_stays_exactly_at_rest(o
     acc = oe.accounting(sim)
     assert int(acc["removed"]) == 0 and int(acc["remaining"]) == int(acc["initial"]) == sim.chute.n - oe.first_mobile
     p0 = np.array(sim.state.pos)
-    restart(sim, Protocol.constant(14.3))
-    advance(sim, duration_s=0.03)
+    sim = advance(restart(sim, Protocol.constant(14.3)), duration_s=0.03)
     act = np.asarray(sim.chute.inv_mass) > 0
     # settled: every velocity < 1e-4 m/s, so at most 4e-3 d in 0.03 s; what remains is the
     # packing's elastic rattle (measured 3e-6 d; with the gate open the layer moves by > 0.1 d)
@@ -85,7 +84,7 @@ def test_open_end_removes_grains_and_the_accounting_is_exact(open_packing):
         checks.append((int(acc["remaining"]) + int(acc["removed"]) == n0, abs(moving + parked - m0) < 1e-12 * m0,
                        bool(np.all(pos[act & mob, 0] < L)), gaps.size == 0 or gaps.min() > 1.2))
 
-    res = erosion(sim, erosion_protocol(40.0, 10.0), 0.005, 0.12, on_chunk=on_chunk)
+    _, res = erosion(sim, erosion_protocol(40.0, 10.0), 0.005, 0.12, on_chunk=on_chunk)
     assert checks and all(all(c) for c in checks), checks
     assert res["n_removed"] >= 5 and res["n_remaining"] + res["n_removed"] == res["n_initial"] == n0
     assert not res["detected"]  # u_t = 10 m/s is never reached
@@ -102,7 +101,7 @@ def _erosion_run(path, out=None):
     ramp = erosion_protocol(5.0, 0.01, 26.0)
     sim, meta, _ = load_sim(path)
     if out is None:
-        return sim, erosion(sim, ramp, 1e-4, 0.06)
+        return erosion(sim, ramp, 1e-4, 0.06)
 
     class Stop(Exception):
         pass
@@ -120,7 +119,7 @@ def _erosion_run(path, out=None):
     sim2, meta, resume = load_checkpoint(out)
     assert sim2.open_end == sim.open_end
     assert 1 in np.concatenate(resume["series"]["phase"])  # detected and held before the checkpoint
-    return sim2, erosion(sim2, ramp, 1e-4, 0.06, resume=resume)
+    return erosion(sim2, ramp, 1e-4, 0.06, resume=resume)
 
 
 def test_erosion_holds_at_detection_and_resumes_bit_for_bit(open_packing, tmp_path):

@@ -1,5 +1,6 @@
 """Integrator, neighbour tables and the chute: analytic and independent checks."""
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -77,7 +78,7 @@ def test_frictionless_elastic_gas_conserves_energy(dt_ratio):
     e0 = float(energy(sim.state, ch, law, 0.0))
     es = []
     for _ in range(10):
-        advance(sim, 1)
+        sim = advance(sim, 1)
         es.append(float(energy(sim.state, ch, law, 0.0)))
     assert int(sim.state.step) == 10000
     assert max(abs(e - e0) for e in es) / e0 < 1e-4
@@ -95,18 +96,13 @@ def _advance_copy(path, n_chunks, **kw):
     sim, meta, _ = load_sim(path, **{k: v for k, v in kw.items() if k in ("protocol",)})
     if kw.get("tight"):  # capacities = current occupancy: the flow will overflow them
         c, _ = allocate(sim.state.pos, sim.chute, sim.skin, capacity_multiplier=1.0, old=sim.state.contacts)
-        sim.state = sim.state.__class__(sim.state.pos, sim.state.vel, sim.state.omega, sim.state.force,
-                                        sim.state.torque, c, sim.state.step, sim.state.n_sliding)
-    for k, v in kw.items():
-        if k in ("block_steps", "blocks_per_chunk", "max_block_steps"):
-            setattr(sim, k, v)
+        sim = sim.replace(state=eqx.tree_at(lambda s: s.contacts, sim.state, c))
+    sim = sim.replace(**{k: v for k, v in kw.items() if k in ("block_steps", "blocks_per_chunk", "max_block_steps")})
     if "capacity" in kw:
         c, _ = allocate(sim.state.pos, sim.chute, sim.skin, old=sim.state.contacts, min_capacity=kw["capacity"],
                         exact=True, check=False)
-        sim.state = sim.state.__class__(sim.state.pos, sim.state.vel, sim.state.omega, sim.state.force,
-                                        sim.state.torque, c, sim.state.step, sim.state.n_sliding)
-    advance(sim, n_chunks)
-    return sim
+        sim = sim.replace(state=eqx.tree_at(lambda s: s.contacts, sim.state, c))
+    return advance(sim, n_chunks)
 
 
 def test_history_continuous_across_forced_rebuilds(small_packing):
@@ -144,10 +140,8 @@ def test_overflow_reallocates_and_redoes_the_chunk():
                       max_block_steps=50)  # 1000-step chunks
         if cap is None:
             c, _ = allocate(pos, ch, sim.skin, capacity_multiplier=1.0)
-            sim.state = sim.state.__class__(sim.state.pos, sim.state.vel, sim.state.omega, sim.state.force,
-                                            sim.state.torque, c, sim.state.step, sim.state.n_sliding)
-        advance(sim, 4)
-        out.append(sim)
+            sim = sim.replace(state=eqx.tree_at(lambda s: s.contacts, sim.state, c))
+        out.append(advance(sim, 4))
     tight, ample = out
     assert tight.n_realloc >= 1 and ample.n_realloc == 0
     assert int(tight.state.step) == int(ample.state.step) == 4000
@@ -162,7 +156,7 @@ def test_static_layer_sigma_zz_balances_weight(small_packing):
     edges = jnp.arange(0.0, 16.0, 1.0)
     s = None
     for _ in range(3):
-        advance(sim, 1)
+        sim = advance(sim, 1)
         s = add_sums(s, profile_sums_jit(sim.state, sim.chute, sim.law, edges))
     pr = profiles(jax.device_get(s), np.asarray(edges), sim.chute.lx, np.deg2rad(8.0))
     z = pr["z"]
@@ -184,7 +178,7 @@ def test_rest_at_8_deg_and_flow_at_24(small_packing):
     assert info["flow_s"] >= 0.2 * (1 - 1e-9)  # a stage runs to its simulated time
     assert info["flow_u_top_m_s"] > 0.05
     sim, _, _ = load_sim(path, protocol=Protocol.constant(8.0))
-    advance(sim, duration_s=0.2)
+    sim = advance(sim, duration_s=0.2)
     s = series_si(sim)
     assert s["t_s"][-1] >= 0.2 * (1 - 1e-9)
     assert np.abs(s["u_top_m_s"]).max() < 1e-3
@@ -222,14 +216,13 @@ def test_steady_profile_at_24_deg_is_bagnold():
     h - z with u read at the half-phi surface, gives 1.27 on this same profile: the dilute
     top layer moves 0.03 m/s faster than the fitted u_s and bent it.) The same case runs in
     studies/dem_steady/dem_steady.py (``bagnold_exponent_24deg_k1000``)."""
-    import copy
     from granular_jax.dem.prepare import pour
     from granular_jax.dem.measure import bagnold_fit
     from granular_jax.dem.batch import ensemble_steady
     c = BAGNOLD_CASE
     law = Law.from_si(Contact(), MAT, 0.1, c["stiffness"])
     sims = [pour(c["h"], c["lx"], s, law, U, pour_s=0.4, log=lambda m: None)[0] for s in range(c["members"])]
-    r = ensemble_steady([copy.deepcopy(m) for m in sims], 24.0, c["duration_s"])
+    r = ensemble_steady(sims, 24.0, c["duration_s"])
     assert np.all(r["steady"]), r["drift"]
     pr = r["profiles"]
     f = bagnold_fit(pr["z"], pr["u"], pr["phi"], 1.5)
@@ -279,7 +272,6 @@ def test_stop_angle_does_not_depend_on_the_preflow_once_steady():
     whether the test passed within the 5 s limit was luck (with the affine motion bound, a
     different realisation, it did not); at L_x = 16 d it passes after 2.5-3 s in both. The
     tolerance stays the scatter measured at 8 d (twice as many grains scatter less)."""
-    import dataclasses
     from granular_jax.dem.prepare import pour
     from granular_jax.dem.protocol_run import run_protocol
     c = STOP_CASE
@@ -287,9 +279,8 @@ def test_stop_angle_does_not_depend_on_the_preflow_once_steady():
     base, _ = pour(c["h"], c["lx"], c["seed"], law, U, pour_s=0.3, log=lambda m: None)
     prot = Protocol.stop(c["rate"], 7e-4, c["theta0"])
     kw = dict(preflow_s=5.0, steady_window_s=c["window_s"])
-    a = run_protocol(dataclasses.replace(base, series={}), prot, 4.0, **kw)
-    b = run_protocol(dataclasses.replace(base, series={}), prot, 4.0, preflow_min_s=a["preflow_s_used"] + c["extra_s"],
-                     **kw)
+    _, a = run_protocol(base, prot, 4.0, **kw)
+    _, b = run_protocol(base, prot, 4.0, preflow_min_s=a["preflow_s_used"] + c["extra_s"], **kw)
     assert a["stages"] == b["stages"] == ["preflow", "ramp"]
     assert c["window_s"] <= a["preflow_s_used"] < b["preflow_s_used"] - c["extra_s"] + 1e-3
     assert a["preflow_drift"] < 0.05 and b["preflow_drift"] < 0.05

@@ -94,17 +94,17 @@ def test_flow_until_balanced_window_is_steady_measures(campaign):
     _, top, theta = kept[6.0]
 
     def fresh(angle=theta):  # chunks of 5 blocks: several snapshots in the 0.015 s window (dt 2.5e-5 s)
-        sim = dataclasses.replace(top, series={}, blocks_per_chunk=5)
+        sim = top.replace(series={}, blocks_per_chunk=5)
         return restart(sim, stack_members([Protocol.constant(angle)] * 2))
 
     def mean_u(sim):  # mass-weighted mean downslope velocity of the mobile grains [internal]
         m = np.where(np.asarray(sim.chute.inv_mass) > 0, np.asarray(sim.chute.radius) ** 3, 0.0)
         return np.sum(m * np.asarray(sim.state.vel)[..., 0], -1) / np.sum(m, -1)
 
-    res = flow_until_balanced(fresh(), 0.04, window_s=0.015, momentum_tol=1e-12, u_flow=0.0)
+    _, res = flow_until_balanced(fresh(), 0.04, window_s=0.015, momentum_tol=1e-12, u_flow=0.0)
     assert res["flowed_s"] >= 0.04 * (1 - 1e-9) and not np.any(res["steady_balance"])
     assert np.isnan(res["passed_s"])
-    ref = steady_measure(fresh(), 0.04, window_start_s=res["window_s"][0], u_flow=0.0)
+    _, ref = steady_measure(fresh(), 0.04, window_start_s=res["window_s"][0], u_flow=0.0)
     for mine, theirs in zip(res["member_profiles"], ref["member_profiles"]):
         for k in ("phi", "u", "mu", "I"):
             np.testing.assert_allclose(mine[k], theirs[k], rtol=1e-9, equal_nan=True)
@@ -118,14 +118,14 @@ def test_flow_until_balanced_window_is_steady_measures(campaign):
     # whatever the 30 deg state was (its mean velocity after 0.06 s from rest ranged 0.05-0.7
     # sqrt(g d) over rebuild schedules and members: this 6 x 6 d layer unjams at a random time)
     steep = 40.0
-    whole = flow_until_balanced(fresh(steep), 0.04, window_s=0.04, momentum_tol=1e-12, u_flow=0.0,
-                                on_chunk=lambda sim, ser: rec.append((sim.time_s / sim.units.time, mean_u(sim))))
+    _, whole = flow_until_balanced(fresh(steep), 0.04, window_s=0.04, momentum_tol=1e-12, u_flow=0.0,
+                                   on_chunk=lambda sim, ser: rec.append((sim.time_s / sim.units.time, mean_u(sim))))
     t, u = np.array([r[0] for r in rec]), np.array([r[1] for r in rec])
     slope = np.polyfit(t, u, 1)[0] / np.cos(np.deg2rad(steep))
     assert np.all(slope > 0.05)  # a layer at 40 deg accelerates
     np.testing.assert_allclose(whole["accel_over_g_cos"], slope, rtol=1e-6)
-    easy = flow_until_balanced(fresh(), 0.2, window_s=0.03, measure_s=0.03, momentum_tol=10.0, steady_tol=10.0,
-                               u_flow=0.0)  # chunks of about 0.01 s here
+    _, easy = flow_until_balanced(fresh(), 0.2, window_s=0.03, measure_s=0.03, momentum_tol=10.0, steady_tol=10.0,
+                                  u_flow=0.0)  # chunks of about 0.01 s here
     assert np.all(easy["steady_balance"]) and 0.06 <= easy["passed_s"] < 0.09
     assert easy["flowed_s"] >= easy["passed_s"] + 0.03 * (1 - 1e-9)
     assert easy["window_s"][1] - easy["window_s"][0] == pytest.approx(0.03)
@@ -148,10 +148,10 @@ def test_flow_until_balanced_resumes_where_it_stood(campaign):
     kw = dict(window_s=0.03, measure_s=0.03, momentum_tol=10.0, steady_tol=10.0, u_flow=0.0)
 
     def fresh():
-        return restart(dataclasses.replace(top, series={}), stack_members([Protocol.constant(theta)] * 2))
+        return restart(top, stack_members([Protocol.constant(theta)] * 2))
 
     times = []
-    whole = flow_until_balanced(fresh(), 0.2, **kw, on_chunk=lambda sim, ser: times.append(sim.time_s))
+    _, whole = flow_until_balanced(fresh(), 0.2, **kw, on_chunk=lambda sim, ser: times.append(sim.time_s))
     n_pass = int(np.argmin(np.abs(np.array(times) - whole["passed_s"]))) + 1  # chunks up to the pass
     assert times[n_pass - 1] == whole["passed_s"] and len(times) > n_pass + 1
 
@@ -163,14 +163,14 @@ def test_flow_until_balanced_resumes_where_it_stood(campaign):
 
         def on_chunk(s, ser, n_cut=n_cut, saved=saved, carry=carry):
             if s.chunk == n_cut:
-                saved["sim"] = dataclasses.replace(s, series={k: list(v) for k, v in s.series.items()})
+                saved["sim"] = s
                 saved["carry"] = copy.deepcopy(carry)
                 raise Cut
 
         with pytest.raises(Cut):
             flow_until_balanced(sim, 0.2, **kw, on_chunk=on_chunk, carry=carry)
         assert bool(saved["carry"]) and ("passed_s" in saved["carry"]) == (n_cut > n_pass)
-        res = flow_until_balanced(saved["sim"], 0.2, **kw, carry=saved["carry"])
+        _, res = flow_until_balanced(saved["sim"], 0.2, **kw, carry=saved["carry"])
         assert res["passed_s"] == whole["passed_s"] and res["flowed_s"] == whole["flowed_s"]
         for k in ("u_top_m_s", "mu_minus_tan", "accel_over_g_cos"):
             np.testing.assert_allclose(res[k], whole[k], rtol=1e-12, atol=1e-15)

@@ -60,9 +60,8 @@ def sheared(small_packing):
     """The settled packing after 0.05 s at 24 deg (springs loaded, many sliding contacts: this
     8 d layer flows, then stops after about 0.09 s)."""
     sim = load_sim(small_packing[0], protocol=Protocol.constant(24.0))[0]
-    sim.block_steps = sim.max_block_steps = 50  # short chunks: stop close to 0.05 s
-    advance(sim, duration_s=0.05)
-    return sim
+    sim = sim.replace(block_steps=50, max_block_steps=50)  # short chunks: stop close to 0.05 s
+    return advance(sim, duration_s=0.05)
 
 
 def _full_layout(c, hshear):

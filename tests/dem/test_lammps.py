@@ -18,6 +18,7 @@ runs the same cases).
 import json
 import os
 import shutil
+import sys
 
 import equinox as eqx
 import jax
@@ -63,7 +64,8 @@ def tiled_sim(path, tile=TILE, seed=1, theta_deg=24.0):
     sim = new_sim(jnp.asarray(pos), jnp.asarray(vel), jnp.asarray(om), chute, s0.law, prot, s0.units, block_steps=1)
     law0 = eqx.tree_at(lambda l: l.dt, sim.law, jnp.zeros_like(sim.law.dt))
     st = sim.state
-    sim.state = initial_state_jit(st.pos, st.vel, st.omega, st.contacts, chute, law0, prot, sim.units.time, 0)
+    sim = sim.replace(state=initial_state_jit(st.pos, st.vel, st.omega, st.contacts, chute, law0, prot, sim.units.time,
+                                              0))
     return sim, law0
 
 
@@ -261,7 +263,7 @@ def test_start_ramp_halts_inside_lammps_at_the_detection_of_dem_run(small_packin
     L.run(out, progress=False)
     res = L.import_run(out, str(tmp_path / "run"))
     s = L.read_series(os.path.join(out, "series_run.txt"))
-    ts = L.series_si(desc, s)
+    ts = L.lammps_series_si(desc, s)
     first, uw = first_detection(prot, ts["t_s"], ts["u_top_m_s"], desc["window_s"])
     assert res["detected"] and int(first[0]) == len(s["t"]) - 1  # halted at the detection sample
     np.testing.assert_allclose(uw[-1], s["u_window"][-1] * desc["units"]["length"] / desc["units"]["time"],
@@ -337,7 +339,7 @@ def test_cli_export_run_import_and_missing_lammps(small_packing, tmp_path, monke
     assert main(["dem", "lammps", "run", str(tmp_path)]) == 2
     assert "not a LAMMPS export" in capsys.readouterr().err
     monkeypatch.setenv("PATH", str(tmp_path))
-    monkeypatch.setattr(L.sys, "executable", str(tmp_path / "python"))
+    monkeypatch.setattr(sys, "executable", str(tmp_path / "python"))
     assert main(["dem", "lammps", "run", out, "--quiet"]) == 2
     err = capsys.readouterr().err
     assert "lammps" in err and err.count("\n") == 1
@@ -381,20 +383,22 @@ def test_campaign_on_lammps_writes_the_tables_of_ours(small_packing, tmp_path):
     here on its series, first passes (at its 1000-step checks)."""
     import dataclasses
 
+    from granular_jax.dem.flowcurve import flow_curve, start_stop_angles
     from granular_jax.dem.settings import Settings
     from granular_jax.tables import read_angles, read_local, read_runs
     sim = load_sim(small_packing[0])[0]
     st = Settings(**CAMPAIGN)
     out = str(tmp_path / "flow")
-    runs, local, kept = L.flow_curve([8.0], [4.0, 30.0], st, out=out, keep=True, packings={8.0: [sim]},
-                                     progress=False, profile_snapshots=2)
+    engine = L.LammpsEngine(profile_snapshots=2)
+    runs, local, kept = flow_curve([8.0], [4.0, 30.0], st, out=out, keep=True, packings={8.0: [sim]},
+                                   progress=False, engine=engine)
     tab = read_runs(os.path.join(out, "runs.csv"))
     np.testing.assert_array_equal(tab["angle_deg"], [30.0, 4.0])  # descending, as ours
     assert [r["packing"] for r in runs] == [0, 0] and all(r["engine"] == "lammps" for r in runs)
     lad = os.path.join(out, "lammps", "h8_p0", "ladder")
     desc = json.load(open(os.path.join(lad, "export.json")))
     for j in range(len(runs)):
-        ts = L.series_si(desc, L.read_series(os.path.join(lad, f"series_a{j}.txt")))
+        ts = L.lammps_series_si(desc, L.read_series(os.path.join(lad, f"series_a{j}.txt")))
         w = ts["t_s"] > 0.5 * st.duration_s * (1 + 1e-12)
         sample_s = desc["sample_every"] * desc["law"]["dt"] * desc["units"]["time"]
         assert st.duration_s - sample_s < ts["t_s"][-1] <= st.duration_s  # the whole stage ran
@@ -405,7 +409,8 @@ def test_campaign_on_lammps_writes_the_tables_of_ours(small_packing, tmp_path):
         assert set(lc["run"].astype(int)) <= {r["run"] for r in runs if r["flowing"]}
     # angles: the stop ramps' pre-flow with a passable test (tolerance 0.3 over 5 ms windows)
     st2 = dataclasses.replace(st, steady_tol=0.3)
-    rows = L.start_stop_angles(kept, [200.0], st2, start_theta0=20.0, u_start=0.02, out=out, progress=False)
+    rows = start_stop_angles(kept, [200.0], st2, start_theta0=20.0, u_start=0.02, out=out, progress=False,
+                             engine=engine)
     assert [r["protocol"] for r in rows] == ["start", "stop"]
     start = rows[0]
     assert start["detected"] and 20.0 < start["theta_deg"] < 80.0
@@ -415,7 +420,7 @@ def test_campaign_on_lammps_writes_the_tables_of_ours(small_packing, tmp_path):
         read_angles(os.path.join(out, "angles.csv"))
     pre = os.path.join(out, "lammps", "h8_p0", "preflow")
     pdesc = json.load(open(os.path.join(pre, "export.json")))
-    ts = L.series_si(pdesc, L.read_series(os.path.join(pre, "series_preflow.txt")))
+    ts = L.lammps_series_si(pdesc, L.read_series(os.path.join(pre, "series_preflow.txt")))
     t, u = ts["t_s"], ts["u_top_m_s"]
     assert t[-1] < st2.preflow_s - 1e-6, "the pre-flow should halt before its limit"
     assert L.trailing_steady_series(t, u, st2.steady_window_s, st2.steady_tol, st2.u_flow)["all_steady"]

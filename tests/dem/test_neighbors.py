@@ -119,8 +119,7 @@ def test_flowing_layer_keeps_every_contact_with_the_driver_schedule(small_packin
     from granular_jax.dem.system import wrap_x
     from granular_jax.protocol import Protocol
 
-    sim = load_sim(small_packing[0], protocol=Protocol.constant(30.0))[0]
-    sim.blocks_per_chunk = 4
+    sim = load_sim(small_packing[0], protocol=Protocol.constant(30.0))[0].replace(blocks_per_chunk=4)
     mob = np.asarray(sim.chute.inv_mass) > 0
     seen = dict(chunks=0, beyond_shift=0)
 

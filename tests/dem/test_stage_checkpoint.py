@@ -32,7 +32,7 @@ def tree(packing, series, stop_after=None):
     @resumable
     def stop_ramp(sim, cb, resumed, carry):
         if not resumed:
-            restart(sim, Protocol.stop(10.0, 7e-4, 24.0))
+            sim = restart(sim, Protocol.stop(10.0, 7e-4, 24.0))
         seen = [0]
 
         def on_chunk(s, ser):
@@ -42,7 +42,7 @@ def tree(packing, series, stop_after=None):
             if stop_after is not None and seen[0] == stop_after:
                 raise Interrupted
 
-        r = ramp(sim, max_duration_s=DURATION_S - sim.time_s, on_chunk=on_chunk)
+        sim, r = ramp(sim, max_duration_s=DURATION_S - sim.time_s, on_chunk=on_chunk)
         series.append(series_si(sim))  # from the stage's start: a ramp's detection reads it whole
         return sim, dict(detected=[bool(x) for x in np.atleast_1d(r["detected"])], chunks=carry["chunks"])
 
