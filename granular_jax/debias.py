@@ -37,15 +37,17 @@ import dataclasses
 import math
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._checks import check_choice
+from .continuum.ramps import SolverOptions, steady_start_angle, threshold_angle
 from .fitting import FitResult, Term, least_squares
-from .continuum.ramps import SolverOptions, threshold_angle
 from .params import Material, Rheology
 from .protocol import Protocol
 from .rheology import Nonlocal, theta_start_qs
-from .sweep import protocol_columns
+from .sweep import protocol_columns, solve_batch
 from .tables import read_angles, validate_angles
 
 class _AngleFn(eqx.Module):
@@ -172,10 +174,6 @@ def nonlocal_quasi_static_angles(m: dict, rheology: Nonlocal, material: Material
     """Per row [deg], the NGF counterparts of :func:`quasi_static_angles`: start rows where the
     steady NGF flow's u_top = u_t (:func:`granular_jax.continuum.ramps.steady_start_angle`), stop
     rows where h = h_stop(theta) (tan theta = mu_s + (pi A d / 2 h)^2)."""
-    import jax
-
-    from .continuum.ramps import steady_start_angle
-
     ssa = jax.jit(steady_start_angle, static_argnames="options")
     out = np.empty(len(m["h_m"]))
     for i in range(len(out)):
@@ -207,8 +205,6 @@ def debias(
     (with chi2, aic, bic); ``result.warnings`` says when the data cannot constrain a parameter.
     kwargs go to :func:`granular_jax.fitting.least_squares`.
     """
-    from ._checks import check_choice
-
     check_choice("model", model, ("local", "nonlocal"))
     if isinstance(measurements, str):
         measurements = read_angles(measurements)
@@ -260,8 +256,6 @@ def table(result: DebiasResult) -> list[dict]:
 def model_curves(result: DebiasResult, n_h: int = 12) -> dict:
     """Fitted transient and quasi-static angles against h for each (protocol, rate, u_t) of the
     data: {(protocol, rate, u_t): dict(h_over_d, theta_deg, theta_qs_deg)}."""
-    from .sweep import solve_batch
-
     r, mat = result.rows, result.material
     d = float(np.median(r["d_m"]))
     mat = Material(rho=mat.rho, d=d, phi=float(np.median(r["phi"])) if "phi" not in result.fit.names else mat.phi,

@@ -19,10 +19,12 @@ from functools import partial
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
+from tqdm.auto import tqdm
 
 from ._checks import check_choice, check_nonnegative, check_positive, check_range
-from .continuum.ramps import SolverOptions, threshold_angle
+from .continuum.ramps import SolverOptions, steady_start_angle, threshold_angle
 from .params import Material, Rheology
 from .protocol import FIELDS, START_THETA0_DEG, STOP_THETA0_DEG, Protocol
 from .rheology import Nonlocal, critical_thickness, critical_thickness_deg_reading, theta_start_qs, theta_stop_qs
@@ -108,8 +110,6 @@ def solve_batch(
     show = progress if progress is not None else nblocks > 1
     bar = None
     if show:
-        from tqdm.auto import tqdm
-
         bar = tqdm(total=n, desc="continuum solves", unit="solve", disable=jax.process_index() != 0)
     outs = []
     for b in range(nblocks):
@@ -119,8 +119,6 @@ def solve_batch(
         )
         res = _solve_sharded(cols, material, options, method, mesh)
         if jax.process_count() > 1:
-            from jax.experimental import multihost_utils
-
             res = multihost_utils.process_allgather(res, tiled=True)
         outs.append(jax.tree.map(np.asarray, res))
         if bar is not None:
@@ -167,7 +165,7 @@ def sweep(
     readings of the rate unit. Every solve in the grid goes through one compiled, sharded call
     (:func:`solve_batch`).
     """
-    import xarray as xr
+    import xarray as xr  # slow to import; only the dataset builders need it
 
     material.validate()
     hs = np.atleast_1d(np.asarray(h_over_d, dtype=float))
@@ -311,9 +309,7 @@ def inertia_vs_nonlocal(h_over_d, rate_deg_s, u_t: float = 0.1, u_stop: float = 
     ``theta_{start,stop}_{model}`` on (h_over_d, rate_deg_s) (quasi-static ones repeated over rate)
     and ``hysteresis_{model}`` = start - stop.
     """
-    import xarray as xr
-
-    from .continuum.ramps import steady_start_angle
+    import xarray as xr  # slow to import; only the dataset builders need it
 
     hs = np.atleast_1d(np.asarray(h_over_d, dtype=float))
     rates = np.atleast_1d(np.asarray(rate_deg_s, dtype=float))

@@ -21,7 +21,7 @@ import optimistix as optx
 from .._checks import check_finite, check_positive, check_range
 from ..params import Material, Rheology
 from ..protocol import THETA_LIMIT_DEG, Protocol
-from ..rheology import Nonlocal
+from ..rheology import Nonlocal, steady_surface_velocity, steady_velocity, theta_stop_qs
 from .model import ChuteArgs, NonlocalArgs, node_heights, nonlocal_steady_state, steady_state
 from .solver import ARREST_FLOOR, NonlocalEuler, ViscoplasticEuler, acceleration, nonlocal_rate, state_error_norm
 
@@ -318,8 +318,6 @@ def flow_development(
     stop_end_deg (default -15 deg, just above -arctan mu_s, where a layer at rest would
     start to slide upslope).
     """
-    from ..rheology import steady_surface_velocity, steady_velocity, theta_stop_qs
-
     histories = {}
     for rate in rates_deg_s:
         for prot, end in (("start", start_end_deg), ("stop", stop_end_deg)):
