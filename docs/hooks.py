@@ -123,9 +123,27 @@ def _api_uri(module: str) -> str:
     return f"api/{module}.md"
 
 
+def _api_nav(mods: list[str]) -> list[dict]:
+    """The API pages as a nav tree: a subpackage is a section holding its own page and its modules."""
+    packages = {m for m in mods for other in mods if other.startswith(m + ".")}
+
+    def children(parent: str) -> list[dict]:
+        out = []
+        for m in mods:
+            if m.rsplit(".", 1)[0] != parent or m == parent:
+                continue
+            if m in packages:
+                out.append({m: [{m: _api_uri(m)}] + children(m)})
+            else:
+                out.append({m: _api_uri(m)})
+        return out
+
+    return [{PACKAGE: _api_uri(PACKAGE)}] + children(PACKAGE)
+
+
 def on_config(config):
     nav = config.nav or []
-    api = [{"Overview": "api/index.md"}] + [{m: _api_uri(m)} for m in public_modules()]
+    api = [{"Overview": "api/index.md"}] + _api_nav(public_modules())
     studies = []
     if (ROOT / "studies" / "README.md").is_file():
         studies.append({"Overview": "studies/README.md"})
