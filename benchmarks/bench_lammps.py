@@ -58,7 +58,11 @@ def f64_members(name):
     from granular_jax.dem.batch import member
     from granular_jax.dem.sim import new_sim
 
-    batch = read_stage(os.path.join(STATE, name + ".npz"))[0]
+    path = os.path.join(STATE, name + ".npz")
+    if not os.path.isfile(path):
+        raise SystemExit(f"state: {path} is missing: make it with python studies/dem_stiffness/dem_stiffness.py "
+                         "--scales 1e2 --float32 (its stages pour, s24, stop, settle)")
+    batch = read_stage(path)[0]
     sims = []
     for i in range(np.asarray(batch.state.step).shape[0]):
         m = member(batch, i)
