@@ -19,10 +19,14 @@ jax.config.update("jax_enable_x64", False)
 
 
 def main(state_dir, out):
-    import pickle
+    import importlib.util
+    import pickle  # the Fig. 3 campaign's own stage files, read once (this package writes no pickles)
 
-    sys.path.insert(0, os.path.join(os.environ["PYTHONPATH"], "benchmarks"))
-    from _stages import restore
+    spec = importlib.util.spec_from_file_location("_stages", os.path.join(os.environ["PYTHONPATH"], "benchmarks",
+                                                                         "_stages.py"))
+    stages = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(stages)
+    restore = stages.restore
 
     from granular_jax.dem.io import packing_meta, save_state
     from granular_jax.dem.runs import member
