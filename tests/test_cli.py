@@ -58,10 +58,10 @@ def test_missing_dependency_and_blow_up_exit_with_one_line(monkeypatch, capsys):
 
     from granular_jax.cli import continuum
 
-    class BlowUpError(RuntimeError):  # stands in for granular_jax.dem.runs.BlowUpError (no DEM loaded here)
+    class BlowUpError(RuntimeError):  # stands in for granular_jax.dem.errors.BlowUpError (no DEM loaded here)
         pass
 
-    monkeypatch.setitem(sys.modules, "granular_jax.dem.runs", types.SimpleNamespace(BlowUpError=BlowUpError))
+    monkeypatch.setitem(sys.modules, "granular_jax.dem.errors", types.SimpleNamespace(BlowUpError=BlowUpError))
 
     def missing(args):
         raise ModuleNotFoundError("No module named 'h5netcdf'", name="h5netcdf")

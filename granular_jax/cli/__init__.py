@@ -50,7 +50,7 @@ def main(argv=None) -> int:
         print("granular-jax: interrupted", file=sys.stderr)
         return 130
     except RuntimeError as e:
-        runs = sys.modules.get(__name__.split(".")[0] + ".dem.runs")  # loaded by any command that ran the DEM
+        runs = sys.modules.get(__name__.split(".")[0] + ".dem.errors")  # loaded by any command that ran the DEM
         if runs is not None and isinstance(e, runs.BlowUpError):
             return _fail(e, EXIT_BLOWUP)
         raise

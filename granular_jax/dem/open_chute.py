@@ -26,7 +26,7 @@ window's grain mass over rho phi_ref d w (the package's definition of h); also, 
 ``n_xbins`` bins along the chute, the surface velocity ``u_x`` and thickness ``h_x`` (the
 spatio-temporal picture of Fig. 5c and the deposit's profile).
 
-Protocol (:func:`erosion`, the same as :mod:`granular_jax.continuum.open_chute`): at rest at
+Protocol (:func:`erosion`, the same as :mod:`granular_jax.continuum.erosion`): at rest at
 14.3 deg, the gate opens, tilt at theta_dot; detection when the camera's windowed u_top
 reaches u_t -> theta_start; the angle is then held; the run ends when the windowed u_top
 falls to u_stop -> t_stop, h_stop = h_cam then.

@@ -7,7 +7,7 @@ Per thickness h: ``--packings`` open chutes (seeds 0, 1000, ...; ``dem prepare -
 the gate closed, settle at 14.3 deg) as one vmapped batch at the default stiffness; per rate the
 erosion run (:func:`granular_jax.dem.open_chute.erosion`: the gate opens, tilt, hold at detection
 of the camera's windowed u_top >= u_t, until it falls to u_stop). Beside each, the continuum
-open chute (:func:`granular_jax.continuum.open_chute.erosion_run`) on the same chute length,
+open chute (:func:`granular_jax.continuum.erosion.erosion_run`) on the same chute length,
 camera window, h_start, rate and thresholds, with Table II's rheology and the DEM's calibration
 at / 100 (``--fit``, studies/dem_calibration: steady loss), for both outlets (``lip``: grains
 fall off the end, as the DEM's open end; ``free``). Stage states are npz records in
@@ -188,7 +188,7 @@ def main(argv=None):
             total[f"erosion_{r:g}"] = (30.0 - 14.3) / r + a.hold_s
         campaigns[h] = Stages(os.path.join(a.out, "state"), tag, tree, kv, a.quiet, total)
 
-    from granular_jax.continuum.open_chute import ChuteGeometry, chute_protocol, erosion_run
+    from granular_jax.continuum.erosion import ChuteGeometry, chute_protocol, erosion_run
 
     mu_fit, beta_fit = (float(x) for x in a.fit.split(","))
     rheos = {"table2": Rheology(), "dem_fit": Rheology(mu_s=mu_fit, beta=beta_fit)}

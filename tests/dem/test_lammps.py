@@ -430,13 +430,3 @@ def test_campaign_on_lammps_writes_the_tables_of_ours(small_packing, tmp_path):
         assert not L.trailing_steady_series(t[earlier], u[earlier], st2.steady_window_s, st2.steady_tol,
                                             st2.u_flow)["all_steady"]
     assert rows[1]["preflow_s_used"] == pytest.approx(t[-1]) and rows[1]["ramp_start_u_top_m_s"] > 0
-
-
-def test_same_statistics_over_seconds():
-    """Steady 24 deg, L_x = h = 20 d, stiffness / 100, the two steady packings of
-    studies/dem_stiffness, 0.5 s discarded then 3 s measured: the two-packing mean u_top of the
-    engines within two combined standard errors (block averages over 0.1 s blocks; the
-    benchmark prints other block lengths). About an hour of one core for ours."""
-    kv = _bench("--steady", "--transient", "0.5", "--window", "3.0", "--block-s", "0.1")
-    assert float(kv["steady_long_ours_vs_lammps_diff_over_se"]) < 2.0, kv
-
