@@ -75,6 +75,15 @@ def f64_members(name):
     return sims
 
 
+def packing_or_members(a, name):
+    """``--packing FILE``: that one packing (float64, its springs kept), else the members of the
+    studies/dem_stiffness stage ``name``."""
+    if a.packing:
+        from granular_jax.dem.files import load_sim
+        return [load_sim(a.packing)[0]]
+    return f64_members(name)
+
+
 def fresh(sim):
     """The same single Sim with every tangential spring zeroed (what a LAMMPS data file starts from)."""
     from granular_jax.dem import lammps as L
@@ -215,7 +224,7 @@ def case_steady(a):
 def case_mpi(a):
     """LAMMPS with --np 2 against --np 1 on packing 0 (steady 24 deg, --mpi-duration)."""
     import numpy as np
-    sim = f64_members("100_float32_s24")[0]
+    sim = packing_or_members(a, "100_float32_s24")[0]
     r1, w1, u1 = _lammps_steady(sim, a.mpi_duration, np_=1)
     r2, w2, u2 = _lammps_steady(sim, a.mpi_duration, np_=2)
     n = min(len(u1), len(u2))
@@ -237,7 +246,7 @@ def case_start(a):
     from granular_jax.dem.ramps import ramp
     from granular_jax.protocol import Protocol
 
-    sims = f64_members("100_float32_settle")[: a.packings]
+    sims = packing_or_members(a, "100_float32_settle")[: a.packings]
     prot = Protocol.start(10.0, u_t=0.1, theta0_deg=8.0)
     lmp = []
     for i, sim in enumerate(sims):
@@ -497,6 +506,8 @@ def main(argv=None):
     ap.add_argument("--duration", type=float, default=2.0, help="steady runs [s]")
     ap.add_argument("--mpi-duration", type=float, default=0.03, help="mpi: steady runs [s]")
     ap.add_argument("--packings", type=int, default=2, help="start: packings (1 or 2)")
+    ap.add_argument("--packing", default=None, help="start, mpi: this packing file (.npz) instead of the "
+                    "studies/dem_stiffness stage states")
     ap.add_argument("--steps", type=int, default=4000, help="speed: steps at N400 (N4000: a quarter)")
     ap.add_argument("--steady", action="store_true",
                     help="the long same-statistics check only (--transient, --window, --block-s, --save)")

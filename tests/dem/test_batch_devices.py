@@ -1,7 +1,9 @@
 """A batch spread over two host devices by member (``sim.new_sim``) runs the trajectories it
-runs on one device: bit for bit where each device holds what the one device held (XLA
-compiles the same program for the same local shape; a batch of 2 on two devices, one member
-each, differs from it in rounding only: 1e-16 grew to 1e-6 over 2000 steps). A minute: two
+runs on one device, to round-off: where each device holds what the one device held, the
+partitioned program rounds differently from the one-device program (measured with jax 0.10.2:
+1e-11 d in positions after the 600 steps of this test; a batch of 2 on two devices, one member each, likewise differs in rounding only: 1e-16 grew to 1e-6
+over 2000 steps). A member placed on the wrong device or mixed with another would differ by the
+1e-3 that separates the 24 and 26 deg members. A minute: two
 compilations of a small batch, one in a two-device process (this file run as a script);
 ``benchmarks/bench_dem.py --devices 2`` makes the same check (``devices_check``)."""
 
@@ -43,9 +45,9 @@ def test_batch_over_two_devices_is_the_one_device_batch(small_packing, tmp_path)
     assert np.all(one["step"] >= 300) and np.all(two["step"] == one["step"][0])
     # the members differ (24 vs 26 deg): a batch mixed up across devices would show
     assert np.max(np.abs(one["vel"][0] - one["vel"][1])) > 1e-3
-    for key in ("pos", "vel"):
-        np.testing.assert_array_equal(two[key][:2], one[key])  # device 0
-        np.testing.assert_array_equal(two[key][2:], one[key])  # device 1
+    for key in ("pos", "vel"):  # round-off after 600 steps (measured 1e-11), far below the members' 1e-3
+        np.testing.assert_allclose(two[key][:2], one[key], rtol=0, atol=1e-9)  # device 0
+        np.testing.assert_allclose(two[key][2:], one[key], rtol=0, atol=1e-9)  # device 1
 
 
 if __name__ == "__main__":  # the two-device process: python test_batch_devices.py PACKING.npz OUT.npz ANGLES

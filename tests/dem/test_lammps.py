@@ -355,17 +355,25 @@ def _bench(*args):
     return dict(line.split(": ", 1) for line in r.stdout.splitlines() if ": " in line)
 
 
-def test_same_statistics_and_mpi():
-    """Steady 24 deg, L_x = h = 20 d, stiffness / 100, two packings: u_top of the two engines
-    within two combined standard errors; LAMMPS with 2 MPI ranks against 1 likewise."""
-    kv = _bench("--case", "steady,mpi", "--duration", "0.5")
-    assert float(kv["steady_ours_vs_lammps_diff_over_se"]) < 2.0, kv
+# A settled layer at 8 deg (h = 10 d, L_x = 40 d, stiffness / 100: packing 0 of the Fig. 3 campaign's
+# settle stage, studies/dem_fig3). The steady statistics of the two engines over 0.5 s and 3 s
+# (two packings of studies/dem_stiffness each) are benchmarks: benchmarks/bench_lammps.py --case steady
+# and --steady, figures in studies/lammps_engine/README.md.
+REST = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "data", "packing_h10_lx40_rest.npz")
+
+
+def test_mpi_decomposition_changes_only_the_order_of_sums():
+    """LAMMPS with 2 MPI ranks against 1 on the same packing tilted to 24 deg: the first samples
+    agree to round-off (measured 1e-13 at sample 10; the layer starting to flow then amplifies it
+    to percents by sample 100, as any perturbation), and the mean u_top within two standard errors."""
+    kv = _bench("--case", "mpi", "--packing", REST)
+    assert float(kv["mpi_u_top_rel_diff_sample_10"]) < 1e-9, kv
     assert float(kv["mpi_np2_vs_np1_diff_over_se"]) < 2.0, kv
 
 
 def test_same_protocol():
     """A start ramp at 10 deg/s from rest at 8 deg on one packing: both engines detect within 0.5 deg."""
-    kv = _bench("--case", "start", "--packings", "1")
+    kv = _bench("--case", "start", "--packings", "1", "--packing", REST)
     assert float(kv["theta_start_max_abs_diff_deg"]) < 0.5, kv
 
 
