@@ -24,10 +24,10 @@ from ..dem.lammps import LammpsEngine, executable
 from ..dem.plot import plot_run
 from ..dem.prepare import check_geometry, prepare
 from ..dem.protocol_run import run_protocol
-from ..dem.run_files import RunFiles
+from ..dem.run_files import RunFiles, check_resume
 from ..dem.series import series_si
 from ..dem.settings import CAMPAIGN_ANGLES, CAMPAIGN_H, CAMPAIGN_RATES, H_OVER_D, Settings
-from ..dem.system import Units, check_dt_ratio
+from ..dem.system import FLOAT32_MIN_STIFFNESS, Units, check_dt_ratio
 from ..params import Contact, Material
 from ..protocol import LAB_THETA0_DEG, START_THETA0_DEG, START_U_T, STOP_THETA0_DEG, STOP_U_DEM, Protocol
 from ..tables import write_timeseries
@@ -48,7 +48,8 @@ def _packing_flags(p) -> None:
     flag(p, "--steady-window", "steady_window_s", "steadiness test before a ramp: drift of u_top between the "
           "halves of this trailing window < --steady-tol [s]; 0: no test, flow for exactly --flow-s / --preflow")
     flag(p, "--settle-s", "settle_s", "then settle at 8 deg for at most this [s]")
-    p.add_argument("--float32", action="store_true", help="single precision (needs --stiffness-scale >= 100)")
+    p.add_argument("--float32", action="store_true",
+                   help=f"single precision (needs --stiffness-scale >= {FLOAT32_MIN_STIFFNESS:g})")
 
 
 def _campaign_flags(p) -> None:
@@ -85,13 +86,18 @@ def _settings(args, **more) -> Settings:
 
 def cmd_prepare(args) -> int:
     st = _settings(args)
+    if args.fill_angle is not None and not args.open:
+        raise ValueError("fill-angle: only with --open (a periodic packing settles at 8 deg)")
     check_geometry(args.h, st.lx)
     out = args.out if args.out.endswith(".npz") else args.out + ".npz"
     parent = os.path.dirname(os.path.abspath(out))
+    if os.path.exists(parent) and not os.path.isdir(parent):
+        raise ValueError(f"out: {parent!r} is a file, not a directory")
     if not os.path.isdir(parent):
         raise ValueError(f"out: directory {parent!r} does not exist")
     if os.path.isdir(out):
         raise ValueError(f"out: {out!r} is a directory")
+    check_out(parent)  # the directory the packing is written into can be written (tried, not assumed)
     if args.open:
         return dem_open.cmd_prepare_open(args, st, out)
     enable_x64(not st.float32)
@@ -108,6 +114,44 @@ def cmd_prepare(args) -> int:
 # ---------------------------------------------------------------------------------- dem run
 
 
+def check_float32(float32: bool, stiffness_scale, where: str = "") -> None:
+    """--float32 needs a stiffness scale >= FLOAT32_MIN_STIFFNESS (see granular_jax.dem.system)."""
+    if float32 and float(stiffness_scale) < FLOAT32_MIN_STIFFNESS:
+        raise ValueError(f"stiffness-scale: --float32 needs --stiffness-scale >= {FLOAT32_MIN_STIFFNESS:g} (the "
+                         f"overlaps are rounding noise in single precision below it), got {float(stiffness_scale):g}"
+                         + where)
+
+
+def check_window(window_s: float, duration_s: float) -> None:
+    if float(window_s) > float(duration_s):
+        raise ValueError(f"window: the detection window {float(window_s):g} s is longer than the run "
+                         f"(--duration {float(duration_s):g} s)")
+
+
+def check_kind(packing: str, meta: dict, protocol: str, what: str = "--protocol") -> None:
+    """An open-chute packing runs only the erosion protocol, a periodic one every other."""
+    is_open = "open_end" in meta
+    if is_open and protocol != "erosion":
+        raise ValueError(f"packing: {packing!r} is an open chute (dem prepare --open): it runs only "
+                         f"--protocol erosion, not {what} {protocol}")
+    if not is_open and protocol == "erosion":
+        raise ValueError(f"packing: {packing!r} is a periodic chute; --protocol erosion needs an open one "
+                         "(dem prepare --open)")
+
+
+def run_params(args, kind: str, angle: float, thr: float) -> dict:
+    """The parameters of a periodic ``dem run`` (result.json's, a checkpoint's ``meta["run"]``)
+    besides the law's and the packing's identity (added by RunFiles)."""
+    return dict(protocol=args.protocol, rate_deg_s=args.rate, window_s=args.window, duration_s=args.duration,
+                packing=args.packing, threshold_m_s=thr, angle_deg=angle, preflow_s=args.preflow,
+                steady_window_s=args.steady_window, preflow_min_s=args.preflow_min, steady_tol=args.steady_tol)
+
+
+def resumed_law(args) -> dict:
+    """The law flags a resume compares (None: left out, the checkpoint's)."""
+    return dict(stiffness_scale=args.stiffness_scale, dt_over_tcol=args.dt, float32=bool(args.float32))
+
+
 def _validate_run(args) -> tuple[str, float, float]:
     run = run_kind(args)
     check_positive("duration", args.duration, "s")
@@ -121,6 +165,11 @@ def _validate_run(args) -> tuple[str, float, float]:
     check_nonnegative("steady-window", args.steady_window, "s")
     check_nonnegative("preflow-min", args.preflow_min, "s")
     check_positive("steady-tol", args.steady_tol)
+    if args.protocol != "steady":
+        check_window(args.window, args.duration)
+    if args.preflow_min > args.preflow:
+        raise ValueError(f"preflow-min: {args.preflow_min:g} s is longer than the limit --preflow "
+                         f"{args.preflow:g} s")
     if args.protocol == "stop" and args.steady_window > 0 and args.preflow < max(2 * args.steady_window,
                                                                                  args.preflow_min):
         raise ValueError(f"preflow: the limit {args.preflow:g} s is shorter than 2 x --steady-window "
@@ -128,10 +177,18 @@ def _validate_run(args) -> tuple[str, float, float]:
                          f"({args.preflow_min:g} s)")
     if args.snapshot_every is not None:
         check_positive("snapshot-every", args.snapshot_every, "s")
+    if args.float32 and args.stiffness_scale is not None:
+        check_float32(True, args.stiffness_scale)
     check_out(args.out)
-    read_npz(args.packing)  # raises a one-line ValueError if not a packing
-    if args.resume and not os.path.isfile(os.path.join(args.out, "checkpoint.npz")):
-        raise ValueError(f"resume: no checkpoint.npz in {args.out!r}")
+    _, meta = read_npz(args.packing)  # a one-line ValueError unless a packing whose state can run
+    check_kind(args.packing, meta, args.protocol)
+    if args.float32 and args.stiffness_scale is None:
+        check_float32(True, meta["stiffness_scale"], f" (the packing's; give --stiffness-scale)")
+    if args.resume:
+        ck = os.path.join(args.out, "checkpoint.npz")
+        if not os.path.isfile(ck):
+            raise ValueError(f"resume: no checkpoint.npz in {args.out!r}")
+        check_resume(ck, args.packing, dict(run_params(args, *run), **resumed_law(args)))
     return run
 
 
@@ -151,8 +208,9 @@ def cmd_run(args) -> int:
     enable_x64(not args.float32)
     protocol = Protocol.make(kind, args.rate, thr, angle, dem=True)
     run = run_files(args, {})
-    run.params.update(threshold_m_s=thr, angle_deg=angle, preflow_s=args.preflow, steady_window_s=args.steady_window,
-                      preflow_min_s=args.preflow_min, steady_tol=args.steady_tol)
+    params = run_params(args, kind, angle, thr)
+    run.params.update({k: params[k] for k in ("threshold_m_s", "angle_deg", "preflow_s", "steady_window_s",
+                                              "preflow_min_s", "steady_tol")})
     run.start(args.duration + (args.preflow if kind == "stop" and args.preflow > 0 else 0.0),  # at most
               f"dem run {args.protocol}")
     sim = run.sim
@@ -193,12 +251,14 @@ def cmd_plot(args) -> int:
 # ---------------------------------------------------------------------------------- campaigns
 
 
-def _campaign(args, **more):
-    """(settings, thicknesses) of dem flow-curve / dem angles, validated; nothing written."""
+def _campaign(args, rates=(), **more):
+    """(settings, thicknesses) of dem flow-curve / dem angles, validated; nothing written.
+    The memory of the largest batch (packings x ``rates`` of one thickness) is estimated."""
     st = _settings(args, **more)
     h_list, _ = check_grid(args.h, getattr(args, "angle", None) or [st.theta_top_deg])
+    members = int(st.packings) * max(1, len(rates or ()))
     for h in h_list:
-        check_geometry(h, st.lx)
+        check_geometry(h, st.lx, members, "packings" if not rates else "packings x rates")
     check_out(args.out)
     enable_x64(not st.float32)
     return st, h_list
@@ -226,12 +286,12 @@ def _engine(args):
 def cmd_flow_curve(args) -> int:
     if (args.until_steady or 0) > 0 and args.engine != "ours":
         raise ValueError("until-steady: only with --engine ours (the LAMMPS ladder runs --duration per angle)")
-    engine = _engine(args)
-    st, h_list = _campaign(args)
-    _, angles = check_grid(h_list, args.angle)
     rates = args.rates or []
     if rates:
         check_positive("rates", rates, "deg/s")
+    engine = _engine(args)
+    st, h_list = _campaign(args, rates)
+    _, angles = check_grid(h_list, args.angle)
     t0 = time.perf_counter()
     runs, local, kept = flow_curve(h_list, angles, st, out=args.out, progress=not args.quiet, log=_log(args),
                                    keep=True, engine=engine)
@@ -250,7 +310,10 @@ def cmd_angles(args) -> int:
     check_positive("rates", args.rates, "deg/s")
     check_range("theta-top", args.theta_top, 0.0, 90.0, "deg")
     check_range("theta0", args.theta0, 0.0, 90.0, "deg")
-    st, h_list = _campaign(args, theta_top_deg=args.theta_top, start_theta0_deg=args.theta0)
+    if args.theta0 >= args.theta_top:
+        raise ValueError(f"theta0: start ramps begin at rest at {args.theta0:g} deg, which must be below "
+                         f"--theta-top {args.theta_top:g} deg (where stop ramps flow)")
+    st, h_list = _campaign(args, args.rates, theta_top_deg=args.theta_top, start_theta0_deg=args.theta0)
     kept = packings_for_angles(h_list, st, log=_log(args), engine=engine)
     rows = start_stop_angles(kept, args.rates, st, out=args.out, progress=not args.quiet, engine=engine)
     print(f"wrote {args.out}/angles.csv: {sum(r['detected'] for r in rows)} of {len(rows)} ramps detected")
@@ -273,8 +336,9 @@ def register(subparsers) -> None:
     p.add_argument("--open", action="store_true", help="an open chute of length --lx [d] (closed rough upper wall, "
                    "open lower end, gate closed while filling): pour, then settle at --fill-angle; for "
                    "dem run --protocol erosion")
-    p.add_argument("--fill-angle", type=float, default=LAB_THETA0_DEG,
-                   help=f"--open: the layer settles at this angle [deg] (default {LAB_THETA0_DEG:g}, the paper's)")
+    p.add_argument("--fill-angle", type=float, default=None,
+                   help=f"only with --open: the layer settles at this angle [deg] (default {LAB_THETA0_DEG:g}, "
+                   "the paper's)")
     p.add_argument("--out", required=True, help="packing file (.npz)")
     p.set_defaults(func=reporting_blowups(cmd_prepare))
 
@@ -305,7 +369,13 @@ def register(subparsers) -> None:
     law_flags(r, of_packing=True)
     flag(r, "--checkpoint-every", None, "checkpoint every this many wall seconds", default=120.0)
     r.add_argument("--snapshot-every", type=float, default=None, help="simulated seconds (extended XYZ)")
-    r.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.npz")
+    r.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.npz, which records the "
+                   "run's protocol, parameters and the packing (kind and content hash): a resume with other "
+                   "values exits 2 naming the first difference. May change: --checkpoint-every, "
+                   "--snapshot-every, --quiet (bookkeeping, not the run), a longer --duration of a ramp (start, "
+                   "stop, erosion: it continues as it would have; a steady run's window is the second half of its "
+                   "duration) and a larger --preflow (to continue a stop run whose pre-flow was not steady in "
+                   "time); --stiffness-scale, --dt, --camera, --camera-width left out: the checkpoint's")
     r.add_argument("--float32", action="store_true")
     r.add_argument("--quiet", action="store_true")
     r.add_argument("--out", required=True, help="output directory")

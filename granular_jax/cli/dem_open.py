@@ -19,27 +19,29 @@ import sys
 from .._checks import check_nonnegative, check_positive, check_range
 from ..dem.errors import BlowUpError
 from ..dem.files import packing_meta, read_npz, save_state
-from ..dem.open_chute import LENGTH_MIN, erosion, erosion_protocol, open_series_si, prepare_open
-from ..dem.run_files import RunFiles
+from ..dem.open_chute import LENGTH_MIN, OpenEnd, erosion, erosion_protocol, open_series_si, prepare_open
+from ..dem.run_files import RunFiles, check_resume
 from ..dem.system import Units
 from ..io import write_csv
 from ..params import Contact, Material
+from ..protocol import LAB_THETA0_DEG
 from ..tables import write_timeseries
 from .common import check_out, enable_x64
 
 
 def cmd_prepare_open(args, st, out: str) -> int:
     """Pour and settle at --fill-angle with the gate closed (:func:`~granular_jax.dem.open_chute.prepare_open`)."""
-    check_range("fill-angle", args.fill_angle, 0.0, 60.0, "deg")
+    fill = LAB_THETA0_DEG if args.fill_angle is None else args.fill_angle
+    check_range("fill-angle", fill, 0.0, 60.0, "deg")
     if st.lx < LENGTH_MIN:
         raise ValueError(f"lx (the open chute's length) must be >= {LENGTH_MIN:g} d, got {st.lx:g}")
     enable_x64(not st.float32)
 
     mat, con = Material(), Contact()
     sim, info = prepare_open(args.h, st.lx, st.seed, st.law(mat, con), Units.of(mat), pour_s=st.pour_s,
-                             settle_s=st.settle_s, theta_deg=args.fill_angle, dtype=st.dtype,
+                             settle_s=st.settle_s, theta_deg=fill, dtype=st.dtype,
                              log=lambda m: print(m, file=sys.stderr))
-    save_state(out, sim, packing_meta(dict(info, rest_deg=args.fill_angle), mat, con, st.stiffness_scale,
+    save_state(out, sim, packing_meta(dict(info, rest_deg=fill), mat, con, st.stiffness_scale,
                                       st.dt_over_tcol), kind="packing")
     print(f"wrote {out}: open chute, {info['n_mobile']} grains, h = {args.h:g} d, L = {st.lx:g} d, "
           f"camera h = {info['h_cam_over_d']:.2f} d")
@@ -47,12 +49,18 @@ def cmd_prepare_open(args, st, out: str) -> int:
 
 
 def _validate(args):
+    from .dem import check_float32, check_kind, check_window, resumed_law
+
     check_positive("rate", args.rate, "deg/s")
     ut = 0.1 if args.ut is None else args.ut
     check_positive("ut", ut, "m/s")
     check_positive("u-stop", args.u_stop, "m/s")
+    if args.u_stop >= ut:
+        raise ValueError(f"u-stop: the run ends when u_top falls to {args.u_stop:g} m/s, which must be below the "
+                         f"detection threshold --ut {ut:g} m/s")
     check_positive("duration", args.duration, "s")
     check_positive("window", args.window, "s")
+    check_window(args.window, args.duration)
     check_positive("checkpoint-every", args.checkpoint_every, "s")
     if args.snapshot_every is not None:
         check_positive("snapshot-every", args.snapshot_every, "s")
@@ -60,14 +68,30 @@ def _validate(args):
         check_nonnegative("camera", args.camera, "d")
     if args.camera_width is not None:
         check_positive("camera-width", args.camera_width, "d")
+    if args.float32 and args.stiffness_scale is not None:
+        check_float32(True, args.stiffness_scale)
     check_out(args.out)
     _, meta = read_npz(args.packing)
-    if "open_end" not in meta:
-        raise ValueError(f"packing: {args.packing!r} is a periodic chute; --protocol erosion needs an open one "
-                         "(dem prepare --open)")
-    if args.resume and not os.path.isfile(os.path.join(args.out, "checkpoint.npz")):
-        raise ValueError(f"resume: no checkpoint.npz in {args.out!r}")
+    check_kind(args.packing, meta, "erosion")
+    if args.float32 and args.stiffness_scale is None:
+        check_float32(True, meta["stiffness_scale"], " (the packing's; give --stiffness-scale)")
+    OpenEnd.from_meta(meta["open_end"]).with_camera(args.camera, args.camera_width)  # inside the chute
+    theta0 = args.angle if args.angle is not None else float(meta.get("fill_deg", 14.3))
+    check_range("angle", theta0, -90, 90, "deg")
+    if args.resume:
+        ck = os.path.join(args.out, "checkpoint.npz")
+        if not os.path.isfile(ck):
+            raise ValueError(f"resume: no checkpoint.npz in {args.out!r}")
+        check_resume(ck, args.packing, dict(erosion_params(args, ut, theta0), **resumed_law(args)))
     return ut, meta
+
+
+def erosion_params(args, ut: float, theta0: float) -> dict:
+    """The parameters of an erosion run (result.json's, a checkpoint's ``meta["run"]``), camera
+    and length besides (None where left out: the packing's, or on a resume the checkpoint's)."""
+    return dict(protocol=args.protocol, rate_deg_s=args.rate, window_s=args.window, duration_s=args.duration,
+                packing=args.packing, threshold_m_s=ut, u_stop_m_s=args.u_stop, angle_deg=theta0,
+                camera_d=args.camera, camera_width_d=args.camera_width)
 
 
 def cmd_run_erosion(args) -> int:

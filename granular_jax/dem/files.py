@@ -87,7 +87,81 @@ def read_npz(path: str):
     for key in ("pos", "vel", "omega", "diameter", "idx", "shear", "bi", "bk", "bshear"):
         if key not in arrays:
             raise ValueError(f"packing: {path!r} lacks {key!r}")
+    check_state(path, arrays, meta)
     return arrays, meta
+
+
+def check_state(path: str, arrays: dict, meta: dict) -> None:
+    """Raise a one-line ValueError naming ``path``, the array and the first bad grain unless
+    the arrays of a packing / checkpoint are a state a run can start from: shapes that agree
+    (pos, vel (N, 2); omega, diameter (N,); force (N, 2), torque (N,), idx and shear (N, K),
+    bi, bk, bshear (P,) where present), finite values, diameters > 0, and every mobile grain
+    inside the box (x in [0, lx], 0 <= z <= lz - 3 d: the bound the driver asserts after every
+    chunk) -- so that a damaged file is refused at load, not run into a blow-up."""
+    def bad(text):
+        raise ValueError(f"packing: {path!r}: {text}")
+
+    d = np.asarray(arrays["diameter"])
+    if d.ndim != 1 or d.size == 0:
+        bad(f"'diameter' must have shape (N,), got {d.shape}")
+    n = d.size
+    want = dict(pos=(n, 2), vel=(n, 2), omega=(n,), force=(n, 2), torque=(n,))
+    for key, shape in want.items():
+        if key in arrays and np.shape(arrays[key]) != shape:
+            bad(f"{key!r} has shape {np.shape(arrays[key])}, 'diameter' {d.shape}: they must be {shape}")
+    for key in ("idx", "shear"):
+        if np.ndim(arrays[key]) != 2 or np.shape(arrays[key])[0] != n:
+            bad(f"{key!r} has shape {np.shape(arrays[key])}, must be ({n}, K)")
+    if np.shape(arrays["idx"]) != np.shape(arrays["shear"]):
+        bad(f"'shear' has shape {np.shape(arrays['shear'])}, 'idx' {np.shape(arrays['idx'])}: they must agree")
+    for key in ("bi", "bk", "bshear"):
+        if np.ndim(arrays[key]) != 1 or np.shape(arrays[key]) != np.shape(arrays["bi"]):
+            bad(f"{key!r} has shape {np.shape(arrays[key])}, must be (P,) as 'bi' {np.shape(arrays['bi'])}")
+    if "fixed" in arrays and np.shape(arrays["fixed"]) != (n,):
+        bad(f"'fixed' has shape {np.shape(arrays['fixed'])}, must be ({n},)")
+    for key in ("pos", "vel", "omega", "diameter", "force", "torque", "shear", "bshear"):
+        if key not in arrays:
+            continue
+        a = np.asarray(arrays[key])
+        if not np.issubdtype(a.dtype, np.number):
+            bad(f"{key!r} must be numeric, got dtype {a.dtype}")
+        ok = np.isfinite(a)
+        if not ok.all():
+            i = int(np.argwhere(~ok)[0][0])
+            bad(f"{key!r} of grain {i} is not finite ({a.reshape(a.shape[0], -1)[i].tolist()})"
+                if a.ndim >= 1 and a.shape[0] == n else f"{key!r} holds a non-finite value")
+    if np.any(d <= 0):
+        i = int(np.argmax(d <= 0))
+        bad(f"'diameter' of grain {i} must be > 0, got {d[i]:g}")
+    for key in ("n_base", "lx", "lz"):
+        if not isinstance(meta.get(key), (int, float)) or not np.isfinite(meta[key]) or meta[key] < 0:
+            bad(f"meta {key!r} must be a number >= 0, got {meta.get(key)!r}")
+    idx = np.asarray(arrays["idx"])
+    if idx.size and (not np.issubdtype(idx.dtype, np.integer) or idx.min() < 0 or idx.max() > n):
+        bad(f"'idx' must hold grain indices in [0, {n}]")
+    pos, lx, lz = np.asarray(arrays["pos"], float), float(meta["lx"]), float(meta["lz"])
+    mobile = np.arange(n) >= int(meta["n_base"])
+    if "fixed" in arrays:
+        mobile &= ~np.asarray(arrays["fixed"], bool)
+    out = mobile & ((pos[:, 0] < 0) | (pos[:, 0] > lx) | (pos[:, 1] < 0) | (pos[:, 1] > lz - 3.0))
+    if out.any():
+        i = int(np.argmax(out))
+        bad(f"'pos' of grain {i} ({pos[i, 0]:g}, {pos[i, 1]:g}) d is outside the box (x in [0, {lx:g}], "
+            f"z in [0, lz - 3 = {lz - 3:g}] d)")
+
+
+def packing_hash(arrays: dict) -> str:
+    """sha256 of a packing's content (the arrays of the state a run starts from, by name, dtype,
+    shape and bytes; not the file's bytes, which hold the meta and zip times): the packing's
+    identity in a checkpoint (a resume must start from the same packing)."""
+    import hashlib
+    h = hashlib.sha256()
+    for key in ("pos", "vel", "omega", "diameter", "idx", "shear", "bi", "bk", "bshear", "fixed"):
+        if key in arrays:
+            a = np.ascontiguousarray(arrays[key])
+            h.update(f"{key}:{a.dtype.str}:{a.shape};".encode())
+            h.update(a.tobytes())
+    return h.hexdigest()
 
 
 def _profile_sums_from(arrays: dict):

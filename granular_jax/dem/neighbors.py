@@ -381,8 +381,10 @@ def allocate(pos, chute: Chute, skin: float, capacity_multiplier: float = 1.25, 
 
         # jitted (one compile per shape, not hundreds of eager op compiles); the template's
         # static fields (capacities, cell-list function) are closed over, cached by key
+        # the dtype too: ``build`` closes over it (a fresh table's base springs are zeros of it),
+        # so a float32 run's build reused by a float64 one would mix the two (issue 29)
         key = (id(fns), int(k), int(c), int(p), int(w), float(skin), batched, old is None,
-               None if old is None else type(old).__name__)
+               None if old is None else type(old).__name__, jnp.dtype(dtype).name)
         run = _BUILD_FNS.get(key)
         if run is None:
             if batched:

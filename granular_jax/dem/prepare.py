@@ -16,6 +16,7 @@ n_base, n_base even, about 1.5 d), centres at their radius above z = 0.
 from __future__ import annotations
 
 import math
+import os
 
 import jax.numpy as jnp
 import numpy as np
@@ -56,13 +57,47 @@ def grain_count(h: float, lx: float, phi_ref: float = 0.52, polydispersity: floa
     return int(round(phi_ref * lx * h / mean_mass(half_width=polydispersity)))
 
 
-def check_geometry(h, lx):
+# Memory per grain of a run (bytes, float64): the state and contact tables (~10 full-table
+# slots and 4 half-table slots of int32 + 4 float64 each, with jax-md's cell list and the
+# build's temporaries, about 1 kB) and XLA's copies of them inside a compiled chunk (x 2).
+BYTES_PER_GRAIN = 2048
+MEMORY_ENV = "GRANULAR_JAX_MEMORY_GB"  # the memory limit of check_geometry [GB] (default: this machine's)
+
+
+def memory_limit() -> float:
+    """The memory a DEM may plan for [bytes]: ``$GRANULAR_JAX_MEMORY_GB`` GB, else this
+    machine's physical memory (24 GB where it cannot be read)."""
+    env = os.environ.get(MEMORY_ENV)
+    if env:
+        try:
+            return float(env) * 1e9
+        except ValueError:
+            raise ValueError(f"{MEMORY_ENV} must be a number of GB, got {env!r}") from None
+    try:
+        return float(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
+    except (ValueError, OSError, AttributeError):
+        return 24e9
+
+
+def check_geometry(h, lx, members: int = 1, what: str = ""):
+    """Raise a one-line ValueError unless a layer of thickness ``h`` [d] on a period ``lx``
+    [d] is a chute flow (h >= :data:`H_MIN`, lx >= :data:`LX_MIN`) and ``members`` such
+    systems run together (a campaign's batch: packings x rates) fit in memory: the grains
+    (:func:`grain_count`) times :data:`BYTES_PER_GRAIN` against :func:`memory_limit`,
+    estimated from the numbers alone, before anything is allocated."""
     check_positive("h", h, "d")
     check_positive("lx", lx, "d")
     if float(h) < H_MIN:
         raise ValueError(f"h must be >= {H_MIN:g} d (a few grains), got {float(h):g}")
     if float(lx) < LX_MIN:
         raise ValueError(f"lx must be >= {LX_MIN:g} d, got {float(lx):g}")
+    n = grain_count(float(h), float(lx)) + 2 * max(2, int(round(float(lx) / 3.0)))
+    need, limit = float(n) * int(members) * BYTES_PER_GRAIN, memory_limit()
+    if need > limit:
+        many = f" x {int(members)} {what or 'systems'}" if int(members) > 1 else ""
+        raise ValueError(f"h = {float(h):g} d, lx = {float(lx):g} d: {n:.3g} grains{many} need about "
+                         f"{need / 1e9:.3g} GB, more than the {limit / 1e9:.3g} GB of memory here "
+                         f"(about {BYTES_PER_GRAIN / 1024:g} kB per grain; {MEMORY_ENV} sets the limit)")
 
 
 def make_base(lx: float, rng, polydispersity=0.2):

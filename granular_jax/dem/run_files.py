@@ -19,8 +19,66 @@ import jax.numpy as jnp
 from .. import __version__
 from ..tables import write_result
 from .errors import BlowUpError
-from .files import load_checkpoint, load_sim, save_checkpoint, save_state, write_xyz
+from .files import load_checkpoint, load_sim, packing_hash, read_npz, save_checkpoint, save_state, write_xyz
 from .progress import Progress
+
+# The run's parameters (``RunFiles.params``, a checkpoint's ``meta["run"]``) as flags, in the
+# order a resume compares them (the first difference is named).
+FLAGS = dict(protocol="--protocol", packing_kind="the packing's kind", packing_sha256="the packing",
+             float32="--float32", rate_deg_s="--rate", threshold_m_s="--ut", angle_deg="--angle",
+             window_s="--window", duration_s="--duration", preflow_s="--preflow", steady_window_s="--steady-window",
+             preflow_min_s="--preflow-min", steady_tol="--steady-tol", u_stop_m_s="--u-stop", camera_d="--camera",
+             camera_width_d="--camera-width", stiffness_scale="--stiffness-scale", dt_over_tcol="--dt")
+# What a resume may change, and why: the bookkeeping (--checkpoint-every, --snapshot-every,
+# --quiet: not parameters of the run), a longer --duration of a ramp (start, stop, erosion:
+# the ramp continues as it would have; a steady run's window is the second half of its
+# duration, so not there) and a larger --preflow (a stop run's pre-flow limit: how a run
+# that was not steady in time is continued). --stiffness-scale, --dt, --camera and
+# --camera-width left out mean the checkpoint's (None below: not compared).
+MAY_GROW = dict(duration_s=("start", "stop", "erosion"), preflow_s=("stop",))
+
+
+def packing_identity(packing: str) -> dict:
+    """packing_kind (open / periodic) and packing_sha256 (:func:`~granular_jax.dem.files.packing_hash`)
+    of a packing file (read and checked: a one-line ValueError unless a packing)."""
+    arrays, meta = read_npz(packing)
+    return dict(packing_kind="open" if "open_end" in meta else "periodic", packing_sha256=packing_hash(arrays))
+
+
+def _shown(key, value) -> str:
+    if key == "packing_sha256":
+        return f"sha256 {str(value)[:12]}..."
+    if isinstance(value, bool):
+        return "on" if value else "off"
+    return f"{value:g}" if isinstance(value, float) else str(value)
+
+
+def check_resume(checkpoint: str, packing: str, run: dict) -> None:
+    """Raise a one-line ValueError naming the first difference unless ``run`` (the resumed
+    run's parameters, :data:`FLAGS`' keys; None: not given, the checkpoint's) and the packing
+    file ``packing`` are those the checkpoint ``checkpoint`` recorded (its ``meta["run"]``:
+    protocol, parameters, the packing's kind and content hash). Reads only the files (no
+    load): call before any work. :data:`MAY_GROW`: the values a resume may raise."""
+    _, meta = read_npz(checkpoint)
+    if "run_stage" not in meta:
+        raise ValueError(f"resume: {checkpoint!r} is not a checkpoint of a run (no run stage)")
+    old = meta.get("run") or {}
+    if "packing_sha256" not in old:
+        raise ValueError(f"resume: {checkpoint!r} records no packing identity (written by granular_jax "
+                         f"{meta.get('version', '?')}): rerun without --resume")
+    new = dict(run, **packing_identity(packing))
+    protocol = old.get("protocol")
+    for key, flag in FLAGS.items():
+        a, b = old.get(key), new.get(key)
+        if b is None or a == b:
+            continue
+        if key in MAY_GROW and protocol in MAY_GROW[key] and a is not None and b >= a:
+            continue
+        if key in ("packing_kind", "packing_sha256"):
+            raise ValueError(f"resume: the packing {packing!r} ({_shown(key, b)}) is not the one the checkpoint "
+                             f"{checkpoint!r} was run from ({_shown(key, a)})")
+        raise ValueError(f"resume: {flag} {_shown(key, b)} differs from the checkpoint's {_shown(key, a)} "
+                         f"({checkpoint!r}); resume with the checkpoint's value or rerun without --resume")
 
 
 class RunFiles:
@@ -29,8 +87,10 @@ class RunFiles:
     ``packing``: the packing file the run starts from; ``resume``: continue from
     ``out/checkpoint.npz`` instead (bit for bit); ``stiffness_scale`` / ``dt_over_tcol``: None
     keeps the packing's. ``params``: the run's parameters for result.json (protocol, rate, ...),
-    to which the law's stiffness_scale, dt_over_tcol and float32 are added; add the
-    protocol-specific ones to :attr:`params` before :meth:`start`. :attr:`sim` is the last good
+    to which the law's stiffness_scale, dt_over_tcol, float32 and the packing's identity
+    (packing_kind, packing_sha256: :func:`packing_identity`) are added; add the
+    protocol-specific ones to :attr:`params` before :meth:`start`. A checkpoint records them
+    (``meta["run"]``); :func:`check_resume` compares a resume with them. :attr:`sim` is the last good
     state (updated after every chunk) and :attr:`resume` the checkpoint's stage data (or None).
     """
 
@@ -44,16 +104,20 @@ class RunFiles:
         if resume:
             self.sim, self.meta, self.resume = load_checkpoint(self.ck, dtype=dtype)
             self.wall_used = float(self.meta.get("wall_s", 0.0))
+            old = self.meta.get("run") or {}
+            ident = {k: old[k] for k in ("packing_kind", "packing_sha256") if k in old}
         else:
-            self.sim, self.meta, _ = load_sim(packing, dtype=dtype, stiffness_scale=stiffness_scale,
-                                              dt_over_tcol=dt_over_tcol)
+            self.sim, self.meta, arrays = load_sim(packing, dtype=dtype, stiffness_scale=stiffness_scale,
+                                                   dt_over_tcol=dt_over_tcol)
             self.resume, self.wall_used = None, 0.0
+            ident = dict(packing_kind="open" if "open_end" in self.meta else "periodic",
+                         packing_sha256=packing_hash(arrays))
         if stiffness_scale is not None:
             self.meta["stiffness_scale"] = stiffness_scale
         if dt_over_tcol is not None:
             self.meta["dt_over_tcol"] = dt_over_tcol
         self.params = dict(params, stiffness_scale=self.meta["stiffness_scale"],
-                           dt_over_tcol=self.meta["dt_over_tcol"], float32=bool(float32))
+                           dt_over_tcol=self.meta["dt_over_tcol"], float32=bool(float32), **ident)
 
     def start(self, total_s: float, desc: str) -> None:
         """Create OUT (a fresh run removes an old snapshots.xyz), start the clocks and the bar

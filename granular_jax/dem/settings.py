@@ -20,7 +20,7 @@ from .._checks import check_nonnegative, check_positive, check_range
 from ..params import Contact, Material
 from ..protocol import DETECT_WINDOW_S
 from .measure import MOMENTUM_TOL, PHI_MIN, STEADY_TOL, U_FLOW
-from .system import Law, check_dt_ratio
+from .system import FLOAT32_MIN_STIFFNESS, Law, check_dt_ratio
 
 H_OVER_D = 20.0  # d: the thickness of one packing (dem prepare)
 CAMPAIGN_H = "20,30"  # d: the thicknesses of a campaign (dem flow-curve, dem angles)
@@ -101,6 +101,16 @@ class Settings:
         if self.until_steady_s > 0 and not self.steady_window_s > 0:
             raise ValueError("until-steady needs a steady window: steady-window must be > 0 s, got "
                              f"{self.steady_window_s}")
+        if self.float32 and self.stiffness_scale < FLOAT32_MIN_STIFFNESS:
+            raise ValueError(f"stiffness-scale: --float32 needs --stiffness-scale >= {FLOAT32_MIN_STIFFNESS:g} (the "
+                             "overlaps are rounding noise in single precision below it), got "
+                             f"{float(self.stiffness_scale):g}")
+        if self.preflow_min_s > self.preflow_s:
+            raise ValueError(f"preflow-min: {self.preflow_min_s:g} s is longer than the limit --preflow "
+                             f"{self.preflow_s:g} s")
+        if self.start_theta0_deg >= self.theta_top_deg:
+            raise ValueError(f"theta0: start ramps begin at rest at {self.start_theta0_deg:g} deg, which must be "
+                             f"below --theta-top {self.theta_top_deg:g} deg (where stop ramps flow)")
         check_range("transient-fraction", self.transient_fraction, 0.0, 1.0)
         check_range("phi-min", self.phi_min, 0.0, 1.0)
         return self

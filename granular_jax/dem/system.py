@@ -91,6 +91,9 @@ class Law(eqx.Module):
         return jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), self)
 
 
+FLOAT32_MIN_STIFFNESS = 100.0  # float32 runs need stiffness_scale >= this (the module docstring)
+
+
 # Velocity Verlet is stable for omega_max dt < 2; for the stiffest pair (two of the smallest
 # grains, m_eff = m_min/2) omega^2 = 2 k_n/m_min.  With d_min = 0.8 d that is dt/t_col < 0.83
 # for Table I; we refuse above 0.5 (the paper uses 0.1) to keep a margin for damping.
