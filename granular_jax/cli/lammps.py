@@ -10,15 +10,25 @@ extra ``granular-jax[lammps]``: without it ``run`` exits 2 naming it.
 
 from __future__ import annotations
 
+import math
 import os
+import shutil
 
 from .._checks import check_nonnegative, check_positive
-from ..dem.files import read_npz
+from ..dem.files import _law_from_meta, read_npz
+from ..dem.prepare import memory_limit
+from ..dem.system import Units
+from ..params import Material
 from ..dem.lammps import PAIR_STYLES, LammpsError, export, import_run, run
 from ..dem.system import check_dt_ratio
 from ..protocol import DETECT_WINDOW_S, START_THETA0_DEG, START_U_T, STOP_THETA0_DEG, STOP_U_DEM, Protocol
 from .common import check_out, enable_x64
 from .dem_flags import DEFAULTS, run_kind
+
+
+def check_window(window_s, duration_s):
+    from .dem import check_window as check
+    check(window_s, duration_s)
 
 
 def cmd_export(args) -> int:
@@ -34,8 +44,16 @@ def cmd_export(args) -> int:
         raise ValueError(f"snapshots must be >= 0, got {args.snapshots}")
     if args.sample_every < 1:
         raise ValueError(f"sample-every must be >= 1 step, got {args.sample_every}")
+    if args.restart_every < 0:
+        raise ValueError(f"restart-every must be >= 0 steps (0: none), got {args.restart_every}")
+    if kind != "steady":
+        check_window(args.window, args.duration)
     check_out(args.out)
-    read_npz(args.packing)  # one-line ValueError unless a packing
+    _, meta = read_npz(args.packing)  # one-line ValueError unless a packing whose state can run
+    if "open_end" in meta:
+        raise ValueError(f"packing: {args.packing!r} is an open chute (dem prepare --open): LAMMPS export takes "
+                         "periodic packings (its walls and gate would be written as mobile grains)")
+    _check_output_size(args, kind, meta)
     enable_x64()
 
     protocol = Protocol.make(kind, args.rate, thr, angle, dem=True)
@@ -46,6 +64,40 @@ def cmd_export(args) -> int:
           f"{desc['n_base']} base, {desc['steps_run']} steps at most (run it: granular-jax dem lammps run "
           f"{args.out} --np 2)")
     return 0
+
+
+DUMP_BYTES_PER_GRAIN = 600  # a snapshot: the atom line (9 numbers) and ~1.5 contact lines (5 numbers) per grain
+RESTART_BYTES_PER_GRAIN = 200  # a LAMMPS restart file per grain (positions, velocities, springs)
+
+
+def _check_output_size(args, kind: str, meta: dict) -> None:
+    """Refuse, with the estimate, snapshot dumps or restart files that the disk (or, for the
+    dumps that ``import`` reads whole, the memory) cannot hold, and more snapshots than steps."""
+    law = _law_from_meta(meta, args.stiffness_scale, args.dt)
+    dt_s = float(law.dt) * Units.of(Material(**meta["material"])).time
+    n_run = int(math.ceil(float(args.duration) / dt_s - 1e-9))
+    n_pre = int(math.ceil(float(args.preflow) / dt_s - 1e-9)) if kind == "stop" else 0
+    n = int(meta.get("n_mobile", 0)) + int(meta["n_base"])
+    dumps = 0.0
+    if kind == "steady" and args.snapshots > 0:
+        if args.snapshots > max(1, n_run // 2):
+            raise ValueError(f"snapshots: {args.snapshots} snapshots over the second half of the run are more than "
+                             f"its {n_run // 2} steps (--duration {args.duration:g} s)")
+        every = max(1, n_run // (2 * int(args.snapshots)))
+        dumps = (n_run - n_run // 2) / every * n * DUMP_BYTES_PER_GRAIN
+        if dumps > memory_limit():
+            raise ValueError(f"snapshots: {args.snapshots} snapshots of {n} grains are about {dumps / 1e9:.3g} GB of "
+                             f"dumps, more than the {memory_limit() / 1e9:.3g} GB of memory import reads them into")
+    restarts = (n_run + n_pre) // int(args.restart_every) if args.restart_every > 0 else 0
+    need = dumps + restarts * n * RESTART_BYTES_PER_GRAIN
+    where = os.path.abspath(args.out)
+    while not os.path.isdir(where):
+        where = os.path.dirname(where)
+    free = shutil.disk_usage(where).free
+    if need > free:
+        name = "restart-every" if restarts * n * RESTART_BYTES_PER_GRAIN > dumps else "snapshots"
+        raise ValueError(f"{name}: the run would write about {need / 1e9:.3g} GB ({restarts} restart files, "
+                         f"{dumps / 1e9:.3g} GB of snapshots), more than the {free / 1e9:.3g} GB free in {where!r}")
 
 
 def _check_dir(path: str, what: str) -> None:
@@ -109,7 +161,8 @@ def register(dem_subparsers) -> None:
     e.add_argument("--dt", type=float, default=None, help="time step [t_col] (default: the packing's)")
     e.add_argument("--snapshots", type=int, default=50,
                    help="steady runs: snapshots over the second half for profiles.csv (default 50)")
-    e.add_argument("--restart-every", type=int, default=0, help="LAMMPS restart files every this many steps")
+    e.add_argument("--restart-every", type=int, default=0,
+                   help="LAMMPS restart files every this many steps (>= 0; default 0: none)")
     e.add_argument("--out", required=True, help="output directory")
     e.set_defaults(func=cmd_export)
 

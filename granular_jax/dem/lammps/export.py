@@ -288,6 +288,10 @@ def export(sim_or_path, out: str, protocol: Protocol, duration_s: float, *, pref
     check_choice("pair", pair, PAIR_STYLES)
     if int(sample_every) < 1:
         raise ValueError(f"sample-every must be >= 1 step, got {sample_every}")
+    if int(restart_every) < 0:
+        raise ValueError(f"restart-every must be >= 0 steps (0: none), got {restart_every}")
+    if int(profile_snapshots) < 0:
+        raise ValueError(f"snapshots must be >= 0, got {profile_snapshots}")
     meta = dict(meta or {})
     if isinstance(sim_or_path, (str, os.PathLike)):
 
