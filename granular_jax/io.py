@@ -7,6 +7,7 @@ an interrupted run never leaves a half-written file.
 from __future__ import annotations
 
 import csv
+import io
 import json
 import os
 import tempfile
@@ -63,18 +64,68 @@ def write_csv(path: str, rows: list[dict] | dict) -> None:
     atomic_write(path, w)
 
 
+def read_text(path: str, what: str = "file") -> str:
+    """The text of ``path`` (UTF-8, a leading byte-order mark dropped), or a one-line
+    ValueError naming the file: missing, a directory, unreadable, or not text (a byte that is
+    not UTF-8, or a NUL byte: a binary file), with the line of the first bad byte."""
+    if os.path.isdir(path):
+        raise ValueError(f"{path}: is a directory, not a {what}")
+    if not os.path.isfile(path):
+        raise ValueError(f"{path}: no such file")
+    try:
+        with open(path, "rb") as f:
+            raw = f.read()
+    except OSError as e:
+        raise ValueError(f"{path}: cannot be read ({e.strerror or e})") from None
+    try:
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError as e:
+        line = raw.count(b"\n", 0, e.start) + 1
+        raise ValueError(f"{path}: not a text {what} (line {line}: byte 0x{raw[e.start]:02x} is not UTF-8; "
+                         "a binary file?)") from None
+    if "\x00" in text:
+        line = text.count("\n", 0, text.index("\x00")) + 1
+        raise ValueError(f"{path}: not a text {what} (line {line}: a NUL byte; a binary file?)")
+    return text
+
+
 def read_csv(path: str) -> dict:
     """Read a CSV into a dict of numpy columns (float where every cell parses, else str;
-    empty cells are NaN in numeric columns)."""
-    with open(path, newline="") as f:
-        rows = list(csv.reader(f))
+    empty cells are NaN in numeric columns). Blank lines are skipped.
+
+    Raises a one-line ValueError naming the file (and the row: row 1 is the first data row,
+    blank lines not counted; its line in the file beside it) for a file that is not UTF-8
+    text, an empty file, a repeated column name, a row with fewer cells than the header (cut
+    off, e.g. an interrupted write) or more (a stray separator)."""
+    text = read_text(path, "CSV table")
+    try:
+        reader = csv.reader(io.StringIO(text, newline=""), strict=True)
+        rows = []
+        for r in reader:
+            rows.append((reader.line_num, r))
+    except csv.Error as e:
+        raise ValueError(f"{path}: line {reader.line_num}: not a valid CSV row ({e})") from None
+    rows = [(n, r) for n, r in rows if any(c.strip() for c in r)]
     if not rows:
         raise ValueError(f"{path}: empty file")
-    keys = [k.strip() for k in rows[0]]
-    body = [r for r in rows[1:] if any(c.strip() for c in r)]
+    keys = [k.strip() for k in rows[0][1]]
+    seen = set()
+    for k in keys:
+        if k and k in seen:
+            raise ValueError(f"{path}: column {k!r} appears twice in the header")
+        seen.add(k)
+    body = rows[1:]
+    ends = text.endswith(("\n", "\r"))
+    for i, (line, r) in enumerate(body):
+        if len(r) != len(keys):
+            last = i == len(body) - 1
+            why = ("cut off (the file ends mid-row: an interrupted write?)" if last and not ends and len(r) < len(keys)
+                   else "cut off?" if len(r) < len(keys) else "a stray separator or a missing header name?")
+            raise ValueError(f"{path}: row {i + 1} (line {line}): {len(r)} cell(s), the header has {len(keys)} "
+                             f"({why})")
     out = {}
     for i, k in enumerate(keys):
-        cells = [r[i].strip() if i < len(r) else "" for r in body]
+        cells = [r[i].strip() for _, r in body]
         try:
             out[k] = np.array([float(c) if c else np.nan for c in cells], dtype=float)
         except ValueError:

@@ -21,18 +21,22 @@ monodisperse discs this is 2/3 of the area fraction (discs -> spheres of the sam
 diameter), so flowing area fractions near 0.77 give phi near 0.52 (paper Table II).
 
 Readers validate and return dicts of numpy columns (flags as booleans); writers check that
-the required columns are present before anything is written (atomically).
+the required columns are present before anything is written (atomically). A damaged file (not
+UTF-8 text, a row with fewer or more cells than the header, a missing column, a cell that is not
+a number or out of its range) is a one-line ValueError naming the file, the row (row 1: the
+first data row) and the column; a row is never dropped without a flag that says so.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 
 import numpy as np
 
-from .io import read_csv, write_csv, write_json
+from .io import read_csv, read_text, write_csv, write_json
 from .protocol import START_THETA0_DEG, STOP_THETA0_DEG
 
 D_DEFAULT = 0.75e-3  # m: Material().d, where a table gives no grain size
@@ -73,8 +77,9 @@ RUNS = Table("runs.csv", (
     Column("angle_deg", "slope inclination theta [deg], in (-90, 90)"),
     Column("h_over_d", "layer thickness h / d [-], > 0"),
     Column("d_m", "mean grain diameter d [m], > 0"),
-    Column("u_top_m_s", "time-averaged surface velocity u_top [m/s]"),
-    Column("u_top_std_m_s", "its spread over the averaging window [m/s]"),
+    Column("u_top_m_s", "time-averaged surface velocity u_top [m/s], finite and >= 0 on steady rows (0: at rest, "
+                        "not used)"),
+    Column("u_top_std_m_s", "its spread over the averaging window [m/s], >= 0 (empty: the relative error)"),
     Column("phi", "3D-equivalent solid volume fraction [-], in (0, 1) (empty: 0.52)"),
     Column("steady", "whether the run reached steady state (true/false, 1/0)", "bool"),
 ), (
@@ -85,8 +90,9 @@ RUNS = Table("runs.csv", (
 LOCAL = Table("local.csv", (
     Column("run", "run identifier (matches runs.csv's run)", "str"),
     Column("z_over_d", "height of the bin above the base / d [-]"),
-    Column("I", "local inertial number |du/dz| d sqrt(rho / sigma_zz) (eq 5) [-]"),
-    Column("mu", "local friction sigma_xz / sigma_zz [-]"),
+    Column("I", "local inertial number |du/dz| d sqrt(rho / sigma_zz) (eq 5) [-], finite and >= 0 (bins of "
+                "unsteady runs: any)"),
+    Column("mu", "local friction sigma_xz / sigma_zz [-], finite (bins of unsteady runs: any)"),
     Column("phi", "local 3D-equivalent solid fraction [-]"),
 ), (
     Column("steady", "whether its run was steady: bins of unsteady runs are left out", "bool"),
@@ -162,10 +168,13 @@ def _bad(path, row, name, what) -> ValueError:
     return ValueError(f"{path}: {where}{name} {what}")
 
 
-def _bool_column(path, name, col) -> np.ndarray:
+def _bool_column(path, name, col, empty: bool = True) -> np.ndarray:
+    """true/false cells as booleans; ``empty``: an empty cell is false (else an error)."""
     out = []
     for i, v in enumerate(np.asarray(col, dtype=object)):
-        if isinstance(v, (float, np.floating)) and not np.isfinite(v):
+        if (isinstance(v, (float, np.floating)) and not np.isfinite(v)) or (isinstance(v, str) and not v.strip()):
+            if not empty:
+                raise _bad(path, i, name, "must be true/false, got an empty cell")
             out.append(False)
             continue
         s = str(v).strip().lower()
@@ -209,8 +218,6 @@ def _where(path, name, values, ok, what):
 
 
 def _read(path: str, table: Table) -> dict:
-    if not os.path.isfile(path):
-        raise ValueError(f"{path}: no such file")
     cols = read_csv(path)
     missing = [c for c in table.names if c not in cols]
     if missing:
@@ -249,7 +256,7 @@ def read_runs(path: str, min_points: int = 1) -> dict:
     """
     cols = _read(path, RUNS)
     _numeric(path, cols, [c for c in RUNS_COLUMNS if c != "steady"] + ["mu_minus_tan"])
-    cols["steady"] = _bool_column(path, "steady", cols["steady"])
+    cols["steady"] = _bool_column(path, "steady", cols["steady"], empty=False)
     for k in ("h_over_d", "d_m"):
         v = cols[k]
         _where(path, k, v, np.isfinite(v) & (v > 0), "must be finite and > 0")
@@ -259,7 +266,13 @@ def read_runs(path: str, min_points: int = 1) -> dict:
     _where(path, "phi", phi, ~np.isfinite(phi) | ((phi > 0) & (phi < 1)),
            "must be in (0, 1) (empty cells take the default)")
     u = cols["u_top_m_s"]
-    flowing = cols["steady"] & np.isfinite(u) & (u > 0)
+    steady = cols["steady"]
+    _where(path, "u_top_m_s", u, ~steady | (np.isfinite(u) & (u >= 0)),
+           "must be finite and >= 0 on a steady row (0: at rest, not used; steady false leaves a run out)")
+    s = cols["u_top_std_m_s"]
+    _where(path, "u_top_std_m_s", s, ~np.isfinite(s) | (s >= 0), "must be >= 0 (empty: a relative error)")
+    _where(path, "u_top_std_m_s", s, ~steady | ~np.isinf(s), "must be finite or empty")
+    flowing = steady & np.isfinite(u) & (u > 0)
     cols["flowing"] = flowing
     nflow = int(flowing.sum())
     if nflow == 0:
@@ -293,10 +306,14 @@ def read_local(path: str, min_points: int = 1) -> dict:
     a local calibration uses)."""
     cols = _read(path, LOCAL)
     _numeric(path, cols, ("z_over_d", "I", "mu", "phi"))
-    valid = np.isfinite(cols["I"]) & np.isfinite(cols["mu"]) & (cols["I"] >= 0)
+    used = np.ones(len(cols["I"]), bool)
     if "steady" in cols:
-        cols["steady"] = _bool_column(path, "steady", cols["steady"])
-        valid &= cols["steady"]
+        cols["steady"] = _bool_column(path, "steady", cols["steady"], empty=False)
+        used = cols["steady"]
+    why = " on a bin of a steady run (steady false leaves it out)" if "steady" in cols else ""
+    _where(path, "I", cols["I"], ~used | (np.isfinite(cols["I"]) & (cols["I"] >= 0)), f"must be finite and >= 0{why}")
+    _where(path, "mu", cols["mu"], ~used | np.isfinite(cols["mu"]), f"must be finite{why}")
+    valid = np.isfinite(cols["I"]) & np.isfinite(cols["mu"]) & (cols["I"] >= 0) & used
     cols["valid"] = valid
     n = int(valid.sum())
     if n == 0:
@@ -379,8 +396,6 @@ def validate_angles(cols: dict, source: str = "angles") -> dict:
 
 def read_angles(path: str) -> dict:
     """Read and validate angles.csv (:data:`ANGLES`); see :func:`validate_angles`."""
-    if not os.path.isfile(path):
-        raise ValueError(f"{path}: no such file")
     return validate_angles(read_csv(path), path)
 
 
@@ -438,14 +453,21 @@ def read_transient_series(path: str, d_default: float = D_DEFAULT) -> dict:
     if prot not in ("start", "stop"):
         raise ValueError(f"{res_path}: parameters.protocol must be start or stop, got {prot!r}")
     rate = par.get("rate_deg_s")
-    if not isinstance(rate, (int, float)) or isinstance(rate, bool) or not rate > 0:
-        raise ValueError(f"{res_path}: parameters.rate_deg_s must be > 0, got {rate!r}")
+    if not _json_number(rate):
+        raise ValueError(f"{res_path}: parameters.rate_deg_s must be a number, got {_short(rate)}")
+    if not (math.isfinite(rate) and rate > 0):
+        raise ValueError(f"{res_path}: parameters.rate_deg_s must be finite and > 0, got {rate!r}")
     pm = res.get("packing_meta") or {}
     h = pm.get("h", par.get("h_over_d"))
-    if not isinstance(h, (int, float)) or isinstance(h, bool) or not h > 0:
-        raise ValueError(f"{res_path}: no layer thickness h (packing_meta.h, in d)")
+    if not _json_number(h) or not (math.isfinite(h) and h > 0):
+        raise ValueError(f"{res_path}: no layer thickness h (packing_meta.h, in d, finite and > 0), got {_short(h)}")
     grains = pm.get("material") or {}
-    d = float(grains.get("d", d_default))
+    if not isinstance(grains, dict):
+        raise ValueError(f"{res_path}: packing_meta.material must be an object, got {_short(grains)}")
+    d = grains.get("d", d_default)
+    if not _json_number(d) or not (math.isfinite(d) and d > 0):
+        raise ValueError(f"{res_path}: packing_meta.material.d must be a number > 0 [m], got {_short(d)}")
+    d = float(d)
     phi = grains.get("phi")
     t, theta = series["t_s"], series["theta_deg"]
     sign = 1.0 if prot == "start" else -1.0
@@ -482,19 +504,32 @@ def write_erosion(path: str, rows) -> None:
 
 def read_json(path: str, required=(), what: str = "") -> dict:
     """Read a JSON object and check that ``required`` keys hold numbers (one-line errors)."""
-    if not os.path.isfile(path):
+    if not os.path.exists(path):
         raise ValueError(f"{what + ': ' if what else ''}{path}: no such file")
-    with open(path) as f:
-        try:
-            obj = json.load(f)
-        except json.JSONDecodeError as e:
-            raise ValueError(f"{path}: not valid JSON (line {e.lineno})") from None
+    text = read_text(path, "JSON file")
+    try:
+        obj = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}: not valid JSON (line {e.lineno}, column {e.colno}: {e.msg})") from None
+    except RecursionError:
+        raise ValueError(f"{path}: not valid JSON (nested too deep)") from None
     if not isinstance(obj, dict):
         raise ValueError(f"{path}: not a JSON object")
     for k in required:
-        if not isinstance(obj.get(k), (int, float)) or isinstance(obj.get(k), bool):
-            raise ValueError(f"{path}: key {k!r} must be a number, got {obj.get(k)!r}")
+        if k not in obj:
+            raise ValueError(f"{path}: key {k!r} is missing (a number)")
+        if not _json_number(obj.get(k)):
+            raise ValueError(f"{path}: key {k!r} must be a number, got {_short(obj.get(k))}")
     return obj
+
+
+def _json_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _short(v) -> str:
+    r = repr(v)
+    return r if len(r) <= 60 else r[:57] + "..."
 
 
 def read_result(path: str) -> dict:
@@ -513,13 +548,30 @@ def write_result(path: str, result: dict) -> None:
 
 
 def read_calibration(path: str) -> dict:
-    """calibration.json: mu_s, beta (numbers; phi when fitted) and their standard errors."""
+    """calibration.json: mu_s, beta (numbers; phi when fitted; A, t0, g_min of a nonlocal fit)
+    and their standard errors. Each parameter is checked against its documented physical range
+    (:meth:`granular_jax.params.Rheology.validate`, :meth:`~granular_jax.params.Material.validate`,
+    :meth:`granular_jax.rheology.Nonlocal.validate`): a ValueError names the file, the key and
+    the range."""
+    from .params import Material, Rheology  # noqa: PLC0415 (params imports nothing of tables)
+    from .rheology import Nonlocal  # noqa: PLC0415
+
     cal = read_json(path, CALIBRATION_KEYS, "calibration")
-    for k in CALIBRATION_KEYS:
-        if not cal[k] > 0:
-            raise ValueError(f"{path}: key {k!r} must be > 0, got {cal[k]!r}")
-    if "phi" in cal and cal["phi"] is not None and not (isinstance(cal["phi"], (int, float)) and 0 < cal["phi"] < 1):
-        raise ValueError(f"{path}: key 'phi' must be in (0, 1), got {cal['phi']!r}")
+    for k in ("phi", "A", "t0", "g_min"):
+        if cal.get(k) is not None and not _json_number(cal[k]):
+            raise ValueError(f"{path}: key {k!r} must be a number, got {_short(cal[k])}")
+    try:
+        for k in CALIBRATION_KEYS:
+            if not math.isfinite(cal[k]):
+                raise ValueError(f"{k} must be finite, got {cal[k]!r}")
+        Rheology(mu_s=float(cal["mu_s"]), beta=float(cal["beta"])).validate()
+        if cal.get("phi") is not None:
+            Material(phi=float(cal["phi"])).validate()
+        ngf = {k: float(cal[k]) for k in ("A", "t0", "g_min") if cal.get(k) is not None}
+        if ngf:
+            Nonlocal(mu_s=float(cal["mu_s"]), beta=float(cal["beta"]), **ngf).validate()
+    except (ValueError, OverflowError) as e:
+        raise ValueError(f"{path}: key {e}") from None
     return cal
 
 
