@@ -18,7 +18,7 @@ import time
 
 from .._checks import check_choice, check_nonnegative, check_positive, check_range
 from ..dem.errors import BlowUpError, NotSteadyError
-from ..dem.files import packing_meta, read_npz, save_state, write_profiles
+from ..dem.files import _law_from_meta, packing_meta, read_npz, save_state, write_profiles
 from ..dem.flowcurve import OurEngine, check_grid, flow_curve, packings_for_angles, start_stop_angles
 from ..dem.lammps import LammpsEngine, executable
 from ..dem.plot import plot_run
@@ -139,6 +139,16 @@ def check_kind(packing: str, meta: dict, protocol: str, what: str = "--protocol"
                          "(dem prepare --open)")
 
 
+def check_snapshot_every(args, meta: dict) -> None:
+    """Snapshots are written after whole chunks: --snapshot-every below one chunk is refused."""
+    law = _law_from_meta(meta, args.stiffness_scale, args.dt)
+    chunk_s = (float(law.dt) * Units.of(Material(**meta["material"])).time * int(meta["block_steps"])
+               * int(meta["blocks_per_chunk"]))
+    if args.snapshot_every < chunk_s * (1 - 1e-9):
+        raise ValueError(f"snapshot-every: snapshots are taken after whole chunks of {chunk_s:.3g} s here, so "
+                         f"{args.snapshot_every:g} s cannot be kept: give at least {chunk_s:.3g} s")
+
+
 def run_params(args, kind: str, angle: float, thr: float) -> dict:
     """The parameters of a periodic ``dem run`` (result.json's, a checkpoint's ``meta["run"]``)
     besides the law's and the packing's identity (added by RunFiles)."""
@@ -153,6 +163,9 @@ def resumed_law(args) -> dict:
 
 
 def _validate_run(args) -> tuple[str, float, float]:
+    for flag, value in (("u-stop", args.u_stop), ("camera", args.camera), ("camera-width", args.camera_width)):
+        if value is not None:
+            raise ValueError(f"{flag}: only with --protocol erosion, not {args.protocol}")
     run = run_kind(args)
     check_positive("duration", args.duration, "s")
     if args.stiffness_scale is not None:
@@ -183,7 +196,9 @@ def _validate_run(args) -> tuple[str, float, float]:
     _, meta = read_npz(args.packing)  # a one-line ValueError unless a packing whose state can run
     check_kind(args.packing, meta, args.protocol)
     if args.float32 and args.stiffness_scale is None:
-        check_float32(True, meta["stiffness_scale"], f" (the packing's; give --stiffness-scale)")
+        check_float32(True, meta["stiffness_scale"], " (the packing's; give --stiffness-scale)")
+    if args.snapshot_every is not None:
+        check_snapshot_every(args, meta)
     if args.resume:
         ck = os.path.join(args.out, "checkpoint.npz")
         if not os.path.isfile(ck):
@@ -274,6 +289,8 @@ def _engine(args):
     LAMMPS, ``--np`` MPI ranks; exit 2 naming the extra if LAMMPS is missing)."""
     check_choice("engine", args.engine, ("ours", "lammps"))
     if args.engine == "ours":
+        if args.np != 1:
+            raise ValueError(f"np: only with --engine lammps (MPI ranks of LAMMPS), got --np {args.np}")
         return OurEngine()
     if args.np < 1:
         raise ValueError(f"np must be >= 1, got {args.np}")
@@ -360,15 +377,17 @@ def register(subparsers) -> None:
     flag(r, "--preflow-min", "preflow_min_s", "the pre-flow flows at least this long [s]")
     flag(r, "--steady-tol", "steady_tol", "max relative drift of u_top (steadiness test)")
     flag(r, "--window", "window_s", "u_top averaging window of the detection [s]")
-    r.add_argument("--u-stop", type=float, default=0.005,
-                   help="erosion: the run ends when the camera's u_top falls to this [m/s] (default 0.005)")
+    r.add_argument("--u-stop", type=float, default=None,
+                   help=f"erosion only: the run ends when the camera's u_top falls to this [m/s], below --ut "
+                   f"(default {dem_open.U_STOP:g})")
     r.add_argument("--camera", type=float, default=None,
-                   help="erosion: camera window centre from the upper wall [d] (default: the packing's, L/2)")
+                   help="erosion only: camera window centre from the upper wall [d] (default: the packing's, L/2)")
     r.add_argument("--camera-width", type=float, default=None,
-                   help="erosion: camera window width [d] (default: the packing's, L/5)")
+                   help="erosion only: camera window width [d] (default: the packing's, L/5)")
     law_flags(r, of_packing=True)
     flag(r, "--checkpoint-every", None, "checkpoint every this many wall seconds", default=120.0)
-    r.add_argument("--snapshot-every", type=float, default=None, help="simulated seconds (extended XYZ)")
+    r.add_argument("--snapshot-every", type=float, default=None,
+                   help="simulated seconds (extended XYZ), taken after whole chunks: at least one chunk")
     r.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.npz, which records the "
                    "run's protocol, parameters and the packing (kind and content hash): a resume with other "
                    "values exits 2 naming the first difference. May change: --checkpoint-every, "

@@ -28,6 +28,8 @@ from ..protocol import LAB_THETA0_DEG
 from ..tables import write_timeseries
 from .common import check_out, enable_x64
 
+U_STOP = 0.005  # m/s: the default --u-stop of an erosion run
+
 
 def cmd_prepare_open(args, st, out: str) -> int:
     """Pour and settle at --fill-angle with the gate closed (:func:`~granular_jax.dem.open_chute.prepare_open`)."""
@@ -49,11 +51,13 @@ def cmd_prepare_open(args, st, out: str) -> int:
 
 
 def _validate(args):
-    from .dem import check_float32, check_kind, check_window, resumed_law
+    from .dem import check_float32, check_kind, check_snapshot_every, check_window, resumed_law
 
     check_positive("rate", args.rate, "deg/s")
     ut = 0.1 if args.ut is None else args.ut
     check_positive("ut", ut, "m/s")
+    if args.u_stop is None:
+        args.u_stop = U_STOP
     check_positive("u-stop", args.u_stop, "m/s")
     if args.u_stop >= ut:
         raise ValueError(f"u-stop: the run ends when u_top falls to {args.u_stop:g} m/s, which must be below the "
@@ -75,6 +79,8 @@ def _validate(args):
     check_kind(args.packing, meta, "erosion")
     if args.float32 and args.stiffness_scale is None:
         check_float32(True, meta["stiffness_scale"], " (the packing's; give --stiffness-scale)")
+    if args.snapshot_every is not None:
+        check_snapshot_every(args, meta)
     OpenEnd.from_meta(meta["open_end"]).with_camera(args.camera, args.camera_width)  # inside the chute
     theta0 = args.angle if args.angle is not None else float(meta.get("fill_deg", 14.3))
     check_range("angle", theta0, -90, 90, "deg")

@@ -48,8 +48,36 @@ from .runner import LammpsError, executable
 def read_series(path: str) -> dict:
     """A ``series_<stage>.txt`` (fix ave/time file) as columns :data:`SERIES_COLUMNS`
     (internal units, theta in rad)."""
-    a = np.loadtxt(path, comments="#", ndmin=2)
+    rows = []
+    try:
+        with open(path, "rb") as f:
+            data = f.read()
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise ValueError(f"{path}: not a LAMMPS series (byte {e.start} is not UTF-8)") from None
+    for line_no, line in enumerate(text.splitlines(), 1):
+        line = line.split("#", 1)[0].strip()
+        if not line:
+            continue
+        cells = line.split()
+        if len(cells) != len(SERIES_COLUMNS):
+            raise ValueError(f"{path}: line {line_no} has {len(cells)} columns, a series {len(SERIES_COLUMNS)} "
+                             f"({', '.join(SERIES_COLUMNS)}): cut off?")
+        try:
+            rows.append([float(c) for c in cells])
+        except ValueError:
+            bad = next(k for k, c in zip(SERIES_COLUMNS, cells) if not _is_number(c))
+            raise ValueError(f"{path}: line {line_no}, column {bad}: not a number") from None
+    a = np.asarray(rows, float).reshape(-1, len(SERIES_COLUMNS))
     return {k: a[:, i] for i, k in enumerate(SERIES_COLUMNS)}
+
+
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+        return True
+    except ValueError:
+        return False
 
 
 def read_dump(path: str):
