@@ -197,6 +197,15 @@ def _make_step(state: _State, terms, names, fixed, optimizer, lm: bool):
         a = j_acc.T @ j_acc
         dmat = jnp.diag(jnp.diag(a)) + 1e-12 * jnp.trace(a) * jnp.eye(a.shape[0]) + 1e-300
         direction = jnp.linalg.solve(a + lam * dmat, g)
+        # J^T J = 0 (residuals that do not depend on the parameters: e.g. a transient series
+        # at rest in the model at these parameters, u = 0 at every time): the damped matrix is
+        # then 1e-300 lam in every entry, singular, and the solve gives NaN, which the clip
+        # passes on and exp(NaN) reached the solver as "beta must be finite (a traced value)".
+        # Fall back to the diagonal (Jacobi) step, 0 for a parameter without gradient; a
+        # regular solve is kept bit for bit.
+        den = (1.0 + lam) * jnp.diag(a) + lam * 1e-12 * jnp.trace(a)
+        jacobi = jnp.where(den > 0, g / jnp.where(den > 0, den, 1.0), 0.0)
+        direction = jnp.where(jnp.all(jnp.isfinite(direction)), direction, jacobi)
     else:
         lam = state.lam
         direction = g
@@ -205,6 +214,9 @@ def _make_step(state: _State, terms, names, fixed, optimizer, lm: bool):
     with jax.numpy_dtype_promotion("standard"):
         updates, opt_state = optimizer.update(direction, state.opt_state, z)
     trial = optax.apply_updates(z, updates)
+    finite = jnp.all(jnp.isfinite(trial))  # never hand a non-finite parameter to the model: stay
+    trial = jnp.where(finite, trial, z)
+    updates = jnp.where(finite, updates, jnp.zeros_like(updates))
     new = _State(z, r_acc, j_acc, l_acc, lam, trial, opt_state, jnp.max(jnp.abs(updates)))
     return new, loss, accept
 
@@ -318,12 +330,18 @@ def _finish(state, names, fixed, m, iterations, converged, history, absolute_sig
     scale = np.sqrt(np.maximum(np.diag(a), 1e-300))
     a_n = a / np.outer(scale, scale)
     eig = np.linalg.eigvalsh(a_n)
-    cond = eig[-1] / max(eig[0], 1e-300)
+    cond = eig[-1] / max(eig[0], 1e-300) if eig[-1] > 0 else np.inf  # J = 0: nothing is determined
     if m > n:
         s2 = 1.0 if absolute_sigma else 2.0 * loss / (m - n)
     else:
         s2 = 1.0 if absolute_sigma else np.nan
         warnings.append(f"{m} data points for {n} parameters: no residual variance, standard errors are undefined")
+    flat = [k for i, k in enumerate(names) if not np.any(jac[:, i] != 0)]
+    if flat:
+        at = ", ".join(f"{k} = {p[i]:.4g}" for i, k in enumerate(names))
+        warnings.append(f"the residuals do not depend on {', '.join(flat)} at {at} (a zero Jacobian: e.g. a "
+                        "transient series the model leaves at rest throughout): the fit stayed where it began; "
+                        "give other start values or data that flow")
     if cond > 1e12:
         cov = np.full((n, n), np.inf)
         warnings.append(f"the data cannot separate {', '.join(names)} (J^T J singular, condition {cond:.1e}): "
