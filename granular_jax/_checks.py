@@ -103,10 +103,11 @@ def check_nonnegative(name: str, value, unit: str = ""):
     return value
 
 
-def check_range(name: str, value, lo: float, hi: float, unit: str = "", *, open_: bool = True):
-    """Return ``value``; raise unless lo < value < hi (or lo <= value <= hi with ``open_=False``)."""
+def check_range(name: str, value, lo: float, hi: float, unit: str = "", *, open_: bool = True, why: str = ""):
+    """Return ``value``; raise unless lo < value < hi (or lo <= value <= hi with ``open_=False``);
+    ``why``: the reason of the range, shown in parentheses after it."""
     lb, rb = ("(", ")") if open_ else ("[", "]")
-    requirement = f"must be in {lb}{lo:g}, {hi:g}{rb}{_unit(unit)}"
+    requirement = f"must be in {lb}{lo:g}, {hi:g}{rb}{_unit(unit)}" + (f" ({why})" if why else "")
     if _traced(value):
         bad = (lambda v: (v <= lo) | (v >= hi)) if open_ else (lambda v: (v < lo) | (v > hi))
         return _traced_check(name, value, bad, requirement)
@@ -115,6 +116,50 @@ def check_range(name: str, value, lo: float, hi: float, unit: str = "", *, open_
     bad = (arr <= lo) | (arr >= hi) if open_ else (arr < lo) | (arr > hi)
     if np.any(bad):
         raise ValueError(f"{name} {requirement}, got {arr[bad][0]:g}")
+    return value
+
+
+def check_bounds(name: str, value, lo: float | None, hi: float | None, unit: str = "", why: str = "", *,
+                 floor: str | None = "positive", lo_open: bool = False, hi_open: bool = False):
+    """Return ``value``; raise unless it lies in a documented physical range.
+
+    ``floor`` ("positive": > 0, "nonnegative": >= 0, None) is checked first with the plain message
+    of :func:`check_positive` / :func:`check_nonnegative` ("beta must be > 0, got -1"); then
+    ``lo`` and ``hi`` (None: unbounded; closed unless ``lo_open`` / ``hi_open``), whose messages
+    carry ``why``, the physical reason of the bound ("beta must be <= 10 (...), got 1000").
+    Traced values get the same checks at run time (:func:`_traced_check`)."""
+    u, reason = _unit(unit), f" ({why})" if why else ""
+    tests = []  # (bad(v) for arrays, requirement)
+    if floor == "positive":
+        tests.append((lambda v: v <= 0, f"must be > 0{u}"))
+    elif floor == "nonnegative":
+        tests.append((lambda v: v < 0, f"must be >= 0{u}"))
+    if lo is not None:
+        tests.append(((lambda v: v <= lo) if lo_open else (lambda v: v < lo),
+                      f"must be {'>' if lo_open else '>='} {lo:g}{u}{reason}"))
+    if hi is not None:
+        tests.append(((lambda v: v >= hi) if hi_open else (lambda v: v > hi),
+                      f"must be {'<' if hi_open else '<='} {hi:g}{u}{reason}"))
+    if _traced(value):
+        v = jnp.asarray(value)
+        if not jnp.issubdtype(v.dtype, jnp.inexact):
+            v = v.astype(float)
+        nonfinite = ~jnp.isfinite(v)
+        suffix = " (a traced value, inside jit/vmap/grad)"
+        pred, index = nonfinite, jnp.zeros(v.shape, int)
+        for k, (bad, _) in enumerate(tests):
+            b = bad(v) & ~nonfinite & ~pred
+            index = jnp.where(b, k + 1, index)
+            pred = pred | b
+        index = jnp.where(nonfinite, 0, index)
+        msgs = [f"{name} must be finite{suffix}"] + [f"{name} {req}{suffix}" for _, req in tests]
+        return eqx.branched_error_if(value, pred, index, msgs)
+    check_finite(name, value)
+    arr = _values(value)
+    for bad, req in tests:
+        mask = bad(arr)
+        if np.any(mask):
+            raise ValueError(f"{name} {req}, got {arr[mask][0]:g}")
     return value
 
 

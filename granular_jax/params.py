@@ -13,15 +13,45 @@ import math
 import equinox as eqx
 import jax.numpy as jnp
 
-from ._checks import check_positive, check_range
+from ._checks import check_bounds, check_positive, check_range
+
+# Documented physical ranges (lo, hi, unit, reason): checked by ``validate`` (concrete values raise
+# ValueError, traced ones fail at run time naming the field) and quoted in the CLI's --help.
+RANGES = dict(
+    rho=(100.0, 3e4, "kg/m^3", "polymer beads ~1000 to tungsten 19300 kg/m^3"),
+    d=(1e-6, 0.1, "m", "grains from 1 um, below which powders are cohesive, to 10 cm gravel"),
+    phi=(0.3, 0.91, "", "below random loose packing there is no contact network, above 0.9069 the densest disc "
+                        "packing"),
+    g=(None, 1e4, "m/s^2", "Earth 9.81; a geotechnical centrifuge reaches ~1000 g"),
+    mu_s=(None, 2.0, "", "arctan 2 = 63 deg; measured granular friction is 0.1-1.2, Table II's 0.274"),
+    beta=(None, 10.0, "", "Table II's 0.93, the literature's mu(I) slopes 0.1-2"),
+)
+
+
+def _bounded(name, value, *, floor="positive"):
+    lo, hi, unit, why = RANGES[name]
+    return check_bounds(name, value, lo, hi, unit, why, floor=floor)
+
+
+def range_text(name) -> str:
+    """'[lo, hi] unit: reason' of :data:`RANGES` (for --help texts)."""
+    lo, hi, unit, why = RANGES[name]
+    lo_s, hi_s = ("(0" if lo is None else f"[{lo:g}"), f"{hi:g}]"
+    if name == "phi":  # the open interval of Material.validate
+        lo_s, hi_s = f"({lo:g}", f"{hi:g})"
+    return f"{lo_s}, {hi_s}{' ' + unit if unit else ''}: {why}"
 
 
 class Material(eqx.Module):
     """Grains and bulk (paper Table II).
 
-    rho: intrinsic grain density [kg/m^3]; d: mean grain diameter [m];
-    phi: solid (volume) fraction of the bulk [-]; g: gravitational acceleration [m/s^2].
-    The bulk density of the continuum is ``rho * phi``.
+    rho: intrinsic grain density [kg/m^3], in [100, 3e4] (polymer beads to tungsten);
+    d: mean grain diameter [m], in [1e-6, 0.1] (finer powders are cohesive; coarser is gravel);
+    phi: solid (volume) fraction of the bulk [-], in (0.3, 0.91) (below random loose packing
+    there is no contact network, above 0.9069 the densest disc packing; the open interval: phi
+    must be strictly inside); g: gravitational acceleration [m/s^2], in (0, 1e4] (Earth 9.81, a
+    geotechnical centrifuge ~1000 g). The bulk density of the continuum is ``rho * phi``.
+    :meth:`validate` checks these ranges (:data:`RANGES`).
     """
 
     rho: float = 2500.0
@@ -34,10 +64,10 @@ class Material(eqx.Module):
         come back with run-time checks (:mod:`granular_jax._checks`): compute with the result."""
         return dataclasses.replace(
             self,
-            rho=check_positive("rho", self.rho, "kg/m^3"),
-            d=check_positive("d", self.d, "m"),
-            phi=check_range("phi", self.phi, 0.0, 1.0),
-            g=check_positive("g", self.g, "m/s^2"),
+            rho=_bounded("rho", self.rho),
+            d=_bounded("d", self.d),
+            phi=check_range("phi", self.phi, RANGES["phi"][0], RANGES["phi"][1], "", why=RANGES["phi"][3]),
+            g=_bounded("g", self.g),
         )
 
     @property
@@ -52,14 +82,19 @@ class Material(eqx.Module):
 
 
 class Rheology(eqx.Module):
-    """Linearised mu(I) law, mu(I) = mu_s + beta I (paper eq 4, Table II)."""
+    """Linearised mu(I) law, mu(I) = mu_s + beta I (paper eq 4, Table II).
+
+    mu_s: static friction coefficient [-], in (0, 2] (arctan 2 = 63 deg, below the solvers' 80 deg
+    give-up angle; measured granular friction is 0.1-1.2); beta: mu(I) slope [-], in (0, 10]
+    (Table II's 0.93, the literature's 0.1-2). :meth:`validate` checks these ranges.
+    """
 
     mu_s: float = 0.274
     beta: float = 0.93
 
     def validate(self) -> Rheology:
         """The checked rheology (as :meth:`Material.validate`)."""
-        return dataclasses.replace(self, mu_s=check_positive("mu_s", self.mu_s), beta=check_positive("beta", self.beta))
+        return dataclasses.replace(self, mu_s=_bounded("mu_s", self.mu_s), beta=_bounded("beta", self.beta))
 
     def mu(self, inertial_number):
         """mu(I) = mu_s + beta I (eq 4)."""

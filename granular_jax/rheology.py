@@ -17,8 +17,17 @@ import jax
 import jax.numpy as jnp
 import optimistix as optx
 
-from ._checks import check_finite, check_nonnegative, check_positive, check_range
-from .params import Material, Rheology
+from ._checks import check_bounds, check_finite, check_nonnegative, check_positive, check_range
+from .params import Material, Rheology, _bounded
+from .protocol import THETA_LIMIT_DEG
+
+# The NGF parameters' physical ranges (lo, hi, unit, reason), as params.RANGES.
+NONLOCAL_RANGES = dict(
+    A=(None, 10.0, "", "0 is the local model; fits to glass beads and sand give 0.4-0.9"),
+    t0=(None, 1.0, "s", "a grain-scale relaxation time, d sqrt(rho / P) ~ 1e-4-1e-2 s"),
+    g_min=(None, 1e-2, "1/s", "a seed, not a flow: its creep g_min mu h stays below the DEM's 7e-4 m/s stop "
+                               "threshold up to h = 150 d"),
+)
 
 _HALF_PI = 0.5 * math.pi
 
@@ -70,30 +79,49 @@ def theta_stop_qs(rheology: Rheology = Rheology()):
     return jnp.arctan(rheology.validate().mu_s)
 
 
-def theta_start_qs(h, u_t, rheology: Rheology = Rheology(), material: Material = Material()):
-    """Quasi-static starting angle [rad]: the root of eq 7, u(h; theta) = u_t.
+def theta_start_qs(h, u_t, rheology: Rheology = Rheology(), material: Material = Material(),
+                   theta_limit_deg: float = THETA_LIMIT_DEG):
+    """Quasi-static starting angle [rad]: the root of eq 7, u(h; theta) = u_t; NaN ("not detected",
+    as the transient solves report it) where the layer does not reach u_t below the give-up angle
+    ``theta_limit_deg`` (default the solvers' 80 deg): u(h; theta_limit) < u_t.
 
     h [m], u_t [m/s] > 0. u(h; theta) grows monotonically on (arctan mu_s, pi/2) (its
     derivative is proportional to the bracket of eq 8, which is positive), so the root is
-    unique and is found by bisection in x = tan(theta) - mu_s; the gradient comes from the
-    implicit function theorem (optimistix ImplicitAdjoint).
+    unique and is found by bisection in log x, x = tan(theta) - mu_s. The bracket is exact for
+    every input: the upper end is the give-up angle, the lower end log(u_t / C) - 1 with C the
+    largest prefactor of eq 6 (at arctan mu_s), where the residual is <= -1. The gradient comes
+    from the implicit function theorem (optimistix ImplicitAdjoint).
     """
     h, u_t = check_positive("h", h, "m"), check_positive("u_t", u_t, "m/s")
     rheology, material = rheology.validate(), material.validate()
     h, u_t = jnp.asarray(h, dtype=float), jnp.asarray(u_t, dtype=float)
+    mu_s = jnp.asarray(rheology.mu_s, dtype=float)
+    log_hi = jnp.log(jnp.tan(jnp.deg2rad(theta_limit_deg)) - mu_s)
+
+    def log_u(log_x, h_):
+        theta = jnp.arctan(mu_s + jnp.exp(log_x))
+        return jnp.log(_steady_surface_velocity(theta, h_, rheology, material))
 
     def residual(log_x, args):
-        h_, u_ = args
-        theta = jnp.arctan(rheology.mu_s + jnp.exp(log_x))
-        return jnp.log(_steady_surface_velocity(theta, h_, rheology, material)) - jnp.log(u_)
+        h_, target = args
+        return log_u(log_x, h_) - target
 
     def one(h_, u_):
-        zero = jnp.zeros((), h_.dtype)
+        # largest eq-6 prefactor C (at theta = arctan mu_s, cos largest): u <= x C for every theta
+        theta_s = jnp.arctan(mu_s)
+        c_max = 2.0 * jnp.sqrt(material.phi * material.g * jnp.cos(theta_s)) * h_**1.5 / (3.0 * rheology.beta
+                                                                                          * material.d)
+        top = log_u(log_hi, h_)
+        reached = top > jnp.log(u_)
+        lo = jnp.minimum(jnp.log(u_) - jnp.log(c_max), log_hi) - 1.0
+        # not reached: solve a stand-in with a root inside the bracket, report NaN
+        target = jnp.where(reached, jnp.log(u_), log_u(log_hi - 1.0, h_))
+        lo = jnp.where(reached, lo, log_hi - 2.0)
         sol = optx.root_find(
-            residual, optx.Bisection(rtol=1e-12, atol=1e-12), zero, args=(h_, u_),
-            options=dict(lower=zero - 40.0, upper=zero + 6.0), max_steps=256, throw=False,
+            residual, optx.Bisection(rtol=1e-12, atol=1e-12), 0.5 * (lo + log_hi), args=(h_, target),
+            options=dict(lower=lo, upper=log_hi), max_steps=512, throw=False,
         )
-        return jnp.arctan(rheology.mu_s + jnp.exp(sol.value))
+        return jnp.where(reached, jnp.arctan(mu_s + jnp.exp(sol.value)), jnp.nan)
 
     shape = jnp.broadcast_shapes(jnp.shape(h), jnp.shape(u_t))
     hb, ub = jnp.broadcast_to(h, shape).ravel(), jnp.broadcast_to(u_t, shape).ravel()
@@ -146,8 +174,9 @@ class Nonlocal(Rheology):
     abstract could be consulted while writing this, so the choice is stated here, not quoted).
 
     mu_s, beta: as :class:`Rheology`; A: nonlocal amplitude [-] (glass beads: A = 0.48 with mu_s =
-    0.3819, b = 0.9377, Henann & Kamrin 2013); t0: fluidity time scale [s] (>= 0; it does not change
-    :func:`h_stop`; t0 = 0 makes the fluidity quasi-static); g_min: fluidity floor [1/s] (>= 0): the
+    0.3819, b = 0.9377, Henann & Kamrin 2013; range [0, 10]); t0: fluidity time scale [s] (in [0, 1]:
+    a grain-scale relaxation time; it does not change :func:`h_stop`; t0 = 0 makes the fluidity
+    quasi-static); g_min: fluidity floor [1/s] (in [0, 1e-2]: a seed, not a flow): the
     implicit step keeps g >= g_min, the seed from which a start ramp grows (a layer at g = 0 is rigid
     exactly and never starts; the floor's creep, about g_min mu h, is far below any detection
     threshold). With A = 0 and t0 = 0 the model is the local mu(I) model exactly (g = g_loc).
@@ -160,9 +189,9 @@ class Nonlocal(Rheology):
     def validate(self) -> Nonlocal:
         """The checked rheology (as :meth:`Material.validate`)."""
         return dataclasses.replace(
-            self, mu_s=check_positive("mu_s", self.mu_s), beta=check_positive("beta", self.beta),
-            A=check_nonnegative("A", self.A), t0=check_nonnegative("t0", self.t0, "s"),
-            g_min=check_nonnegative("g_min", self.g_min, "1/s"),
+            self, mu_s=_bounded("mu_s", self.mu_s), beta=_bounded("beta", self.beta),
+            **{k: check_bounds(k, getattr(self, k), lo, hi, unit, why, floor="nonnegative")
+               for k, (lo, hi, unit, why) in NONLOCAL_RANGES.items()},
         )
 
 

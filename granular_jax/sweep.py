@@ -71,6 +71,24 @@ def _theta_start_qs_batch(h, u_t, mu_s, beta, material):
     return jax.vmap(lambda h_, u_, m_, b_: theta_start_qs(h_, u_, Rheology(m_, b_), material))(h, u_t, mu_s, beta)
 
 
+def check_stop_threshold(u_stop, h_over_d, theta0_deg, mu_s, beta, material: Material = Material()):
+    """Raise unless a stop ramp from ``theta0_deg`` starts above its threshold: u_stop below the
+    steady surface velocity (eq 6) of the thinnest layer with the largest mu_s and beta at theta0
+    (a threshold above the initial flow is "detected" at once, at theta0: no stopping angle)."""
+    from .rheology import steady_surface_velocity
+
+    theta0 = np.deg2rad(float(theta0_deg))
+    mu = float(np.max(mu_s))
+    if not np.tan(theta0) > mu:
+        raise ValueError(f"stop_theta0 = {float(theta0_deg):g} deg must lie above arctan(mu_s) = "
+                         f"{np.rad2deg(np.arctan(mu)):.3g} deg (a stop ramp starts from steady flow)")
+    h = float(np.min(h_over_d)) * float(material.d)
+    u0 = float(steady_surface_velocity(theta0, h, Rheology(mu, float(np.max(beta))), material))
+    if not float(u_stop) < u0:
+        raise ValueError(f"u_stop must be < {u0:.3g} m/s, the initial flow's surface velocity (eq 6 at "
+                         f"{float(theta0_deg):g} deg, h = {float(np.min(h_over_d)):g} d), got {float(u_stop):g}")
+
+
 def default_method() -> str:
     """``lax.map`` on CPUs (measured faster for mixed start/stop batches), ``vmap`` elsewhere."""
     return "map" if jax.default_backend() == "cpu" else "vmap"
@@ -175,14 +193,15 @@ def sweep(
     betas = np.atleast_1d(np.asarray(Rheology().beta if beta is None else beta, dtype=float))
     check_positive("h", hs, "grain diameters")
     check_positive("rate", rates, "deg/s (a magnitude: start ramps up, stop ramps down)")
-    check_positive("mu_s", mus)
-    check_positive("beta", betas)
+    Rheology(mus, betas).validate()  # the documented ranges of mu_s and beta (params.RANGES)
     check_nonnegative("u_stop", u_stop, "m/s")
     check_range("start_theta0", start_theta0_deg, -90.0, 90.0, "deg")
     check_range("stop_theta0", stop_theta0_deg, -90.0, 90.0, "deg")
     protocols = tuple(protocols)
     for p in protocols:
         check_choice("protocol", p, ("start", "stop"))
+    if "stop" in protocols:
+        check_stop_threshold(u_stop, hs, stop_theta0_deg, mus, betas, material)
     if "start" in protocols:
         check_positive("u_t", uts, "m/s")
     if nonlocal_rheology is not None:
@@ -225,7 +244,9 @@ def sweep(
         data["theta_start"] = (dims, ths, dict(units="deg", long_name="starting angle (continuum, transient)"))
         data["start_detected"] = (dims, det)
         data["theta_start_qs"] = (("h_over_d", "u_t_m_s", "mu_s", "beta"), qs,
-                                  dict(units="deg", long_name="quasi-static starting angle, eq 7"))
+                                  dict(units="deg", long_name="quasi-static starting angle, eq 7 (NaN: not "
+                                                              "detected, u_t not reached below the give-up angle)"))
+        data["start_qs_detected"] = (("h_over_d", "u_t_m_s", "mu_s", "beta"), np.isfinite(qs))
     mask = ~mask
     if mask.any():
         shape = (len(hs), len(rates), len(mus), len(betas))

@@ -95,7 +95,7 @@ def test_threshold_angle_valid_under_jit_vmap_matches_eager_and_concrete_bad_rai
     np.testing.assert_allclose(got, want, rtol=1e-10)
     with pytest.raises(ValueError, match=r"^h must be > 0 m, got -0.01$"):
         threshold_angle(-0.01, START, gj.Rheology(), gj.Material(), OPTS)
-    with pytest.raises(ValueError, match=r"^phi must be in \(0, 1\), got 1.2$"):
+    with pytest.raises(ValueError, match=r"^phi must be in \(0.3, 0.91\) \(below random loose packing .*\), got 1.2$"):
         threshold_angle(0.03, START, gj.Rheology(), gj.Material(phi=1.2), OPTS)
 
 

@@ -15,7 +15,7 @@ import os
 import jax
 
 from .._checks import check_range, parse_numbers
-from ..params import Material, Rheology
+from ..params import Material, Rheology, range_text
 
 EXIT_USAGE = 2
 EXIT_BLOWUP = 3
@@ -72,16 +72,74 @@ def enable_x64(enabled: bool = True) -> None:
         jax.config.update("jax_enable_x64", True)
 
 
+def _existing_ancestor(path: str) -> str:
+    """The nearest ancestor of ``path`` (absolute) that exists (a directory or not)."""
+    p = os.path.abspath(path)
+    while not os.path.lexists(p):
+        up = os.path.dirname(p)
+        if up == p:
+            break
+        p = up
+    return p
+
+
+def _try_create_in(directory: str, name: str, what: str) -> None:
+    """Create and remove a probe file in ``directory``: raise naming ``name`` if that fails
+    (os.access is not enough: root passes it on a read-only mount, sysfs says W_OK and refuses)."""
+    import tempfile
+
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".granular_jax_write_test_", dir=directory)
+    except OSError as e:
+        raise ValueError(f"{name}: cannot write in {what} {directory!r} ({e.strerror or e})") from None
+    os.close(fd)
+    os.remove(probe)
+
+
+def _check_parent(path: str, name: str) -> str:
+    """The parent directory of ``path``, checked: it exists, is a directory, and a file can be
+    created in it (tried, then removed)."""
+    parent = os.path.dirname(os.path.abspath(path)) or "."
+    if not os.path.isdir(parent):
+        found = _existing_ancestor(parent)
+        if os.path.lexists(found) and not os.path.isdir(found):
+            raise ValueError(f"{name}: {found!r} is a file, not a directory (in the path {path!r})")
+        raise ValueError(f"{name}: parent directory {parent!r} does not exist")
+    _try_create_in(parent, name, "the directory")
+    return parent
+
+
 def check_out(path: str, name: str = "out") -> None:
-    """Raise unless ``path`` can become an output directory (its parent exists, it is not a
-    file). Nothing is created: call before any work."""
+    """Raise unless ``path`` can become an output directory: it is an existing directory in
+    which a file can be created, or its parent is one in which it can be made (both tried and
+    undone: nothing is left behind). Call before any work; :func:`prepare_out` makes it after."""
     if not path:
         raise ValueError(f"{name} must be a path")
-    parent = os.path.dirname(os.path.abspath(path)) or "."
-    if os.path.exists(path) and not os.path.isdir(path):
-        raise ValueError(f"{name}: {path!r} exists and is not a directory")
-    if not os.path.isdir(parent):
-        raise ValueError(f"{name}: parent directory {parent!r} does not exist")
+    if os.path.lexists(path) and not os.path.isdir(path):
+        raise ValueError(f"{name}: {path!r} is a file, not a directory")
+    if os.path.isdir(path):
+        _try_create_in(path, name, "the output directory")
+        return
+    parent = _check_parent(path, name)
+    try:
+        os.mkdir(path)
+    except OSError as e:
+        raise ValueError(f"{name}: cannot create the directory {path!r} in {parent!r} ({e.strerror or e})") from None
+    try:
+        _try_create_in(path, name, "the output directory")
+    finally:
+        os.rmdir(path)
+
+
+def check_out_file(path: str, name: str = "out") -> None:
+    """Raise unless the file ``path`` can be written (atomically: a temporary file beside it,
+    renamed): its parent directory exists and takes a new file (tried, then removed), and
+    ``path`` is not a directory. Nothing is created."""
+    if not path:
+        raise ValueError(f"{name} must be a path")
+    if os.path.isdir(path):
+        raise ValueError(f"{name}: {path!r} is a directory, not a file")
+    _check_parent(path, name)
 
 
 def prepare_out(path: str, name: str = "out") -> str:
@@ -89,6 +147,27 @@ def prepare_out(path: str, name: str = "out") -> str:
     check_out(path, name)
     os.makedirs(path, exist_ok=True)
     return path
+
+
+def check_work(what: str, count: float, limit: float, detail: str, memory_bytes: float | None = None,
+               hint: str = "split it into several commands") -> None:
+    """Raise (one line, with the estimate) when a command's work ``count`` exceeds ``limit`` or its
+    estimated memory exceeds half of this machine's: ``what``: e.g. "sweep"; ``detail``: how
+    ``count`` comes from the flags."""
+    mem = "" if memory_bytes is None else f", about {memory_bytes / 2**30:.3g} GiB of memory"
+    if count > limit:
+        raise ValueError(f"{what}: {detail} = {count:.3g}{mem}: more than {limit:.3g}; {hint}")
+    avail = _memory_bytes()
+    if memory_bytes is not None and avail and memory_bytes > 0.5 * avail:
+        raise ValueError(f"{what}: {detail} = {count:.3g}, about {memory_bytes / 2**30:.3g} GiB of memory, more "
+                         f"than half of this machine's {avail / 2**30:.3g} GiB; {hint}")
+
+
+def _memory_bytes() -> float | None:
+    try:
+        return float(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
+    except (ValueError, OSError, AttributeError):
+        return None
 
 
 def check_n_cells(n_cells: int) -> int:
@@ -104,15 +183,18 @@ def add_material(p, *, rheology: bool = True, grain: bool = True, table_defaults
     (their default is None, read as the paper's value by :func:`material`)."""
     m, r = Material(), Rheology()
     if rheology:
-        p.add_argument("--mu-s", type=float, default=r.mu_s, help=f"static friction coefficient (default {r.mu_s})")
-        p.add_argument("--beta", type=float, default=r.beta, help=f"mu(I) slope beta (default {r.beta})")
+        p.add_argument("--mu-s", type=float, default=r.mu_s,
+                       help=f"static friction coefficient (default {r.mu_s}; range {range_text('mu_s')})")
+        p.add_argument("--beta", type=float, default=r.beta,
+                       help=f"mu(I) slope beta (default {r.beta}; range {range_text('beta')})")
     if grain:
         where = " where a table gives none" if table_defaults else ""
         p.add_argument("--phi", type=float, default=None if table_defaults else m.phi,
-                       help=f"solid fraction{where} (default {m.phi})")
+                       help=f"solid fraction{where} (default {m.phi}; range {range_text('phi')})")
         p.add_argument("--d", type=float, default=None if table_defaults else m.d,
-                       help=f"grain diameter [m]{where} (default {m.d})")
-    p.add_argument("--rho", type=float, default=m.rho, help=f"grain density [kg/m^3] (default {m.rho})")
+                       help=f"grain diameter [m]{where} (default {m.d}; range {range_text('d')})")
+    p.add_argument("--rho", type=float, default=m.rho,
+                   help=f"grain density [kg/m^3] (default {m.rho}; range {range_text('rho')})")
 
 
 def material(args) -> tuple[Rheology | None, Material]:

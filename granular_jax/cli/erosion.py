@@ -16,9 +16,12 @@ import time
 import numpy as np
 
 from .. import tables
-from .._checks import check_positive, check_range, parse_numbers
+from .._checks import check_bounds, check_positive, check_range, parse_numbers
 from ..io import write_netcdf
 from .common import add_material, check_out, enable_x64, material, numbers, prepare_out
+from .continuum import H_RANGE, RATE_RANGE, UT_RANGE, _range_help, check_h, check_rate, check_ut
+
+LENGTH_MAX_M = 10.0  # laboratory chutes are 1-5 m long (the paper's 1 m)
 
 RATES_DEG_S = [0.1, 1.0]  # the paper's two rates (Section III.A)
 
@@ -26,14 +29,22 @@ RATES_DEG_S = [0.1, 1.0]  # the paper's two rates (Section III.A)
 def register(subparsers) -> None:
     p = subparsers.add_parser("erosion", help="open chute that erodes: theta_start, h_stop (paper Figs 5-6)")
     p.add_argument("--h-start", type=numbers("h_start"), default=parse_numbers("h_start", "10:40:10"),
-                   help="layer thicknesses h_start / d (default 10:40:10)")
-    p.add_argument("--rate", type=numbers("rate"), default=list(RATES_DEG_S), help="tilt rates [deg/s] (0.1,1)")
-    p.add_argument("--ut", type=numbers("u_t"), default=[0.05, 0.1], help="detection thresholds [m/s] (0.05,0.1)")
-    p.add_argument("--u-stop", type=numbers("u_stop"), default=[0.005], help="end-of-run threshold(s) [m/s] (0.005)")
-    p.add_argument("--length", type=float, default=1.0, help="chute length [m] (default 1.0)")
-    p.add_argument("--camera", type=float, default=0.5, help="camera window centre from the upper end [m] (0.5)")
-    p.add_argument("--window", type=float, default=0.1, help="camera window width [m] (default 0.1)")
-    p.add_argument("--n-cells", type=int, default=200, help="cells along the chute (default 200)")
+                   help=f"layer thicknesses h_start / d (default 10:40:10; {_range_help(H_RANGE)})")
+    p.add_argument("--rate", type=numbers("rate"), default=list(RATES_DEG_S),
+                   help=f"tilt rates [deg/s] (0.1,1; {_range_help(RATE_RANGE)})")
+    p.add_argument("--ut", type=numbers("u_t"), default=[0.05, 0.1],
+                   help=f"detection thresholds [m/s] (0.05,0.1; {_range_help(UT_RANGE)})")
+    p.add_argument("--u-stop", type=numbers("u_stop"), default=[0.005],
+                   help="end-of-run threshold(s) [m/s] (0.005), each > 0 and < every u_t")
+    p.add_argument("--length", type=float, default=1.0,
+                   help=f"chute length [m] (default 1.0; range (0, {LENGTH_MAX_M:g}] m: laboratory chutes are 1-5 m "
+                        "long, the paper's 1 m)")
+    p.add_argument("--camera", type=float, default=0.5,
+                   help="camera window centre from the upper end [m] (0.5), inside the chute")
+    p.add_argument("--window", type=float, default=0.1,
+                   help="camera window width [m] (default 0.1), > 0 and at least one cell (length / n-cells) wide, "
+                        "inside the chute")
+    p.add_argument("--n-cells", type=int, default=200, help="cells along the chute (default 200; range [4, 100000])")
     p.add_argument("--outlet", choices=("free", "lip"), default="free",
                    help="lower end: free outflow (default) or a lip the grains fall off")
     p.add_argument("--theta0", type=float, default=14.3, help="filling angle [deg] (default 14.3, the paper's)")
@@ -67,10 +78,15 @@ def cmd_erosion(args) -> int:
     from ..plotting import erosion_history_figure, figure6
 
     rheology, mat = material(args)
-    check_positive("h_start", args.h_start, "grain diameters")
-    check_positive("rate", args.rate, "deg/s")
-    check_positive("u_t", args.ut, "m/s")
+    check_h("h_start", args.h_start)
+    check_rate(args.rate)
+    check_ut(args.ut)
     check_positive("u_stop", args.u_stop, "m/s")
+    check_bounds("length", args.length, None, LENGTH_MAX_M, "m", "laboratory chutes are 1-5 m long, the paper's 1 m")
+    check_positive("window", args.window, "m (the camera must see part of the chute)")
+    if isinstance(args.n_cells, int) and args.n_cells > 0 and args.window < args.length / args.n_cells:
+        raise ValueError(f"window must be >= one cell, length / n_cells = {args.length / args.n_cells:.3g} m (the "
+                         f"camera averages whole cells), got {args.window:g}")
     for ut in args.ut:
         for us in args.u_stop:
             if us >= ut:

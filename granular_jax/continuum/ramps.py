@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
-from .._checks import check_finite, check_positive, check_range
+from .._checks import _traced, check_finite, check_positive, check_range
 from ..params import Material, Rheology
 from ..protocol import THETA_LIMIT_DEG, Protocol
 from ..rheology import Nonlocal, steady_surface_velocity, steady_velocity, theta_stop_qs
@@ -68,6 +68,11 @@ def chute_args(h, protocol: Protocol, rheology: Rheology, material: Material) ->
     ``ValueError``; traced ones (inside jit/vmap/grad) carry a run-time check with the same
     message (:mod:`granular_jax._checks`), so the solve fails naming the parameter."""
     h = check_positive("h", h, "m")
+    if not _traced(rheology) and not _traced(material):
+        # concrete: the documented physical ranges (params.RANGES) before any solve
+        rheology.validate() if isinstance(rheology, Nonlocal) else Rheology(rheology.mu_s, rheology.beta).validate()
+        material.validate()
+    # traced (fits' trial steps, vmapped batches): the run-time checks of the solver's domain
     mu_s = check_positive("mu_s", rheology.mu_s)
     beta = check_positive("beta", rheology.beta)
     phi = check_range("phi", material.phi, 0.0, 1.0)
