@@ -36,7 +36,7 @@ import numpy as np
 from ._checks import check_choice
 from .continuum.model import NonlocalArgs, nonlocal_steady_state
 from .continuum.ramps import SolverOptions, surface_velocity
-from .fitting import PARAM_NAMES, FitResult, Term, least_squares
+from .fitting import PARAM_NAMES, FitResult, Term, check_start, least_squares
 from .params import Material, Rheology
 from .protocol import Protocol
 from .rheology import Nonlocal, _steady_surface_velocity
@@ -242,6 +242,7 @@ def calibrate(
     kwargs go to :func:`least_squares` (``absolute_sigma=True`` when the sigmas are true errors).
     """
     check_choice("model", model, MODELS)
+    x0 = check_start(x0)
     ngf = nonlocal_rheology.validate() if model == "nonlocal" else None
     if fit is None:
         fit = ("mu_s", "beta", "A") if ngf is not None else ("mu_s", "beta")

@@ -43,7 +43,7 @@ import numpy as np
 
 from ._checks import check_choice
 from .continuum.ramps import SolverOptions, steady_start_angle, threshold_angle
-from .fitting import FitResult, Term, least_squares
+from .fitting import FitResult, Term, check_start, least_squares
 from .params import Material, Rheology
 from .protocol import Protocol
 from .rheology import Nonlocal, theta_start_qs
@@ -206,6 +206,7 @@ def debias(
     kwargs go to :func:`granular_jax.fitting.least_squares`.
     """
     check_choice("model", model, ("local", "nonlocal"))
+    x0 = check_start(x0)
     if isinstance(measurements, str):
         measurements = read_angles(measurements)
     elif "is_stop" not in measurements:

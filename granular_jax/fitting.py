@@ -37,10 +37,50 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from .params import Rheology
+from .params import Material, Rheology
 from .rheology import Nonlocal
 
 PARAM_NAMES = ("mu_s", "beta", "phi", "A")  # the rheology parameters a fit may name
+
+
+class StartValueError(ValueError):
+    """The model is not finite at the start values: ``values`` (name -> start value) and
+    ``rows`` (term name -> the 0-based data rows whose residual or Jacobian is not finite), so a
+    caller can name them in its own terms (a file's rows, its start-value flags)."""
+
+    def __init__(self, values: dict, rows: dict):
+        self.values, self.rows = dict(values), {k: list(v) for k, v in rows.items()}
+        at = ", ".join(f"{k} = {v:.4g}" for k, v in self.values.items())
+        where = "; ".join(f"{k} rows {_rows_text(v)}" for k, v in self.rows.items() if v)
+        super().__init__(f"the model is not finite at the start values {at}"
+                         + (f" ({where}, row 1 the first)" if where else "")
+                         + ": give other start values (x0) or leave those rows out")
+
+
+def check_start(x0: dict | None, what: str = "x0") -> dict:
+    """Return ``x0`` (a dict of start values, or {}) after checking each of mu_s, beta, phi, A it
+    gives against its documented physical range (:meth:`Rheology.validate`,
+    :meth:`Material.validate`, :meth:`Nonlocal.validate`): a one-line ValueError names it."""
+    x0 = dict(x0 or {})
+    unknown = [k for k in x0 if k not in PARAM_NAMES]
+    if unknown:
+        raise ValueError(f"{what}: unknown parameter {unknown[0]!r} (one of {', '.join(PARAM_NAMES)})")
+    try:
+        if "mu_s" in x0 or "beta" in x0:
+            r = Rheology()
+            Rheology(mu_s=float(x0.get("mu_s", r.mu_s)), beta=float(x0.get("beta", r.beta))).validate()
+        if "phi" in x0:
+            Material(phi=float(x0["phi"])).validate()
+        if "A" in x0:
+            Nonlocal(A=float(x0["A"])).validate()
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{what}: {e}") from None
+    return x0
+
+
+def _rows_text(rows, most: int = 8) -> str:
+    shown = ", ".join(str(i + 1) for i in rows[:most])
+    return shown + (f" and {len(rows) - most} more" if len(rows) > most else "")
 
 
 class Term(NamedTuple):
@@ -276,7 +316,7 @@ def least_squares(
         if lm:
             best = float(state.loss)
             if not math.isfinite(best):
-                raise ValueError("the model is not finite at the initial parameters; give another initial guess")
+                raise StartValueError({k: float(x0[k]) for k in names}, _bad_rows(terms, z0, names, fixed))
             # solve-based losses have a noise floor (adaptive steps): stop when the accepted
             # loss has not improved by a relative rtol_loss on two evaluations in a row. A rejected
             # trial counts only after such a stall (at the floor trials are rejected); elsewhere it
@@ -300,6 +340,19 @@ def least_squares(
     res = _finish(state, names, fixed, m, it, converged, np.asarray(history), absolute_sigma)
     res.absolute_sigma = bool(absolute_sigma)
     return res
+
+
+def _bad_rows(terms, z, names, fixed) -> dict:
+    """term name -> 0-based data rows whose residuals or Jacobian are not finite at z."""
+    out = {}
+    for i, t in enumerate(terms):
+        r, jac = _evaluate_jit((t,), z, names, fixed)
+        bad = ~(np.isfinite(np.asarray(r)) & np.all(np.isfinite(np.asarray(jac)), axis=1))
+        if t.rows:
+            n_rows = int(jax.tree_util.tree_leaves(t.data)[0].shape[0])
+            bad = bad.reshape(n_rows, -1).any(axis=1)
+        out[t.name or f"term {i + 1}"] = np.flatnonzero(bad).tolist()
+    return out
 
 
 def evaluate(terms, params: dict, fit=("mu_s", "beta")):

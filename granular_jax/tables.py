@@ -390,6 +390,13 @@ def validate_angles(cols: dict, source: str = "angles") -> dict:
     th0 = _col(cols, "theta0_deg", n)
     th0 = np.where(np.isfinite(th0), th0, np.where(is_stop, STOP_THETA0_DEG, START_THETA0_DEG))
     _where(source, "theta0_deg", th0, np.abs(th0) < 90, "must be in (-90, 90) deg")
+    bad = np.flatnonzero(np.where(is_stop, theta > th0, theta < th0))
+    if bad.size:  # no ramp of the row's protocol passes through its angle: nothing could fit it
+        i = int(bad[0])
+        raise ValueError(f"{source}: row {i + 1}: theta_deg {theta[i]:g} is "
+                         f"{'above' if is_stop[i] else 'below'} the ramp's initial angle theta0_deg {th0[i]:g} "
+                         f"(a {'stop ramp decreases' if is_stop[i] else 'start ramp increases'} from it"
+                         f"{'' if 'theta0_deg' in cols else '; the default for ' + prot[i] + ' rows'})")
     return dict(h_m=h, d_m=d, rate_deg_s=rate, is_stop=is_stop, theta_deg=theta, u_t_m_s=ut, theta_std_deg=sd,
                 phi=phi, theta0_deg=th0, packing=_col(cols, "packing", n))
 

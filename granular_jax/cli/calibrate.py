@@ -22,9 +22,12 @@ from __future__ import annotations
 import os
 import time
 
+import numpy as np
+
 from .. import tables
 from ..rheology import Nonlocal
 from .common import add_material, check_n_cells, check_out, enable_x64, material, prepare_out
+from .debias import start_value_message, start_values
 
 
 def register(subparsers) -> None:
@@ -35,6 +38,9 @@ def register(subparsers) -> None:
                    "(result.json beside each gives the protocol, rate and h)")
     p.add_argument("--loss", default="steady", help="local, steady, transient or a comma list (default steady)")
     p.add_argument("--fit-phi", action="store_true", help="also fit one solid fraction phi")
+    p.add_argument("--mu-s0", type=float, default=None,
+                   help="start value of mu_s for the fit (default: linear least squares on the local, else steady data)")
+    p.add_argument("--beta0", type=float, default=None, help="start value of beta for the fit (default: as --mu-s0)")
     add_material(p, rheology=False, table_defaults=True)
     p.add_argument("--n-cells", type=int, default=32,
                    help="grid cells of the transient solves and of the steady NGF solves (default 32)")
@@ -54,6 +60,7 @@ def cmd_calibrate(args) -> int:
     # the solver stack (diffrax, optax, matplotlib) loads only for the command that runs: --help stays fast
     from ..calibrate import LOSSES, calibrate
     from ..continuum.ramps import SolverOptions
+    from ..fitting import StartValueError
     from ..plotting import calibration_figure
 
     losses = [s.strip() for s in str(args.loss).split(",") if s.strip()]
@@ -78,6 +85,7 @@ def cmd_calibrate(args) -> int:
     if "transient" in losses and not args.timeseries:
         raise ValueError("loss transient needs --timeseries RUN/timeseries.csv")
     check_out(args.out)
+    x0 = start_values(args)
     n = len(fit) + (1 if ngf is not None and not args.fix_A else 0)
     runs = tables.read_runs(args.runs, min_points=n if "steady" in losses else 1)
     local = tables.read_local(args.local, min_points=n if "local" in losses else 1) if args.local else None
@@ -92,9 +100,13 @@ def cmd_calibrate(args) -> int:
     results = {}
     for k in models:
         f = fit if k == "local" or args.fix_A else fit + ("A",)
-        results[k] = calibrate(local=loc if "local" in losses else None, steady=steady if "steady" in losses else None,
-                               transient=series or None, fit=f, material=mat, options=SolverOptions(n_cells=n_cells),
-                               model=k, nonlocal_rheology=ngf or Nonlocal())
+        try:
+            results[k] = calibrate(local=loc if "local" in losses else None,
+                                   steady=steady if "steady" in losses else None, transient=series or None, fit=f,
+                                   x0=x0, material=mat, options=SolverOptions(n_cells=n_cells), model=k,
+                                   nonlocal_rheology=ngf or Nonlocal())
+        except StartValueError as e:
+            raise ValueError(_start_message(e, args, steady, local)) from None
     wall = time.perf_counter() - t0
     res = results[models[0]]  # the local fit when there is one
     best = min(results, key=lambda k: results[k].bic)
@@ -133,3 +145,14 @@ def cmd_calibrate(args) -> int:
     pref = f"; lower BIC: {best}" if len(results) > 1 else ""
     print(f"{', '.join(losses)}; {wall:.1f} s{pref}; wrote {', '.join(written)} to {args.out}")
     return 0
+
+
+def _start_message(e, args, steady, local) -> str:
+    """The fit's StartValueError as one line naming the file whose rows are not finite."""
+    for term, path, index in (("steady", args.runs, steady["rows"]),
+                              ("local", args.local, None if local is None else np.flatnonzero(local["valid"]))):
+        if e.rows.get(term):
+            return start_value_message(path, e, np.asarray(index)[e.rows[term]])
+    if e.rows.get("transient"):
+        return start_value_message(", ".join(args.timeseries[i] for i in e.rows["transient"]), e)
+    return start_value_message(args.runs, e)

@@ -22,6 +22,26 @@ from ..rheology import Nonlocal
 from .common import add_material, check_n_cells, check_out, enable_x64, material, prepare_out
 
 
+def start_values(args) -> dict:
+    """x0 of the fit from ``--mu-s0``, ``--beta0`` (None: the command's default), checked against
+    the parameters' ranges."""
+    from ..fitting import check_start  # the solver stack loads only for the command that runs
+
+    x0 = {k: v for k, v in (("mu_s", args.mu_s0), ("beta", args.beta0)) if v is not None}
+    return check_start(x0, "start value (--mu-s0, --beta0)")
+
+
+def start_value_message(path: str, e, bad=()) -> str:
+    """One line for a fit whose model is not finite at its start (``e``: a
+    :class:`granular_jax.fitting.StartValueError`): the file, its rows ``bad`` (0-based data rows)
+    and the start-value flags."""
+    at = ", ".join(f"{k} = {v:.4g}" for k, v in e.values.items())
+    bad = sorted({int(i) for i in bad})
+    where = f"row(s) {', '.join(str(i + 1) for i in bad[:8])}{' ...' if len(bad) > 8 else ''}: " if bad else ""
+    return (f"{path}: {where}the model is not finite at the start values {at}: give other start values "
+            "(--mu-s0, --beta0) or leave those rows out")
+
+
 def register(subparsers) -> None:
     p = subparsers.add_parser("debias",
                               help="infer mu_s, beta and the inertia-free angle from measured start/stop angles")
@@ -32,6 +52,9 @@ def register(subparsers) -> None:
     add_material(p, rheology=False, grain=False)  # d and phi come from the table (per row)
     p.add_argument("--n-cells", type=int, default=64, help="grid cells of the transient solves (default 64)")
     p.add_argument("--no-figure", action="store_true", help="skip the figure (it needs extra solves)")
+    p.add_argument("--mu-s0", type=float, default=None, help="start value of mu_s for the fit (default: between "
+                   "the table's start and stop angles, tan of their midpoint)")
+    p.add_argument("--beta0", type=float, default=None, help="start value of beta for the fit (default 0.9)")
     p.add_argument("--model", choices=("local", "nonlocal", "both"), default="local",
                    help="mu(I), nonlocal granular fluidity (fits A too) or both, compared by AIC / BIC")
     r = Nonlocal()
@@ -53,15 +76,20 @@ def cmd_debias(args) -> int:
     # the solver stack (diffrax, optax, matplotlib) loads only for the command that runs: --help stays fast
     from ..continuum.ramps import SolverOptions
     from ..debias import debias, table
+    from ..fitting import StartValueError
     from ..plotting import debias_figure
 
+    x0 = start_values(args)
     models = ("local", "nonlocal") if args.model == "both" else (args.model,)
     ngf = Nonlocal(A=args.A, t0=args.t0, g_min=args.g_min).validate()
     if "nonlocal" in models and (m["is_stop"] & ~(m["u_t_m_s"] > 0)).any():
         raise ValueError("u_t_m_s of stop rows must be > 0 m/s with --model nonlocal (NGF arrest is asymptotic)")
     t0 = time.perf_counter()
-    results = {k: debias(m, fit=fit, material=mat, options=SolverOptions(n_cells=n_cells), model=k,
-                         nonlocal_rheology=ngf) for k in models}
+    try:
+        results = {k: debias(m, fit=fit, x0=x0, material=mat, options=SolverOptions(n_cells=n_cells), model=k,
+                             nonlocal_rheology=ngf) for k in models}
+    except StartValueError as e:
+        raise ValueError(start_value_message(args.data, e, e.rows.get("angles", []))) from None
     wall = time.perf_counter() - t0
     best = min(results, key=lambda k: results[k].bic)
     prepare_out(args.out)
