@@ -122,6 +122,17 @@ def check_float32(float32: bool, stiffness_scale, where: str = "") -> None:
                          + where)
 
 
+def window_of(args) -> float:
+    """--window: as given (checked: at most --duration), or the default (None: over a run
+    shorter than it, the detection averages the run so far, as it always has)."""
+    if args.window is None:
+        args.window = DEFAULTS.window_s
+    else:
+        check_positive("window", args.window, "s")
+        check_window(args.window, args.duration)
+    return args.window
+
+
 def check_window(window_s: float, duration_s: float) -> None:
     if float(window_s) > float(duration_s):
         raise ValueError(f"window: the detection window {float(window_s):g} s is longer than the run "
@@ -173,13 +184,11 @@ def _validate_run(args) -> tuple[str, float, float]:
     if args.dt is not None:
         check_dt_ratio(args.dt)
     check_positive("checkpoint-every", args.checkpoint_every, "s")
-    check_positive("window", args.window, "s")
+    window_of(args)
     check_nonnegative("preflow", args.preflow, "s")
     check_nonnegative("steady-window", args.steady_window, "s")
     check_nonnegative("preflow-min", args.preflow_min, "s")
     check_positive("steady-tol", args.steady_tol)
-    if args.protocol != "steady":
-        check_window(args.window, args.duration)
     if args.preflow_min > args.preflow:
         raise ValueError(f"preflow-min: {args.preflow_min:g} s is longer than the limit --preflow "
                          f"{args.preflow:g} s")
@@ -376,7 +385,9 @@ def register(subparsers) -> None:
           "halves of this trailing window < --steady-tol [s]; 0: no test, flow for exactly --preflow")
     flag(r, "--preflow-min", "preflow_min_s", "the pre-flow flows at least this long [s]")
     flag(r, "--steady-tol", "steady_tol", "max relative drift of u_top (steadiness test)")
-    flag(r, "--window", "window_s", "u_top averaging window of the detection [s]")
+    r.add_argument("--window", type=float, default=None,
+                   help="u_top averaging window of the detection [s]; given, at most --duration (default "
+                   f"{DEFAULTS.window_s:g}: over a shorter run, the mean of the run so far)")
     r.add_argument("--u-stop", type=float, default=None,
                    help=f"erosion only: the run ends when the camera's u_top falls to this [m/s], below --ut "
                    f"(default {dem_open.U_STOP:g})")

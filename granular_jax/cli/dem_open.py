@@ -51,7 +51,7 @@ def cmd_prepare_open(args, st, out: str) -> int:
 
 
 def _validate(args):
-    from .dem import check_float32, check_kind, check_snapshot_every, check_window, resumed_law
+    from .dem import check_float32, check_kind, check_snapshot_every, resumed_law, window_of
 
     check_positive("rate", args.rate, "deg/s")
     ut = 0.1 if args.ut is None else args.ut
@@ -63,8 +63,7 @@ def _validate(args):
         raise ValueError(f"u-stop: the run ends when u_top falls to {args.u_stop:g} m/s, which must be below the "
                          f"detection threshold --ut {ut:g} m/s")
     check_positive("duration", args.duration, "s")
-    check_positive("window", args.window, "s")
-    check_window(args.window, args.duration)
+    window_of(args)
     check_positive("checkpoint-every", args.checkpoint_every, "s")
     if args.snapshot_every is not None:
         check_positive("snapshot-every", args.snapshot_every, "s")

@@ -26,16 +26,16 @@ from .common import check_out, enable_x64
 from .dem_flags import DEFAULTS, run_kind
 
 
-def check_window(window_s, duration_s):
-    from .dem import check_window as check
-    check(window_s, duration_s)
+def window_of(args):
+    from .dem import window_of as of
+    return of(args)
 
 
 def cmd_export(args) -> int:
     kind, angle, thr = run_kind(args)
     check_positive("duration", args.duration, "s")
     check_nonnegative("preflow", args.preflow, "s")
-    check_positive("window", args.window, "s")
+    window_of(args)
     if args.stiffness_scale is not None:
         check_positive("stiffness-scale", args.stiffness_scale)
     if args.dt is not None:
@@ -46,8 +46,6 @@ def cmd_export(args) -> int:
         raise ValueError(f"sample-every must be >= 1 step, got {args.sample_every}")
     if args.restart_every < 0:
         raise ValueError(f"restart-every must be >= 0 steps (0: none), got {args.restart_every}")
-    if kind != "steady":
-        check_window(args.window, args.duration)
     check_out(args.out)
     _, meta = read_npz(args.packing)  # one-line ValueError unless a packing whose state can run
     if "open_end" in meta:
@@ -151,8 +149,9 @@ def register(dem_subparsers) -> None:
     e.add_argument("--preflow", type=float, default=1.0,
                    help="stop ramps first flow at the initial angle for this long [s] (a fixed time: import "
                    "reports its steadiness; default 1)")
-    e.add_argument("--window", type=float, default=DETECT_WINDOW_S,
-                   help=f"u_top averaging window of the detection [s] (default {DETECT_WINDOW_S:g})")
+    e.add_argument("--window", type=float, default=None,
+                   help="u_top averaging window of the detection [s]; given, at most --duration (default "
+                   f"{DETECT_WINDOW_S:g})")
     e.add_argument("--sample-every", type=int, default=100, help="u_top sample interval [steps] (default 100)")
     e.add_argument("--pair", default="hooke", choices=PAIR_STYLES,
                    help="hooke: pair_style gran/hooke/history (our lever arm R; the default); granular: "

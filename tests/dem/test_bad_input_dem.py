@@ -244,7 +244,7 @@ def test_bad_packing_refused_at_load(i, command, packing, tmp_path, capsys):
 @pytest.mark.parametrize("argv,names", [
     (RUN + ["--protocol", "steady", "@open"], ("open", "erosion")),
     (RUN + ["--protocol", "start", "@open"], ("open", "erosion")),
-    (RUN + ["--protocol", "stop", "--preflow", "0", "@open"], ("open", "erosion")),
+    (RUN + ["--protocol", "stop", "@open"], ("open", "erosion")),
     (RUN + ["--protocol", "erosion", "@packing"], ("periodic", "erosion")),
     (EXPORT + ["@open"], ("open",)),
     (EXPORT + ["--protocol", "start", "@open"], ("open",)),
@@ -364,6 +364,7 @@ def test_float32_then_float64_tables_in_one_process():
     same shapes (no history: a fresh pour) must each get tables of their own dtype (the cache
     once served the float32 build, whose base springs are float32 zeros, to the float64 run:
     'while_loop body ... contacts.bshear float32[14] vs float64[14]')."""
+    import jax
     import jax.numpy as jnp
 
     from granular_jax.dem.prepare import build_chute
@@ -376,8 +377,8 @@ def test_float32_then_float64_tables_in_one_process():
     for dtype in (jnp.float32, jnp.float64):
         chute, pos = build_chute(5, 6, 0, dtype=dtype)
         law = Law.from_si(con, mat, 0.1, 1000.0).astype(dtype)
-        sim = new_sim(pos, jnp.zeros_like(pos), jnp.zeros(chute.n, dtype), chute, law, Protocol.constant(0.0),
-                      Units.of(mat))
+        protocol = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), Protocol.constant(0.0))
+        sim = new_sim(pos, jnp.zeros_like(pos), jnp.zeros(chute.n, dtype), chute, law, protocol, Units.of(mat))
         c = sim.state.contacts
         for name in ("bshear", "hshear", "r_sum", "ref_pos"):
             assert getattr(c, name).dtype == jnp.dtype(dtype), (dtype, name, getattr(c, name).dtype)

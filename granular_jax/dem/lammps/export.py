@@ -306,6 +306,9 @@ def export(sim_or_path, out: str, protocol: Protocol, duration_s: float, *, pref
         meta["packing"] = str(sim_or_path)
     else:
         sim = single(sim_or_path)
+    if sim.open_end is not None:
+        raise ValueError(f"lammps export: {meta.get('packing', 'the system')!r} is an open chute (dem prepare --open): "
+                         "only periodic chutes are exported (its walls and gate would be written as mobile grains)")
     os.makedirs(out, exist_ok=True)
     kind = protocol.columns()["protocol"]
     dt_s = float(np.asarray(sim.law.dt)) * sim.units.time
