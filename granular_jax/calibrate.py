@@ -216,6 +216,51 @@ def transient_term(series, material: Material = Material(), options: SolverOptio
 # ----------------------------------------------------------------------------- one call
 
 
+def _check_data(what: str, data: dict, rules: dict) -> None:
+    """The columns of ``data`` (a steady or local dict) against ``rules`` (key -> (ok(v), text)),
+    one line naming the key and the first bad index; columns of one length (scalars broadcast)."""
+    if not isinstance(data, dict):
+        raise ValueError(f"{what}: must be a dict of columns, got {type(data).__name__}")
+    cols, n = {}, None
+    for k, (ok, text) in rules.items():
+        if k not in data:
+            if text.endswith("(optional)"):
+                continue
+            raise ValueError(f"{what}: missing column {k!r}")
+        try:
+            v = np.asarray(data[k], dtype=float)
+        except (TypeError, ValueError):
+            raise ValueError(f"{what}: column {k!r} must be numbers") from None
+        if v.ndim > 1:
+            raise ValueError(f"{what}: column {k!r} must be 1-D, got shape {v.shape}")
+        if v.ndim == 1:
+            if n is not None and v.size != n[1]:
+                raise ValueError(f"{what}: column {k!r} has {v.size} values, column {n[0]!r} {n[1]}")
+            n = n or (k, v.size)
+        cols[k] = (v, ok, text)
+    for k, (v, ok, text) in cols.items():
+        bad = np.flatnonzero(~np.atleast_1d(ok(v)))
+        if bad.size:
+            i = int(bad[0])
+            raise ValueError(f"{what}: {k}[{i}] {text.replace(' (optional)', '')}, got {np.atleast_1d(v)[i]:g}")
+
+
+_FINITE = np.isfinite
+STEADY_RULES = dict(
+    angle_deg=(lambda v: _FINITE(v) & (np.abs(v) < 90), "must be in (-90, 90) deg"),
+    h_m=(lambda v: _FINITE(v) & (v > 0), "must be finite and > 0 m"),
+    u_top_m_s=(lambda v: _FINITE(v) & (v > 0), "must be finite and > 0 m/s (the flowing steady runs)"),
+    d_m=(lambda v: _FINITE(v) & (v > 0), "must be finite and > 0 m"),
+    phi=(lambda v: _FINITE(v) & (v > 0) & (v < 1), "must be in (0, 1)"),
+    sigma=(lambda v: ~_FINITE(v) | (v >= 0), "must be >= 0 or NaN (the relative error) (optional)"),
+)
+LOCAL_RULES = dict(
+    I=(lambda v: _FINITE(v) & (v >= 0), "must be finite and >= 0"),
+    mu=(lambda v: _FINITE(v), "must be finite"),
+    sigma=(lambda v: _FINITE(v) & (v > 0), "must be finite and > 0 (optional)"),
+)
+
+
 def calibrate(
     *,
     local: dict | None = None,
@@ -243,6 +288,10 @@ def calibrate(
     """
     check_choice("model", model, MODELS)
     x0 = check_start(x0)
+    if steady is not None:
+        _check_data("steady", steady, STEADY_RULES)
+    if local is not None:
+        _check_data("local", local, LOCAL_RULES)
     ngf = nonlocal_rheology.validate() if model == "nonlocal" else None
     if fit is None:
         fit = ("mu_s", "beta", "A") if ngf is not None else ("mu_s", "beta")
