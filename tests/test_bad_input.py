@@ -338,3 +338,20 @@ def test_missing_lmp_from_the_lammps_module(monkeypatch, capsys):
 
     line = missing_dependency_hint(info.value)
     assert "granular-jax[lammps]" in line and "pip install lammps" not in line, line
+
+
+@pytest.mark.parametrize("flags,name", [(["--beta", "1e3"], "beta"), (["--mu-s", "5"], "mu_s"),
+                                        (["--calibration", "@huge"], "cal.json"), (["--phi", "0.1"], "phi")])
+def test_compare_magnitudes_refused(flags, name, tmp_path, capsys):
+    """compare (its command is in cli/continuum.py): flags and a calibration.json out of range."""
+    import json
+    import shutil
+
+    angles = tmp_path / "angles.csv"
+    shutil.copy(os.path.join(os.path.dirname(os.path.abspath(__file__)), "data", "angles.csv"), angles)
+    cal = tmp_path / "cal.json"
+    cal.write_text(json.dumps(dict(mu_s=0.3, beta=1e300)))
+    flags = [str(cal) if f == "@huge" else f for f in flags]
+    out = tmp_path / "out"
+    code, err = run_cli(["compare", "--quiet", "--dem-angles", angles, *flags, "--out", out], capsys)
+    assert_clean(code, err, name, out)

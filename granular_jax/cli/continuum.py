@@ -296,9 +296,12 @@ def cmd_compare(args) -> int:
     rheology, mat = material(args)
     if args.calibration:
         cal = tables.read_calibration(args.calibration)
-        rheology = Rheology(mu_s=float(cal["mu_s"]), beta=float(cal["beta"])).validate()
-        if cal.get("phi") is not None:
-            mat = Material(rho=mat.rho, d=mat.d, phi=float(cal["phi"]), g=mat.g).validate()
+        try:  # the documented ranges (params.RANGES), naming the file
+            rheology = Rheology(mu_s=float(cal["mu_s"]), beta=float(cal["beta"])).validate()
+            if cal.get("phi") is not None:
+                mat = Material(rho=mat.rho, d=mat.d, phi=float(cal["phi"]), g=mat.g).validate()
+        except ValueError as e:
+            raise ValueError(f"{args.calibration}: {e}") from None
     tables.read_angles(args.dem_angles)  # validate before any work or output
     check_out(args.out)
     enable_x64()

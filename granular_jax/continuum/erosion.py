@@ -23,7 +23,7 @@ import numpy as np
 import optimistix as optx
 from tqdm.auto import tqdm
 
-from .._checks import check_choice, check_positive, check_range
+from .._checks import _traced, check_choice, check_positive, check_range
 from ..params import Material, Rheology
 from ..protocol import LAB_THETA0_DEG, THETA_LIMIT_DEG, Protocol
 from ..rheology import theta_start_qs
@@ -128,6 +128,8 @@ def open_chute_args(h_start, protocol: Protocol, rheology: Rheology, material: M
         raise RuntimeError("the open chute needs float64: call jax.config.update('jax_enable_x64', True) "
                            "before using it (in float32 its runs end 'not detected')")
     h_start = check_positive("h_start", h_start, "m")
+    if not _traced(rheology):  # concrete: the documented ranges (params.RANGES) before any solve
+        Rheology(rheology.mu_s, rheology.beta).validate()
     mu_s = check_positive("mu_s", rheology.mu_s)
     beta = check_positive("beta", rheology.beta)
     material = material.validate()
