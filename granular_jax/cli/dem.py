@@ -406,7 +406,8 @@ def register(subparsers) -> None:
                    "stop, erosion: it continues as it would have; a steady run's window is the second half of its "
                    "duration) and a larger --preflow (to continue a stop run whose pre-flow was not steady in "
                    "time); --stiffness-scale, --dt, --camera, --camera-width left out: the checkpoint's")
-    r.add_argument("--float32", action="store_true")
+    r.add_argument("--float32", action="store_true", help="single precision (needs a stiffness scale >= "
+                   f"{FLOAT32_MIN_STIFFNESS:g}: --stiffness-scale, or the packing's)")
     r.add_argument("--quiet", action="store_true")
     r.add_argument("--out", required=True, help="output directory")
     r.set_defaults(func=reporting_blowups(cmd_run))
