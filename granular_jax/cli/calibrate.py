@@ -39,7 +39,8 @@ def register(subparsers) -> None:
     p.add_argument("--loss", default="steady", help="local, steady, transient or a comma list (default steady)")
     p.add_argument("--fit-phi", action="store_true", help="also fit one solid fraction phi")
     p.add_argument("--mu-s0", type=float, default=None,
-                   help="start value of mu_s for the fit (default: linear least squares on the local, else steady data)")
+                   help="start value of mu_s for the fit (default: linear least squares on the local, else the "
+                   "steady data)")
     p.add_argument("--beta0", type=float, default=None, help="start value of beta for the fit (default: as --mu-s0)")
     add_material(p, rheology=False, table_defaults=True)
     p.add_argument("--n-cells", type=int, default=32,
