@@ -190,9 +190,16 @@ def transient_term(series, material: Material = Material(), options: SolverOptio
     rows share one shape.
     """
     rows = []
-    for s in series:
+    for j, s in enumerate(series):
         t, u = np.asarray(s["t_s"], float), np.asarray(s["u_top_m_s"], float)
-        ok = np.isfinite(t) & np.isfinite(u) & (t > 0)
+        if t.shape != u.shape or t.ndim != 1:
+            raise ValueError(f"transient series {j}: t_s and u_top_m_s must be 1-D of one length, got shapes "
+                             f"{t.shape} and {u.shape}")
+        bad = np.flatnonzero(~(np.isfinite(t) & np.isfinite(u)))
+        if bad.size:  # a damaged series is named, never thinned without a word
+            raise ValueError(f"transient series {j}: point {int(bad[0])} is not finite (t_s {t[bad[0]]:g}, "
+                             f"u_top_m_s {u[bad[0]]:g})")
+        ok = t > 0  # t = 0 is the initial state the model starts from
         t, u = t[ok], u[ok]
         if len(t) < 2:
             raise ValueError("a transient series has fewer than 2 finite points")

@@ -119,7 +119,7 @@ def read_csv(path: str) -> dict:
     for i, (line, r) in enumerate(body):
         if len(r) != len(keys):
             last = i == len(body) - 1
-            why = ("cut off (the file ends mid-row: an interrupted write?)" if last and not ends and len(r) < len(keys)
+            why = ("cut off: the file ends mid-row, an interrupted write?" if last and not ends and len(r) < len(keys)
                    else "cut off?" if len(r) < len(keys) else "a stray separator or a missing header name?")
             raise ValueError(f"{path}: row {i + 1} (line {line}): {len(r)} cell(s), the header has {len(keys)} "
                              f"({why})")

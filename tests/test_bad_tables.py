@@ -393,3 +393,30 @@ def test_unwritable_out_found_before_the_work(command, unwritable, tmp_path, cap
     code, err = run_cli(argv + ["--out", unwritable], capsys)
     assert_clean(code, err, ["out", os.path.dirname(unwritable)])
     assert not os.path.exists(unwritable)
+
+
+@pytest.mark.parametrize("steady,local,words", [
+    (dict(angle_deg=[95.0, 22.0]), None, "steady: angle_deg[0] must be in (-90, 90)"),
+    (dict(h_m=[0.01]), None, "column 'h_m' has 1 values"),
+    (dict(u_top_m_s=[0.1, -0.5]), None, "u_top_m_s[1] must be finite and > 0"),
+    (dict(u_top_m_s=[0.1, np.nan]), None, "u_top_m_s[1]"),
+    (dict(phi=1.5), None, "phi[0] must be in (0, 1)"),
+    (None, dict(I=[0.1, -0.2], mu=[0.3, 0.4]), "local: I[1] must be finite and >= 0"),
+    (None, dict(I=[0.1, 0.2], mu=[0.3, np.nan]), "local: mu[1] must be finite"),
+])
+def test_calibrate_api_checks_its_data_like_the_tables(steady, local, words):
+    """The API's dicts get the tables' checks (before: numpy's 'Singular matrix', jax's broadcasting
+    message, or a negative u_top fitted)."""
+    from granular_jax.calibrate import calibrate
+
+    base = dict(angle_deg=[20.0, 22.0], h_m=[0.015, 0.015], u_top_m_s=[0.1, 0.2], d_m=7.5e-4, phi=0.52)
+    with pytest.raises(ValueError, match=re.escape(words)):
+        calibrate(steady=None if steady is None else dict(base, **steady), local=local)
+
+
+def test_transient_series_with_a_nan_point_named():
+    from granular_jax.calibrate import transient_term
+
+    s = dict(t_s=[0.1, 0.2, 0.3], u_top_m_s=[0.0, np.nan, 0.1], h_m=0.01, protocol="start", rate_deg_s=10.0)
+    with pytest.raises(ValueError, match="transient series 0: point 1 is not finite"):
+        transient_term([s])
