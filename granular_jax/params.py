@@ -24,7 +24,7 @@ RANGES = dict(
                         "packing"),
     g=(None, 1e4, "m/s^2", "Earth 9.81; a geotechnical centrifuge reaches ~1000 g"),
     mu_s=(None, 2.0, "", "arctan 2 = 63 deg; measured granular friction is 0.1-1.2, Table II's 0.274"),
-    beta=(None, 10.0, "", "Table II's 0.93, the literature's mu(I) slopes 0.1-2"),
+    beta=(1e-3, 10.0, "", "Table II's 0.93, the literature's mu(I) slopes 0.1-2"),
 )
 
 
@@ -85,8 +85,8 @@ class Rheology(eqx.Module):
     """Linearised mu(I) law, mu(I) = mu_s + beta I (paper eq 4, Table II).
 
     mu_s: static friction coefficient [-], in (0, 2] (arctan 2 = 63 deg, below the solvers' 80 deg
-    give-up angle; measured granular friction is 0.1-1.2); beta: mu(I) slope [-], in (0, 10]
-    (Table II's 0.93, the literature's 0.1-2). :meth:`validate` checks these ranges.
+    give-up angle; measured granular friction is 0.1-1.2); beta: mu(I) slope [-], in [1e-3, 10]
+    (Table II's 0.93, the literature's 0.1-2; below 1e-3 eq 9's h_c vanishes). :meth:`validate` checks these ranges.
     """
 
     mu_s: float = 0.274

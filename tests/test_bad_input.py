@@ -48,7 +48,7 @@ ER = ["erosion", "--quiet", "--h-start", "10", "--rate", "1", "--ut", "0.1"]
 # ------------------------------------------------------------------------------ 1. magnitudes
 
 MAGNITUDES = [  # (argv, the name in the message); the probe's cases and their siblings
-    (QS + ["--beta", "1e3"], "beta"), (QS + ["--beta", "1e300"], "beta"), (QS + ["--phi", "1e-9"], "phi"),
+    (QS + ["--beta", "1e3"], "beta"), (QS + ["--beta", "1e300"], "beta"), (QS + ["--beta", "1e-300"], "beta"), (QS + ["--phi", "1e-9"], "phi"),
     (QS + ["--phi", "0.95"], "phi"), (QS + ["--d", "1e-12"], "d must"), (QS + ["--d", "1e3"], "d must"),
     (QS + ["--rho", "1e300"], "rho"), (QS + ["--rho", "1e-300"], "rho"), (QS + ["--h", "1e-9"], "h must"),
     (QS + ["--h", "1e9"], "h must"), (QS + ["--ut", "1e9"], "u_t"), (QS + ["--mu-s", "5"], "mu_s"),
@@ -64,7 +64,7 @@ MAGNITUDES = [  # (argv, the name in the message); the probe's cases and their s
     (["history", "--rate", "1", "--h", "1e6"], "h must"), (HI + ["--beta", "1e3"], "beta"),
     (HI + ["--rate", "1e4"], "rate"),
     (ER + ["--beta", "1e300"], "beta"), (ER + ["--h-start", "1e6"], "h_start"), (ER + ["--length", "1e6"], "length"),
-    (ER + ["--mu-s", "5"], "mu_s"), (ER + ["--ut", "1e3"], "u_t"),
+    (ER + ["--mu-s", "5"], "mu_s"), (ER + ["--ut", "1e3"], "u_t"), (ER + ["--n-cells", "3"], "n_cells"),
 ]
 
 
@@ -219,7 +219,7 @@ def test_help_states_the_ranges(command, capsys):
     text = " ".join(capsys.readouterr().out.split())
     for flag in ("--beta", "--mu-s", "--rho"):
         assert flag in text
-    assert "range (0, 10]" in text and "range [1, 1000] grain diameters" in text, text
+    assert "range [0.001, 10]" in text and "range [1, 1000] grain diameters" in text, text
 
 
 # ------------------------------------------------------------------------------ 4. unwritable --out

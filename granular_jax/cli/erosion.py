@@ -84,7 +84,8 @@ def cmd_erosion(args) -> int:
     check_positive("u_stop", args.u_stop, "m/s")
     check_bounds("length", args.length, None, LENGTH_MAX_M, "m", "laboratory chutes are 1-5 m long, the paper's 1 m")
     check_positive("window", args.window, "m (the camera must see part of the chute)")
-    if isinstance(args.n_cells, int) and args.n_cells > 0 and args.window < args.length / args.n_cells:
+    check_range("n_cells", args.n_cells, 3, 100001)
+    if args.window < args.length / args.n_cells:
         raise ValueError(f"window must be >= one cell, length / n_cells = {args.length / args.n_cells:.3g} m (the "
                          f"camera averages whole cells), got {args.window:g}")
     for ut in args.ut:
