@@ -37,10 +37,50 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from .params import Rheology
+from .params import Material, Rheology
 from .rheology import Nonlocal
 
 PARAM_NAMES = ("mu_s", "beta", "phi", "A")  # the rheology parameters a fit may name
+
+
+class StartValueError(ValueError):
+    """The model is not finite at the start values: ``values`` (name -> start value) and
+    ``rows`` (term name -> the 0-based data rows whose residual or Jacobian is not finite), so a
+    caller can name them in its own terms (a file's rows, its start-value flags)."""
+
+    def __init__(self, values: dict, rows: dict):
+        self.values, self.rows = dict(values), {k: list(v) for k, v in rows.items()}
+        at = ", ".join(f"{k} = {v:.4g}" for k, v in self.values.items())
+        where = "; ".join(f"{k} rows {_rows_text(v)}" for k, v in self.rows.items() if v)
+        super().__init__(f"the model is not finite at the start values {at}"
+                         + (f" ({where}, row 1 the first)" if where else "")
+                         + ": give other start values (x0) or leave those rows out")
+
+
+def check_start(x0: dict | None, what: str = "x0") -> dict:
+    """Return ``x0`` (a dict of start values, or {}) after checking each of mu_s, beta, phi, A it
+    gives against its documented physical range (:meth:`Rheology.validate`,
+    :meth:`Material.validate`, :meth:`Nonlocal.validate`): a one-line ValueError names it."""
+    x0 = dict(x0 or {})
+    unknown = [k for k in x0 if k not in PARAM_NAMES]
+    if unknown:
+        raise ValueError(f"{what}: unknown parameter {unknown[0]!r} (one of {', '.join(PARAM_NAMES)})")
+    try:
+        if "mu_s" in x0 or "beta" in x0:
+            r = Rheology()
+            Rheology(mu_s=float(x0.get("mu_s", r.mu_s)), beta=float(x0.get("beta", r.beta))).validate()
+        if "phi" in x0:
+            Material(phi=float(x0["phi"])).validate()
+        if "A" in x0:
+            Nonlocal(A=float(x0["A"])).validate()
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{what}: {e}") from None
+    return x0
+
+
+def _rows_text(rows, most: int = 8) -> str:
+    shown = ", ".join(str(i + 1) for i in rows[:most])
+    return shown + (f" and {len(rows) - most} more" if len(rows) > most else "")
 
 
 class Term(NamedTuple):
@@ -197,6 +237,15 @@ def _make_step(state: _State, terms, names, fixed, optimizer, lm: bool):
         a = j_acc.T @ j_acc
         dmat = jnp.diag(jnp.diag(a)) + 1e-12 * jnp.trace(a) * jnp.eye(a.shape[0]) + 1e-300
         direction = jnp.linalg.solve(a + lam * dmat, g)
+        # J^T J = 0 (residuals that do not depend on the parameters: e.g. a transient series
+        # at rest in the model at these parameters, u = 0 at every time): the damped matrix is
+        # then 1e-300 lam in every entry, singular, and the solve gives NaN, which the clip
+        # passes on and exp(NaN) reached the solver as "beta must be finite (a traced value)".
+        # Fall back to the diagonal (Jacobi) step, 0 for a parameter without gradient; a
+        # regular solve is kept bit for bit.
+        den = (1.0 + lam) * jnp.diag(a) + lam * 1e-12 * jnp.trace(a)
+        jacobi = jnp.where(den > 0, g / jnp.where(den > 0, den, 1.0), 0.0)
+        direction = jnp.where(jnp.all(jnp.isfinite(direction)), direction, jacobi)
     else:
         lam = state.lam
         direction = g
@@ -205,6 +254,9 @@ def _make_step(state: _State, terms, names, fixed, optimizer, lm: bool):
     with jax.numpy_dtype_promotion("standard"):
         updates, opt_state = optimizer.update(direction, state.opt_state, z)
     trial = optax.apply_updates(z, updates)
+    finite = jnp.all(jnp.isfinite(trial))  # never hand a non-finite parameter to the model: stay
+    trial = jnp.where(finite, trial, z)
+    updates = jnp.where(finite, updates, jnp.zeros_like(updates))
     new = _State(z, r_acc, j_acc, l_acc, lam, trial, opt_state, jnp.max(jnp.abs(updates)))
     return new, loss, accept
 
@@ -264,7 +316,7 @@ def least_squares(
         if lm:
             best = float(state.loss)
             if not math.isfinite(best):
-                raise ValueError("the model is not finite at the initial parameters; give another initial guess")
+                raise StartValueError({k: float(x0[k]) for k in names}, _bad_rows(terms, z0, names, fixed))
             # solve-based losses have a noise floor (adaptive steps): stop when the accepted
             # loss has not improved by a relative rtol_loss on two evaluations in a row. A rejected
             # trial counts only after such a stall (at the floor trials are rejected); elsewhere it
@@ -288,6 +340,19 @@ def least_squares(
     res = _finish(state, names, fixed, m, it, converged, np.asarray(history), absolute_sigma)
     res.absolute_sigma = bool(absolute_sigma)
     return res
+
+
+def _bad_rows(terms, z, names, fixed) -> dict:
+    """term name -> 0-based data rows whose residuals or Jacobian are not finite at z."""
+    out = {}
+    for i, t in enumerate(terms):
+        r, jac = _evaluate_jit((t,), z, names, fixed)
+        bad = ~(np.isfinite(np.asarray(r)) & np.all(np.isfinite(np.asarray(jac)), axis=1))
+        if t.rows:
+            n_rows = int(jax.tree_util.tree_leaves(t.data)[0].shape[0])
+            bad = bad.reshape(n_rows, -1).any(axis=1)
+        out[t.name or f"term {i + 1}"] = np.flatnonzero(bad).tolist()
+    return out
 
 
 def evaluate(terms, params: dict, fit=("mu_s", "beta")):
@@ -318,12 +383,18 @@ def _finish(state, names, fixed, m, iterations, converged, history, absolute_sig
     scale = np.sqrt(np.maximum(np.diag(a), 1e-300))
     a_n = a / np.outer(scale, scale)
     eig = np.linalg.eigvalsh(a_n)
-    cond = eig[-1] / max(eig[0], 1e-300)
+    cond = eig[-1] / max(eig[0], 1e-300) if eig[-1] > 0 else np.inf  # J = 0: nothing is determined
     if m > n:
         s2 = 1.0 if absolute_sigma else 2.0 * loss / (m - n)
     else:
         s2 = 1.0 if absolute_sigma else np.nan
         warnings.append(f"{m} data points for {n} parameters: no residual variance, standard errors are undefined")
+    flat = [k for i, k in enumerate(names) if not np.any(jac[:, i] != 0)]
+    if flat:
+        at = ", ".join(f"{k} = {p[i]:.4g}" for i, k in enumerate(names))
+        warnings.append(f"the residuals do not depend on {', '.join(flat)} at {at} (a zero Jacobian: e.g. a "
+                        "transient series the model leaves at rest throughout): the fit stayed where it began; "
+                        "give other start values or data that flow")
     if cond > 1e12:
         cov = np.full((n, n), np.inf)
         warnings.append(f"the data cannot separate {', '.join(names)} (J^T J singular, condition {cond:.1e}): "
