@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import optimistix as optx
 
-from ._checks import check_bounds, check_finite, check_nonnegative, check_positive, check_range
+from ._checks import check_bounds, check_finite, check_positive, check_range
 from .params import Material, Rheology, _bounded
 from .protocol import THETA_LIMIT_DEG
 

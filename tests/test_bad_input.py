@@ -48,7 +48,8 @@ ER = ["erosion", "--quiet", "--h-start", "10", "--rate", "1", "--ut", "0.1"]
 # ------------------------------------------------------------------------------ 1. magnitudes
 
 MAGNITUDES = [  # (argv, the name in the message); the probe's cases and their siblings
-    (QS + ["--beta", "1e3"], "beta"), (QS + ["--beta", "1e300"], "beta"), (QS + ["--beta", "1e-300"], "beta"), (QS + ["--phi", "1e-9"], "phi"),
+    (QS + ["--beta", "1e3"], "beta"), (QS + ["--beta", "1e300"], "beta"), (QS + ["--beta", "1e-300"], "beta"),
+    (QS + ["--phi", "1e-9"], "phi"),
     (QS + ["--phi", "0.95"], "phi"), (QS + ["--d", "1e-12"], "d must"), (QS + ["--d", "1e3"], "d must"),
     (QS + ["--rho", "1e300"], "rho"), (QS + ["--rho", "1e-300"], "rho"), (QS + ["--h", "1e-9"], "h must"),
     (QS + ["--h", "1e9"], "h must"), (QS + ["--ut", "1e9"], "u_t"), (QS + ["--mu-s", "5"], "mu_s"),

@@ -22,6 +22,7 @@ from ..dem.files import packing_meta, read_npz, save_state
 from ..dem.open_chute import LENGTH_MIN, OpenEnd, erosion, erosion_protocol, open_series_si, prepare_open
 from ..dem.run_files import RunFiles, check_resume
 from ..dem.system import Units
+from .dem_flags import check_float32, check_kind, check_snapshot_every, resumed_law, window_of
 from ..io import write_csv
 from ..params import Contact, Material
 from ..protocol import LAB_THETA0_DEG
@@ -51,7 +52,6 @@ def cmd_prepare_open(args, st, out: str) -> int:
 
 
 def _validate(args):
-    from .dem import check_float32, check_kind, check_snapshot_every, resumed_law, window_of
 
     check_positive("rate", args.rate, "deg/s")
     ut = 0.1 if args.ut is None else args.ut

@@ -23,12 +23,9 @@ from ..dem.lammps import PAIR_STYLES, LammpsError, export, import_run, run
 from ..dem.system import check_dt_ratio
 from ..protocol import DETECT_WINDOW_S, START_THETA0_DEG, START_U_T, STOP_THETA0_DEG, STOP_U_DEM, Protocol
 from .common import check_out, enable_x64
-from .dem_flags import DEFAULTS, run_kind
+from .dem_flags import DEFAULTS, run_kind, window_of
 
 
-def window_of(args):
-    from .dem import window_of as of
-    return of(args)
 
 
 def cmd_export(args) -> int:

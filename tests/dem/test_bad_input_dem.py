@@ -377,7 +377,7 @@ def test_float32_then_float64_tables_in_one_process():
     for dtype in (jnp.float32, jnp.float64):
         chute, pos = build_chute(5, 6, 0, dtype=dtype)
         law = Law.from_si(con, mat, 0.1, 1000.0).astype(dtype)
-        protocol = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), Protocol.constant(0.0))
+        protocol = jax.tree_util.tree_map(lambda a, dt=dtype: jnp.asarray(a, dt), Protocol.constant(0.0))
         sim = new_sim(pos, jnp.zeros_like(pos), jnp.zeros(chute.n, dtype), chute, law, protocol, Units.of(mat))
         c = sim.state.contacts
         for name in ("bshear", "hshear", "r_sum", "ref_pos"):
