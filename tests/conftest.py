@@ -1,8 +1,8 @@
 """Test configuration: float64 everywhere, strict dtype promotion (as diffrax's own test suite:
 no silent int/float or weak-type mixing), and a compilation cache for the commands the tests
-start as programs ($GRANULAR_JAX_CACHE) that is new for each run (cold, as on CI's fresh machine, shared by the xdist workers, under pytest's own temporary
-directory): with the commands' default, a warm ~/.cache/granular_jax, a local run was faster
-than CI's."""
+start as programs ($GRANULAR_JAX_CACHE) that is new for each run (cold, as on CI's fresh
+machine, shared by the xdist workers, under pytest's own temporary directory): with the
+commands' default, a warm ~/.cache/granular_jax, a local run was faster than CI's."""
 
 import os
 

@@ -2,9 +2,9 @@
 runs on one device, to round-off: where each device holds what the one device held, the
 partitioned program rounds differently from the one-device program (measured with jax 0.10.2:
 1e-11 d in positions after the 600 steps of this test; a batch of 2 on two devices, one member
-each, likewise differs in rounding only: 1e-16 grew to 1e-6 over 2000 steps). A member placed on the wrong device or mixed with another would differ by the
-1e-3 that separates the 24 and 26 deg members. A minute: two
-compilations of a small batch, one in a two-device process (this file run as a script);
+each, likewise differs in rounding only: 1e-16 grew to 1e-6 over 2000 steps). A member placed
+on the wrong device or mixed with another would differ by the 1e-3 that separates the 24 and 26
+deg members. A minute: two compilations of a small batch, one in a two-device process (this file run as a script);
 ``benchmarks/bench_dem.py --devices 2`` makes the same check (``devices_check``)."""
 
 import os
