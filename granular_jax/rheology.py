@@ -13,11 +13,12 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import optimistix as optx
 
-from ._checks import check_bounds, check_finite, check_positive, check_range
+from ._checks import _traced, check_bounds, check_finite, check_positive, check_range
 from .params import Material, Rheology, _bounded
 from .protocol import THETA_LIMIT_DEG
 
@@ -221,3 +222,126 @@ def h_stop(theta_deg, rheology: Rheology = Nonlocal(), material: Material = Mate
     excess = jnp.tan(theta) - rheology.mu_s
     safe = jnp.where(excess > 0, excess, 1.0)
     return jnp.where(excess > 0, 0.5 * jnp.pi * A * material.d / jnp.sqrt(safe), jnp.inf)
+
+
+# The Pouliquen-Forterre law's ranges (lo, hi, unit, reason); zeta2 > zeta1 and zeta1 <= zeta3 <= zeta2 on top.
+PF_RANGES = dict(
+    zeta1_deg=(0.0, 80.0, "deg", "the dynamic angle of a thick flow; glass beads 21 deg"),
+    zeta2_deg=(0.0, 80.0, "deg", "the angle above which no layer stops; glass beads 30.7 deg"),
+    zeta3_deg=(0.0, 80.0, "deg", "the static angle of a thick layer; glass beads 22.2 deg"),
+    beta=(0.0, 10.0, "", "the flow rule's slope Fr = beta h / h_stop; glass beads 0.136"),
+    L_m=(0.0, 1.0, "m", "the flow rule's length, a few grain diameters; glass beads 0.65 mm"),
+    gamma=(0.0, 10.0, "", "the offset of Edwards et al. 2017's flow rule; 0 in Edwards & Gray 2015"),
+    kappa=(0.0, 1.0, "", "the exponent of the intermediate branch; 1e-3 in Edwards & Gray 2015"),
+)
+
+
+def _check_order(name, value, lo, hi, lo_name, hi_name, unit="deg"):
+    """``value`` with lo <= value <= hi checked (lo, hi: other fields, possibly traced)."""
+    msg = f"{name} must be in [{lo_name}, {hi_name}] {unit}"
+    if _traced((value, lo, hi)):
+        v = jnp.asarray(value, dtype=float)
+        return eqx.error_if(v, (v < lo) | (v > hi), msg + " (a traced value, inside jit/vmap/grad)")
+    if not float(lo) <= float(value) <= float(hi):
+        raise ValueError(f"{msg} = [{float(lo):g}, {float(hi):g}], got {float(value):g}")
+    return value
+
+
+class PouliquenForterre(eqx.Module):
+    """Pouliquen & Forterre's basal friction law with h_stop(theta), in the form of Edwards & Gray
+    (JFM 762, 2015, eqs 2.9-2.12; the offset gamma of Edwards et al., JFM 823, 2017): the friction
+    coefficient mu = |tau_b| / (rho phi g h cos theta) of a depth-averaged layer of thickness h [m]
+    moving at the Froude number Fr = |u| / sqrt(g h cos theta),
+
+        dynamic,      Fr >= beta:    mu_d(h, Fr) = tan z1 + (tan z2 - tan z1) / (beta h / (L (Fr + gamma)) + 1),
+        intermediate, 0 < Fr < beta: mu = (Fr / beta)^kappa (mu_d(h, beta) - mu_s(h)) + mu_s(h),
+        static,       Fr = 0:        |mu| <= mu_s(h) = tan z3 + (tan z2 - tan z1) / (h / L + 1).
+
+    Consequences (the closed forms the tests check): a steady uniform flow on a slope theta has
+    mu_d = tan theta, i.e. the flow rule Fr = beta h / h_stop(theta) - gamma, with
+
+        h_stop(theta) = L (tan z2 - tan theta) / (tan theta - tan z1)   (tan z1 < tan theta < tan z2),
+
+    the thinnest layer that flows steadily (it is the deposit of a drained layer, for gamma = 0 where
+    Fr = beta at h_stop); a layer at rest starts when tan theta > mu_s(h), theta_start(h) =
+    arctan mu_s(h). Below tan z1 nothing flows steadily, above tan z2 nothing stops.
+
+    zeta1_deg < zeta2_deg in (0, 80) deg, zeta3_deg in [zeta1_deg, zeta2_deg] (so mu_s(h) >= mu_d(h,
+    beta) for gamma = 0: the intermediate branch weakens from mu_s to mu_d); beta in (0, 10]; L_m
+    in (0, 1] m; gamma in [0, 10]; kappa in (0, 1]. All fields are traced leaves (vmap, grad).
+    """
+
+    zeta1_deg: float = 21.0
+    zeta2_deg: float = 30.7
+    zeta3_deg: float = 22.2
+    beta: float = 0.136
+    L_m: float = 0.65e-3
+    gamma: float = 0.0
+    kappa: float = 1e-3
+
+    def validate(self) -> PouliquenForterre:
+        """The checked law: ``ValueError`` naming a concrete bad field and its range; traced
+        fields come back with run-time checks (:mod:`granular_jax._checks`)."""
+        checked = {}
+        for k, (lo, hi, unit, why) in PF_RANGES.items():
+            floor = "nonnegative" if k == "gamma" else "positive"
+            checked[k] = check_bounds(k, getattr(self, k), None if lo == 0.0 else lo, hi, unit, why, floor=floor)
+        z1, z2 = checked["zeta1_deg"], checked["zeta2_deg"]
+        if _traced((z1, z2)):
+            z2 = eqx.error_if(jnp.asarray(z2, dtype=float), jnp.asarray(z2) <= jnp.asarray(z1),
+                              "zeta2_deg must be > zeta1_deg (a traced value, inside jit/vmap/grad)")
+        elif not float(z2) > float(z1):
+            raise ValueError(f"zeta2_deg must be > zeta1_deg = {float(z1):g} deg (h_stop(theta) needs tan z1 < "
+                             f"tan theta < tan z2), got {float(z2):g}")
+        checked["zeta2_deg"] = z2
+        checked["zeta3_deg"] = _check_order("zeta3_deg", checked["zeta3_deg"], z1, z2, "zeta1_deg", "zeta2_deg")
+        return dataclasses.replace(self, **checked)
+
+    # ------------------------------------------------------------------ the law (h and L_m in m)
+
+    @property
+    def tan1(self):
+        return jnp.tan(jnp.deg2rad(self.zeta1_deg))
+
+    @property
+    def tan2(self):
+        return jnp.tan(jnp.deg2rad(self.zeta2_deg))
+
+    @property
+    def tan3(self):
+        return jnp.tan(jnp.deg2rad(self.zeta3_deg))
+
+    def mu_static(self, h):
+        """mu_s(h) = tan z3 + (tan z2 - tan z1) / (h / L + 1); h [m]."""
+        return self.tan3 + (self.tan2 - self.tan1) / (h / self.L_m + 1.0)
+
+    def mu_dynamic(self, h, froude):
+        """mu_d(h, Fr) = tan z1 + (tan z2 - tan z1) / (beta h / (L (Fr + gamma)) + 1); h [m]."""
+        s = froude + self.gamma
+        return self.tan1 + (self.tan2 - self.tan1) * self.L_m * s / (self.beta * h + self.L_m * s)
+
+    def mu(self, h, froude):
+        """The friction coefficient of a moving layer (Fr > 0; at Fr = 0 the static bound mu_s(h))."""
+        fr = jnp.abs(froude)
+        ms, mdb = self.mu_static(h), self.mu_dynamic(h, self.beta)
+        w = jnp.clip(fr / self.beta, 0.0, 1.0)
+        inter = ms + jnp.where(w > 0, jnp.where(w > 0, w, 1.0) ** self.kappa, 0.0) * (mdb - ms)
+        return jnp.where(fr >= self.beta, self.mu_dynamic(h, fr), inter)
+
+    def h_stop(self, theta):
+        """h_stop(theta) [m] = L (tan z2 - tan theta) / (tan theta - tan z1) on a slope theta [rad]
+        (inf at or below zeta1, 0 at or above zeta2)."""
+        t = jnp.tan(theta)
+        below, above = t <= self.tan1, t >= self.tan2
+        safe = jnp.where(below | above, 0.5 * (self.tan1 + self.tan2), t)
+        h = self.L_m * (self.tan2 - safe) / (safe - self.tan1)
+        return jnp.where(below, jnp.inf, jnp.where(above, 0.0, h))
+
+    def froude_steady(self, h, theta):
+        """Fr of the steady uniform flow of thickness h [m] on theta [rad] on the dynamic branch:
+        Fr = beta h / h_stop(theta) - gamma (valid where it is >= beta)."""
+        return self.beta * h / self.h_stop(theta) - self.gamma
+
+    def theta_start(self, h):
+        """The angle [rad] above which a layer of thickness h [m] at rest starts: arctan mu_s(h)."""
+        return jnp.arctan(self.mu_static(h))

@@ -23,11 +23,19 @@ import numpy as np
 import optimistix as optx
 from tqdm.auto import tqdm
 
-from .._checks import _traced, check_choice, check_positive, check_range
+from .._checks import _traced, check_choice, check_nonnegative, check_positive, check_range
 from ..params import Material, Rheology
 from ..protocol import LAB_THETA0_DEG, THETA_LIMIT_DEG, Protocol
-from ..rheology import theta_start_qs
-from .saint_venant import OUTLETS, SURFACE_FACTOR, OpenChuteArgs, OpenChuteEuler, velocity, vector_field
+from ..rheology import PouliquenForterre, theta_start_qs
+from .saint_venant import (
+    OUTLETS,
+    SURFACE_FACTOR,
+    OpenChuteArgs,
+    OpenChuteEuler,
+    PFCell,
+    vector_field,
+    velocity,
+)
 
 DRAINED_FRACTION = 0.25
 """A ramp gives up (not detected) once the window's mean h has fallen below this fraction of
@@ -99,7 +107,11 @@ class ErosionResult(eqx.Module):
     ``ChuteOptions.t_hold_max_s``); detected, stopped: bool; mass_in_over_d2: the initial mass
     h_start L / d^2; mass_out_over_d2: the outlet flux integrated over the run (its own state
     variable); mass_left_over_d2: what is on the chute at the end (all per unit width, in d^2);
-    num_steps; exhausted: a phase ran out of steps."""
+    num_steps; exhausted: a phase ran out of steps. The lab's reading: theta_start_deg is the angle
+    the ramp was held at, theta_threshold_deg the angle at which the camera crossed u_t (the same
+    with no reaction time), t_hold_s when the tilt stopped, u_t_measured_m_s the camera's surface
+    velocity then (u_t with no reaction time); h_initial_over_d the window's mean h when the ramp
+    began (h_start, or the previous deposit in :func:`erosion_repeat`)."""
 
     theta_start_deg: jax.Array
     t_start_s: jax.Array
@@ -112,7 +124,10 @@ class ErosionResult(eqx.Module):
     mass_left_over_d2: jax.Array
     num_steps: jax.Array
     exhausted: jax.Array
-
+    theta_threshold_deg: jax.Array
+    t_hold_s: jax.Array
+    u_t_measured_m_s: jax.Array
+    h_initial_over_d: jax.Array
 
 
 def chute_protocol(rate_deg_s=1.0, u_t=0.1, theta0_deg=LAB_THETA0_DEG) -> Protocol:
@@ -120,30 +135,54 @@ def chute_protocol(rate_deg_s=1.0, u_t=0.1, theta0_deg=LAB_THETA0_DEG) -> Protoc
     return Protocol.start(rate_deg_s, u_t, theta0_deg, hold=True)
 
 
-def open_chute_args(h_start, protocol: Protocol, rheology: Rheology, material: Material,
+def _is_pf(rheology) -> bool:
+    return isinstance(rheology, PouliquenForterre)
+
+
+def _pf_cell(law: PouliquenForterre, material: Material) -> PFCell:
+    """The law in solver units (L in d)."""
+    f = lambda x: jnp.asarray(x, dtype=float)  # noqa: E731
+    return PFCell(tan1=f(law.tan1), tan2=f(law.tan2), tan3=f(law.tan3), beta=f(law.beta),
+                  L=f(law.L_m / material.d), gamma=f(law.gamma), kappa=f(law.kappa))
+
+
+def open_chute_args(h_start, protocol: Protocol, rheology: Rheology | PouliquenForterre, material: Material,
                     geometry: ChuteGeometry) -> OpenChuteArgs:
-    """Dimensionless, checked :class:`OpenChuteArgs` from SI inputs (h_start [m]). Needs float64
-    (``jax_enable_x64``; the CLI sets it): in float32 the runs end "not detected" (measured)."""
+    """Dimensionless, checked :class:`OpenChuteArgs` from SI inputs (h_start [m]); ``rheology``
+    a mu(I) :class:`Rheology` or a :class:`~granular_jax.rheology.PouliquenForterre` law. Needs
+    float64 (``jax_enable_x64``; the CLI sets it): in float32 the runs end "not detected" (measured)."""
     if not jax.config.jax_enable_x64:
         raise RuntimeError("the open chute needs float64: call jax.config.update('jax_enable_x64', True) "
                            "before using it (in float32 its runs end 'not detected')")
     h_start = check_positive("h_start", h_start, "m")
-    if not _traced(rheology):  # concrete: the documented ranges (params.RANGES) before any solve
-        Rheology(rheology.mu_s, rheology.beta).validate()
-    mu_s = check_positive("mu_s", rheology.mu_s)
-    beta = check_positive("beta", rheology.beta)
     material = material.validate()
+    pf = None
+    if _is_pf(rheology):
+        pf = _pf_cell(rheology.validate(), material)
+        mu_s = beta = jnp.nan  # unused: the law is pf
+    else:
+        if not _traced(rheology):  # concrete: the documented ranges (params.RANGES) before any solve
+            Rheology(rheology.mu_s, rheology.beta).validate()
+        mu_s = check_positive("mu_s", rheology.mu_s)
+        beta = check_positive("beta", rheology.beta)
     p = protocol.in_time_unit(material.time_scale)
     p = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype=float), p)
     return OpenChuteArgs(H0=jnp.asarray(h_start / material.d, dtype=float),
                          dx=jnp.asarray(geometry.length_m / geometry.n_cells / material.d, dtype=float),
                          mu_s=jnp.asarray(mu_s, dtype=float), beta=jnp.asarray(beta, dtype=float),
                          phi=jnp.asarray(material.phi, dtype=float), protocol=p,
-                         t_detect=jnp.asarray(jnp.inf, dtype=float))
+                         t_detect=jnp.asarray(jnp.inf, dtype=float), pf=pf)
 
 
-def _dtmax(args: OpenChuteArgs, options: ChuteOptions):
-    return options.cfl * args.dx / (2.5 * jnp.sqrt(args.H0) + 2.0)
+def _check_u_stop(u_stop, rheology):
+    """u_stop > 0 for mu(I) (its drainage never comes to rest), >= 0 for Pouliquen-Forterre."""
+    if _is_pf(rheology):
+        return check_nonnegative("u_stop", u_stop, "m/s")
+    return check_positive("u_stop", u_stop, "m/s (0 only with the Pouliquen-Forterre law: mu(I) never comes to rest)")
+
+
+def _dtmax(h_max, args: OpenChuteArgs, options: ChuteOptions):
+    return options.cfl * args.dx / (2.5 * jnp.sqrt(h_max) + 2.0)
 
 
 def _camera(y, weights):
@@ -159,7 +198,7 @@ def _solve(args, y0, t0, t1, geometry, options, saveat, cond_fn=None):
     # which plain Bisection rejects: expanding the interval finds that root (t_end) instead.
     finder = optx.Bisection(rtol=1e-12, atol=1e-12, expand_if_necessary=True)
     event = None if cond_fn is None else dfx.Event(cond_fn, root_finder=finder, direction=True)
-    dtmax = _dtmax(args, options)
+    dtmax = _dtmax(jnp.max(y0[0]), args, options)
     return dfx.diffeqsolve(
         dfx.ODETerm(vector_field(geometry.outlet)), OpenChuteEuler(outlet=geometry.outlet), t0=t0, t1=t1,
         dt0=0.5 * dtmax, y0=y0, args=args, saveat=saveat,
@@ -172,10 +211,18 @@ def _initial(args: OpenChuteArgs, n: int):
     return jnp.full((n,), 1.0) * args.H0, jnp.zeros((n,)), jnp.zeros((1,))
 
 
+REST_FLOOR_M_S = 1e-12
+"""With u_stop = 0 (Pouliquen-Forterre) the hold ends when the window's u_s falls below this
+[m/s]: the exact friction step leaves cells at rest at exactly 0, so this is rest itself."""
+
+
 def _stop_condition(protocol: Protocol, u_stop, weights, u_scale):
-    """Event function of the hold: u_stop - u_s(window) (the stop crossing of ``Protocol``)."""
+    """Event function of the hold: u_stop - u_s(window) (the stop crossing of ``Protocol``);
+    u_stop = 0 stands for :data:`REST_FLOOR_M_S` (an event needs a sign change)."""
+    u_stop = jnp.asarray(u_stop, dtype=float)
+    u_stop = jnp.where(u_stop > 0, u_stop, REST_FLOOR_M_S)
     stop_p = eqx.tree_at(lambda p: (p.u_threshold, p.is_stop), protocol,
-                         (jnp.asarray(u_stop, dtype=float), jnp.ones_like(jnp.asarray(protocol.is_stop, dtype=float))))
+                         (u_stop, jnp.ones_like(jnp.asarray(protocol.is_stop, dtype=float))))
 
     def stopped(t, y, args, **kwargs):
         return stop_p.crossing(_camera(y, weights)[0] * u_scale)
@@ -185,7 +232,8 @@ def _stop_condition(protocol: Protocol, u_stop, weights, u_scale):
 
 def _ramp_condition(weights, u_scale):
     """Event function of the ramp: the larger of the detection crossing (relative to u_t) and
-    the drained crossing (relative to h_start); returns (cond_fn, is_detection(y))."""
+    the drained crossing (relative to the window's initial h, ``args.H0``); returns (cond_fn,
+    is_detection(y))."""
 
     def parts(y, args):
         u_cam, h_cam = _camera(y, weights)
@@ -205,27 +253,48 @@ def _last(sol):
     return jax.tree_util.tree_map(lambda a: a[-1], sol.ys)
 
 
-def _saveat(ts, n):
-    """The end of the solve (the event), and with n > 0 also the times ts (a separate SubSaveAt:
-    the final state is then ``sol.ys[1]``, the samples ``sol.ys[0]``)."""
-    if not n:
+def _saveat(ts, n, t_react=None):
+    """The end of the solve (the event, always the last SubSaveAt), with n > 0 also the times ts,
+    and with ``t_react`` also that one time (first): subs (react?, ts?, t1)."""
+    subs = ([] if t_react is None else [dfx.SubSaveAt(ts=jnp.reshape(t_react, (1,)))]) + \
+        ([dfx.SubSaveAt(ts=ts)] if n else []) + [dfx.SubSaveAt(t1=True)]
+    if len(subs) == 1:
         return dfx.SaveAt(t1=True)
-    return dfx.SaveAt(subs=(dfx.SubSaveAt(ts=ts), dfx.SubSaveAt(t1=True)))
+    return dfx.SaveAt(subs=tuple(subs))
 
 
 def _final(sol):
     """(t, y) at the end of a solve saved by :func:`_saveat`."""
     if isinstance(sol.ts, tuple):
-        return sol.ts[1][-1], jax.tree_util.tree_map(lambda a: a[-1], sol.ys[1])
+        return sol.ts[-1][-1], jax.tree_util.tree_map(lambda a: a[-1], sol.ys[-1])
     return sol.ts[-1], _last(sol)
 
 
-def _run(h_start, protocol, u_stop, rheology, material, geometry, options, n_ramp=0, n_hold=0, ramp_step_deg=0.1):
+class _Run(eqx.Module):
+    """The pieces of one run that :func:`_result` and :func:`erosion_history` read."""
+
+    args: OpenChuteArgs
+    weights: jax.Array
+    s1: dfx.Solution
+    s2: dfx.Solution
+    detected: jax.Array
+    stopped: jax.Array
+    t_react: jax.Array
+    y0: tuple
+
+
+def _run(h_start, protocol, u_stop, rheology, material, geometry, options, n_ramp=0, n_hold=0, ramp_step_deg=0.1,
+         reaction_s=0.0, y0=None) -> _Run:
     """Both phases, with the events; with n_ramp / n_hold > 0 also saved on the way (samples after
     an event are inf): the ramp every ramp_step_deg of tilt from t = 0, the hold at times
-    t_start + geomspace(0.01 s, t_hold_max_s)."""
+    t_start + geomspace(0.01 s, t_hold_max_s). The tilt goes on for ``reaction_s`` [s] after the
+    detection, then the angle is held. ``y0``: the initial state (h, q, out) in solver units
+    (None: the uniform layer h_start at rest; else h_start is the window's mean h of y0)."""
     args = open_chute_args(h_start, protocol, rheology, material, geometry)
-    u_stop = check_positive("u_stop", u_stop, "m/s")
+    u_stop = _check_u_stop(u_stop, rheology)
+    reaction_s = check_nonnegative("reaction_s", reaction_s, "s")
+    if y0 is None:
+        y0 = _initial(args, geometry.n_cells)
     weights = jnp.asarray(geometry.camera_weights())
     u_scale = material.velocity_scale
     ramp_cond, is_detection = _ramp_condition(weights, u_scale)
@@ -233,58 +302,73 @@ def _run(h_start, protocol, u_stop, rheology, material, geometry, options, n_ram
     t_hold = options.t_hold_max_s / material.time_scale
     ts1 = jnp.arange(n_ramp, dtype=float) * (jnp.deg2rad(ramp_step_deg) / jnp.abs(args.protocol.theta_dot))
     save1 = _saveat(jnp.minimum(ts1, t_limit), n_ramp)
-    s1 = _solve(args, _initial(args, geometry.n_cells), jnp.zeros_like(args.H0), t_limit, geometry, options,
-                save1, ramp_cond)
+    s1 = _solve(args, y0, jnp.zeros_like(args.H0), t_limit, geometry, options, save1, ramp_cond)
     t_det, y_det = _final(s1)
     detected = (s1.result == dfx.RESULTS.event_occurred) & is_detection(y_det, args)
-    args2 = eqx.tree_at(lambda a: a.t_detect, args, t_det)
-    t_end = t_det + jnp.where(detected, t_hold, 1e-9 * t_hold)  # no hold without a detection
+    t_react = t_det + jnp.asarray(reaction_s, dtype=float) / material.time_scale
+    args2 = eqx.tree_at(lambda a: a.t_detect, args, t_react)
+    t_end = jnp.where(detected, t_react + t_hold, t_det + 1e-9 * t_hold)  # no hold without a detection
     ts2 = jnp.minimum(t_det + jnp.geomspace(0.01, options.t_hold_max_s, max(n_hold, 1)) / material.time_scale, t_end)
-    save2 = _saveat(ts2, n_hold)
+    save2 = _saveat(ts2, n_hold, jnp.minimum(t_react, t_end))
     s2 = _solve(args2, y_det, t_det, t_end, geometry, options, save2,
                 _stop_condition(protocol, u_stop, weights, u_scale))
     stopped = detected & (s2.result == dfx.RESULTS.event_occurred)
-    return args, weights, s1, s2, detected, stopped
+    return _Run(args, weights, s1, s2, detected, stopped, t_react, y0)
 
 
 def erosion_run(
     h_start,
     protocol: Protocol,
     u_stop,
-    rheology: Rheology = Rheology(),
+    rheology: Rheology | PouliquenForterre = Rheology(),
     material: Material = Material(),
     geometry: ChuteGeometry = ChuteGeometry(),
     options: ChuteOptions = ChuteOptions(),
+    reaction_s=0.0,
 ) -> ErosionResult:
     """One run of the laboratory protocol (module docstring): theta_start, h_stop, t_start, t_stop.
 
     h_start [m]: the layer filled at protocol.theta0; protocol: :func:`chute_protocol` (a ramp
-    that holds); u_stop [m/s] > 0. Pure: vmap over h_start, the protocol's leaves, u_stop and
-    the rheology; differentiable (reverse mode) through both detection events: d theta_start and
-    d t_stop match finite differences (0.2 %, 0.8 %, tests); d h_stop does not (12 %: it is a
-    near cancellation of the state's sensitivity and dh/dt times dt_stop, which amplifies the
-    reverse-mode error of the former).
+    that holds); u_stop [m/s]: > 0 for mu(I), >= 0 for a :class:`PouliquenForterre` law (0: the
+    window at rest); reaction_s [s] >= 0: the tilt goes on that long after the detection. Pure:
+    vmap over h_start, the protocol's leaves, u_stop and the rheology; differentiable (reverse mode)
+    through both detection events: d theta_start and d t_stop match finite differences (0.2 %,
+    0.8 %, mu(I) tests); d h_stop does not for mu(I) (12 %: it is a near cancellation of the
+    state's sensitivity and dh/dt times dt_stop, which amplifies the reverse-mode error of the former).
     """
-    return _result(*_run(h_start, protocol, u_stop, rheology, material, geometry, options), geometry, material)
+    return _result(_run(h_start, protocol, u_stop, rheology, material, geometry, options, reaction_s=reaction_s),
+                   geometry, material)
 
 
-def _result(args, weights, s1, s2, detected, stopped, geometry, material) -> ErosionResult:
+def _result(run: _Run, geometry, material) -> ErosionResult:
+    args, weights, s1, s2 = run.args, run.weights, run.s1, run.s2
+    detected, stopped = run.detected, run.stopped
     t_det = _final(s1)[0]
     t_end, y_end = _final(s2)
     _, h_cam = _camera(y_end, weights)
     ts = material.time_scale
+    # the state when the tilt stops (inf if the run ended before: a diffrax sample past the event)
+    y_react = jax.tree_util.tree_map(lambda a: a[0], s2.ys[0])
+    h_r, q_r = (jnp.where(jnp.isfinite(a), a, 0.0) for a in y_react[:2])
+    u_meas = _camera((h_r, q_r), weights)[0] * material.velocity_scale
+    reached = detected & jnp.all(jnp.isfinite(y_react[0])) & (run.t_react <= t_end)
+    t_tilt = jnp.minimum(run.t_react, t_end)
     return ErosionResult(
-        theta_start_deg=jnp.where(detected, jnp.rad2deg(args.protocol.theta(t_det)), jnp.nan),
+        theta_start_deg=jnp.where(detected, jnp.rad2deg(args.protocol.theta(t_tilt)), jnp.nan),
         t_start_s=jnp.where(detected, t_det * ts, jnp.nan),
         h_stop_over_d=jnp.where(stopped, h_cam, jnp.nan),
         t_stop_s=jnp.where(stopped, t_end * ts, jnp.nan),
         detected=detected,
         stopped=stopped,
-        mass_in_over_d2=args.H0 * geometry.n_cells * args.dx,
-        mass_out_over_d2=y_end[2][0],
+        mass_in_over_d2=jnp.sum(run.y0[0]) * args.dx,
+        mass_out_over_d2=y_end[2][0] - run.y0[2][0],
         mass_left_over_d2=jnp.sum(y_end[0]) * args.dx,
         num_steps=s1.stats["num_accepted_steps"] + s2.stats["num_accepted_steps"],
         exhausted=(s1.result == dfx.RESULTS.max_steps_reached) | (s2.result == dfx.RESULTS.max_steps_reached),
+        theta_threshold_deg=jnp.where(detected, jnp.rad2deg(args.protocol.theta(t_det)), jnp.nan),
+        t_hold_s=jnp.where(detected, t_tilt * ts, jnp.nan),
+        u_t_measured_m_s=jnp.where(reached, u_meas, jnp.nan),
+        h_initial_over_d=_camera(run.y0, weights)[1],
     )
 
 
@@ -292,13 +376,15 @@ def erosion_history(
     h_start,
     protocol: Protocol,
     u_stop,
-    rheology: Rheology = Rheology(),
+    rheology: Rheology | PouliquenForterre = Rheology(),
     material: Material = Material(),
     geometry: ChuteGeometry = ChuteGeometry(),
     options: ChuteOptions = ChuteOptions(),
     n_ramp: int = 100,
     n_hold: int = 100,
     ramp_step_deg: float = 0.1,
+    reaction_s=0.0,
+    y0=None,
 ):
     """h(x, t) and u_s(x, t) of one run (paper Fig. 5c), saved during the run itself: the ramp every
     ``ramp_step_deg`` (0.1 deg) of tilt from the start (n_ramp samples), the hold at n_hold times
@@ -307,12 +393,17 @@ def erosion_history(
 
     Returns (ErosionResult, dict): ``t_s`` (n_ramp + n_hold,), ``theta_deg`` (same),
     ``h_over_d`` and ``u_s_m_s`` (n_ramp + n_hold, N), ``u_camera_m_s``, ``h_camera_over_d``
-    (n_ramp + n_hold,). Pure and vmappable as :func:`erosion_run`.
+    (n_ramp + n_hold,). Pure and vmappable as :func:`erosion_run`; ``y0`` as :func:`_run`.
     """
-    run = _run(h_start, protocol, u_stop, rheology, material, geometry, options, n_ramp, n_hold, ramp_step_deg)
-    res = _result(*run, geometry, material)
-    args, weights, s1, s2, detected, _ = run
-    (t1, y1), (t2, y2) = (s1.ts[0], s1.ys[0]), (s2.ts[0], s2.ys[0])
+    run = _run(h_start, protocol, u_stop, rheology, material, geometry, options, n_ramp, n_hold, ramp_step_deg,
+               reaction_s, y0)
+    res = _result(run, geometry, material)
+    return res, _history(run, material)
+
+
+def _history(run: _Run, material):
+    args, weights, s1, s2, detected = run.args, run.weights, run.s1, run.s2, run.detected
+    (t1, y1), (t2, y2) = (s1.ts[0], s1.ys[0]), (s2.ts[1], s2.ys[1])
     t_stop = _final(s2)[0]
     ok = jnp.concatenate([jnp.isfinite(t1) & (t1 <= _final(s1)[0]), jnp.isfinite(t2) & detected & (t2 < t_stop)])
     t = jnp.where(ok, jnp.concatenate([t1, t2]), jnp.nan)
@@ -320,10 +411,10 @@ def erosion_history(
     q = jnp.where(ok[:, None], jnp.concatenate([y1[1], y2[1]]), jnp.nan)
     u_s = SURFACE_FACTOR * velocity(jnp.where(ok[:, None], h, 1.0), jnp.where(ok[:, None], q, 0.0))
     u_s = jnp.where(ok[:, None], u_s * material.velocity_scale, jnp.nan)
-    t_detect = jnp.where(detected, _final(s1)[0], jnp.inf)
-    return res, dict(
+    t_tilt = jnp.where(detected, run.t_react, jnp.inf)
+    return dict(
         t_s=t * material.time_scale,
-        theta_deg=jnp.rad2deg(args.protocol.theta(t, t_detect)),
+        theta_deg=jnp.rad2deg(args.protocol.theta(t, t_tilt)),
         h_over_d=h,
         u_s_m_s=u_s,
         u_camera_m_s=u_s @ weights,
@@ -331,12 +422,62 @@ def erosion_history(
     )
 
 
+def erosion_repeat(
+    h_start,
+    protocol: Protocol,
+    u_stop,
+    n_runs: int,
+    rheology: Rheology | PouliquenForterre = Rheology(),
+    material: Material = Material(),
+    geometry: ChuteGeometry = ChuteGeometry(),
+    options: ChuteOptions = ChuteOptions(),
+    reaction_s=0.0,
+    n_ramp: int = 0,
+    n_hold: int = 0,
+    ramp_step_deg: float = 0.1,
+):
+    """The paper's repeated protocol: run 0 is :func:`erosion_run` from the filled layer; run k > 0
+    starts from the state run k - 1 ended in (its deposit, where the camera saw u_stop) and ramps
+    again at the same rate from the angle run k - 1 held, until the camera sees u_t again, tilts on
+    for ``reaction_s``, holds, and stops. One ``lax.scan`` over the n_runs (static) runs.
+
+    Returns an :class:`ErosionResult` whose leaves have a leading axis (n_runs,): theta_start_deg
+    (the held angle) and h_stop_over_d of each run, h_initial_over_d (the window's mean h when the
+    run's ramp began: h_start, then the previous deposit), u_t_measured_m_s. A run after one that
+    was not detected or did not stop is reported not detected (NaN). With n_ramp / n_hold > 0
+    also the history dict of :func:`erosion_history` per run (leading axis n_runs), as (result, dict).
+    """
+    if int(n_runs) < 1:
+        raise ValueError(f"repeat must be >= 1 (the number of runs), got {n_runs}")
+    d = material.d
+    first = _initial(open_chute_args(h_start, protocol, rheology, material, geometry), geometry.n_cells)
+
+    def body(carry, _):
+        y0, theta0, ok = carry
+        p = eqx.tree_at(lambda q: q.theta0, protocol, theta0)
+        h0 = _camera(y0, jnp.asarray(geometry.camera_weights()))[1] * d
+        run = _run(h0, p, u_stop, rheology, material, geometry, options, n_ramp, n_hold, ramp_step_deg, reaction_s,
+                   y0)
+        res = _result(run, geometry, material)
+        res = jax.tree_util.tree_map(lambda a: jnp.where(ok, a, jnp.nan) if jnp.issubdtype(a.dtype, jnp.floating)
+                                     else jnp.where(ok, a, jnp.zeros_like(a)), res)
+        y_end = _final(run.s2)[1]
+        theta_next = jnp.deg2rad(jnp.where(res.detected, res.theta_start_deg, 0.0))
+        ok_next = ok & res.detected & res.stopped
+        out = (res, _history(run, material)) if (n_ramp or n_hold) else res
+        return (y_end, jnp.where(ok_next, theta_next, theta0), ok_next), out
+
+    theta0 = jnp.asarray(protocol.theta0, dtype=float)
+    _, out = jax.lax.scan(body, (first, theta0, jnp.asarray(True)), None, length=int(n_runs))
+    return out
+
+
 def drainage(
     h_start,
     theta_deg,
     u_stop,
     ts,
-    rheology: Rheology = Rheology(),
+    rheology: Rheology | PouliquenForterre = Rheology(),
     material: Material = Material(),
     geometry: ChuteGeometry = ChuteGeometry(),
     options: ChuteOptions = ChuteOptions(),
@@ -344,11 +485,12 @@ def drainage(
     """The hold alone: a uniform layer h_start [m] released from rest at a fixed theta_deg at
     t = 0, until u_s over the window falls below u_stop [m/s] (after rising above it), and a
     second solve saved at ts [s] (sorted, > 0). Returns dict h_stop_over_d, t_stop_s, stopped,
-    mass_in/out/left_over_d2 (at t_stop), h_over_d (len(ts), N), u_s_m_s (len(ts), N)."""
+    mass_in/out/left_over_d2 (at t_stop), h_end_over_d (N,: the layer at t_stop, or at the hold
+    limit), h_over_d (len(ts), N), u_s_m_s (len(ts), N). ``rheology``: as :func:`erosion_run`."""
     theta_deg = check_range("theta", theta_deg, -90.0, 90.0, "deg")
     protocol = Protocol.constant(theta_deg)
     args = open_chute_args(h_start, protocol, rheology, material, geometry)
-    u_stop = check_positive("u_stop", u_stop, "m/s")
+    u_stop = _check_u_stop(u_stop, rheology)
     weights = jnp.asarray(geometry.camera_weights())
     t = jnp.asarray(ts, dtype=float) / material.time_scale
     t1 = options.t_hold_max_s / material.time_scale
@@ -358,7 +500,7 @@ def drainage(
     stopped = sol.result == dfx.RESULTS.event_occurred
     h, q, out = _last(sol)
     saved = _solve(args, y0, t0, t[-1], geometry, options, dfx.SaveAt(ts=t))
-    return dict(h_stop_over_d=jnp.where(stopped, h @ weights, jnp.nan),
+    return dict(h_stop_over_d=jnp.where(stopped, h @ weights, jnp.nan), h_end_over_d=h,
                 t_stop_s=jnp.where(stopped, sol.ts[-1] * material.time_scale, jnp.nan), stopped=stopped,
                 mass_out_over_d2=out[0], mass_left_over_d2=jnp.sum(h) * args.dx,
                 mass_in_over_d2=args.H0 * geometry.n_cells * args.dx, h_over_d=saved.ys[0],
@@ -404,24 +546,43 @@ def h_stop_kinematic(theta, u_stop, rheology: Rheology = Rheology(), material: M
     return jnp.where((g(hi) >= 0) & (h < hi), 0.5 * (lo + up), jnp.nan)
 
 
-def quasi_static(h_start, u_t, u_stop, rheology: Rheology = Rheology(), material: Material = Material()):
+def quasi_static(h_start, u_t, u_stop, rheology: Rheology | PouliquenForterre = Rheology(),
+                 material: Material = Material()):
     """The protocol without inertia, far from both ends: theta_start = eq 7 at h_start and u_t
-    (any rate), then the kinematic-wave deposit :func:`h_stop_kinematic` at that angle.
+    (any rate), then the kinematic-wave deposit :func:`h_stop_kinematic` at that angle. With a
+    :class:`PouliquenForterre` law: theta_start = arctan mu_s(h_start) (any u_t: the layer starts
+    there and, friction weakening, reaches any u_t at once) and h_stop(theta_start) (any u_stop).
     Returns (theta_start [rad], h_stop [m])."""
+    if _is_pf(rheology):
+        law = rheology.validate()
+        theta = law.theta_start(h_start)
+        return theta, law.h_stop(theta)
     theta = theta_start_qs(h_start, u_t, rheology, material)
     return theta, h_stop_kinematic(theta, u_stop, rheology, material)
 
 
-@jax.jit(static_argnames=("geometry", "options", "n_ramp", "n_hold"))
-def _history_batch(cols, theta0_deg, rheology, material, geometry, options, n_ramp, n_hold):
-    """:func:`erosion_history` vmapped over rows (h_start / d, rate, u_t, u_stop); compiled once
-    per (geometry, options, sizes, chunk)."""
+@jax.jit(static_argnames=("geometry", "options", "n_ramp", "n_hold", "n_repeat"))
+def _history_batch(cols, theta0_deg, rheology, material, geometry, options, n_ramp, n_hold, n_repeat):
+    """:func:`erosion_repeat` with histories, vmapped over rows (h_start / d, rate, u_t, u_stop,
+    reaction_s); compiled once per (geometry, options, sizes, chunk)."""
 
     def one(row):
         p = Protocol.start(row[1], row[2], theta0_deg, hold=True)
-        return erosion_history(row[0] * material.d, p, row[3], rheology, material, geometry, options, n_ramp, n_hold)
+        return erosion_repeat(row[0] * material.d, p, row[3], n_repeat, rheology, material, geometry, options,
+                              row[4], n_ramp, n_hold)
 
     return jax.vmap(one)(cols)
+
+
+def law_columns(rheology: Rheology | PouliquenForterre, n: int) -> dict:
+    """The friction law's columns of erosion.csv (:data:`granular_jax.tables.EROSION`), n rows."""
+    full = lambda v: np.full(n, float(v))  # noqa: E731
+    if _is_pf(rheology):
+        return dict(friction=np.full(n, "pouliquen", dtype=object), mu_s=full(np.nan), beta=full(np.nan),
+                    zeta1_deg=full(rheology.zeta1_deg), zeta2_deg=full(rheology.zeta2_deg),
+                    zeta3_deg=full(rheology.zeta3_deg), beta_pf=full(rheology.beta), L_m=full(rheology.L_m),
+                    gamma=full(rheology.gamma), kappa=full(rheology.kappa))
+    return dict(friction=np.full(n, "local", dtype=object), mu_s=full(rheology.mu_s), beta=full(rheology.beta))
 
 
 def erosion_sweep(
@@ -429,7 +590,7 @@ def erosion_sweep(
     rate_deg_s,
     u_t,
     u_stop=(0.005,),
-    rheology: Rheology = Rheology(),
+    rheology: Rheology | PouliquenForterre = Rheology(),
     material: Material = Material(),
     geometry: ChuteGeometry = ChuteGeometry(),
     options: ChuteOptions = ChuteOptions(),
@@ -438,22 +599,30 @@ def erosion_sweep(
     n_hold: int = 100,
     chunk: int = 4,
     progress: bool | None = None,
+    reaction_s: float = 0.0,
+    n_repeat: int = 1,
 ):
-    """Every combination of h_start/d x rate [deg/s] x u_t [m/s] x u_stop [m/s] (one rheology), as
-    one compiled, vmapped :func:`erosion_history` fed in chunks of ``chunk`` runs (one compile; a
-    tqdm bar with the total when ``progress`` is not False).
+    """Every combination of h_start/d x rate [deg/s] x u_t [m/s] x u_stop [m/s] (one rheology: mu(I)
+    or Pouliquen-Forterre), each a sequence of ``n_repeat`` runs (:func:`erosion_repeat`, the tilt
+    going on ``reaction_s`` [s] after each detection), as one compiled, vmapped call fed in chunks
+    of ``chunk`` sequences (one compile; a tqdm bar with the total when ``progress`` is not False).
 
-    Returns (rows, hist): rows is a dict of numpy columns, one entry per run (the
-    :data:`granular_jax.tables.EROSION` columns plus ``detected``, ``stopped``, ``num_steps``,
-    mass columns and the quasi-static ``theta_start_qs_deg``, ``h_stop_qs_over_d``); hist the
-    saved h(x, t), u_s(x, t) of each run (leading axis: run) and ``x_m`` (N,).
+    Returns (rows, hist): rows is a dict of numpy columns, one entry per run (sequence-major: the
+    n_repeat runs of a sequence follow each other; the :data:`granular_jax.tables.EROSION` columns
+    plus ``detected``, ``stopped``, ``num_steps``, mass columns and the quasi-static
+    ``theta_start_qs_deg``, ``h_stop_qs_over_d``); hist the saved h(x, t), u_s(x, t) of each run
+    (leading axis: run) and ``x_m`` (N,).
     """
     grid = list(itertools.product(h_start_over_d, rate_deg_s, u_t, u_stop))
-    for name, k, unit in (("h_start", 0, "grain diameters"), ("rate", 1, "deg/s"), ("u_t", 2, "m/s"),
-                          ("u_stop", 3, "m/s")):
+    for name, k, unit in (("h_start", 0, "grain diameters"), ("rate", 1, "deg/s"), ("u_t", 2, "m/s")):
         check_positive(name, [g[k] for g in grid], unit)
+    _check_u_stop([g[3] for g in grid], rheology)
+    check_nonnegative("reaction_s", reaction_s, "s")
+    n_repeat = int(n_repeat)
+    if n_repeat < 1:
+        raise ValueError(f"repeat must be >= 1 (the number of runs), got {n_repeat}")
     rheology, material = rheology.validate(), material.validate()
-    cols = np.array(grid, dtype=float)
+    cols = np.array([(*g, float(reaction_s)) for g in grid], dtype=float)
     n = len(cols)
     chunk = max(1, min(chunk, n))
     pad = (-n) % chunk
@@ -465,29 +634,39 @@ def erosion_sweep(
     theta0 = jnp.asarray(theta0_deg, dtype=float)
     for i in range(0, len(cols), chunk):
         outs.append(jax.device_get(_history_batch(jnp.asarray(cols[i:i + chunk]), theta0, rheology, material,
-                                                  geometry, options, n_ramp, n_hold)))
+                                                  geometry, options, n_ramp, n_hold, n_repeat)))
         bar.update(min(chunk, n - i))
     bar.close()
-    res = jax.tree_util.tree_map(lambda *a: np.concatenate(a)[:n], *[o[0] for o in outs])
-    hist = {k: np.concatenate([o[1][k] for o in outs])[:n] for k in outs[0][1]}
+
+    def flat(a):  # (sequence, repeat, ...) -> (run, ...)
+        a = np.concatenate(a)[:n]
+        return a.reshape((n * n_repeat,) + a.shape[2:])
+
+    res = jax.tree_util.tree_map(lambda *a: flat(a), *[o[0] for o in outs])
+    hist = {k: flat([o[1][k] for o in outs]) for k in outs[0][1]}
     hist["x_m"] = geometry.centres_m()
-    cols = cols[:n]
+    cols = np.repeat(cols[:n], n_repeat, axis=0)
+    m = len(cols)
     th_qs, h_qs = jax.vmap(lambda h, ut, us: quasi_static(h * d, ut, us, rheology, material))(
         jnp.asarray(cols[:, 0]), jnp.asarray(cols[:, 2]), jnp.asarray(cols[:, 3]))
+    h_init = np.asarray(res.h_initial_over_d)
     rows = dict(
         h_start_over_d=cols[:, 0], rate_deg_s=cols[:, 1], u_t_m_s=cols[:, 2], u_stop_m_s=cols[:, 3],
-        length_m=np.full(n, geometry.length_m), camera_m=np.full(n, geometry.camera_m),
-        window_m=np.full(n, geometry.window_m),
+        length_m=np.full(m, geometry.length_m), camera_m=np.full(m, geometry.camera_m),
+        window_m=np.full(m, geometry.window_m),
         theta_start_deg=np.asarray(res.theta_start_deg), h_stop_over_d=np.asarray(res.h_stop_over_d),
-        delta_h_over_d=cols[:, 0] - np.asarray(res.h_stop_over_d),
+        delta_h_over_d=h_init - np.asarray(res.h_stop_over_d),
         t_start_s=np.asarray(res.t_start_s), t_stop_s=np.asarray(res.t_stop_s),
-        mu_s=np.full(n, float(rheology.mu_s)), beta=np.full(n, float(rheology.beta)),
-        phi=np.full(n, float(material.phi)), d_m=np.full(n, d),
+        **law_columns(rheology, m),
+        phi=np.full(m, float(material.phi)), d_m=np.full(m, d),
         theta_start_qs_deg=np.rad2deg(np.asarray(th_qs)), h_stop_qs_over_d=np.asarray(h_qs) / d,
         detected=np.asarray(res.detected, bool), stopped=np.asarray(res.stopped, bool),
         mass_in_over_d2=np.asarray(res.mass_in_over_d2), mass_out_over_d2=np.asarray(res.mass_out_over_d2),
         mass_left_over_d2=np.asarray(res.mass_left_over_d2), num_steps=np.asarray(res.num_steps, int),
-        exhausted=np.asarray(res.exhausted, bool), outlet=np.full(n, geometry.outlet, dtype=object),
+        exhausted=np.asarray(res.exhausted, bool), outlet=np.full(m, geometry.outlet, dtype=object),
+        reaction_s=cols[:, 4], repeat=np.tile(np.arange(n_repeat), n), h_initial_over_d=h_init,
+        theta_threshold_deg=np.asarray(res.theta_threshold_deg), t_hold_s=np.asarray(res.t_hold_s),
+        u_t_measured_m_s=np.asarray(res.u_t_measured_m_s),
     )
     return rows, hist
 
@@ -505,9 +684,11 @@ def erosion_dataset(rows: dict, hist: dict):
          "t_s": (("run", "sample"), hist["t_s"]),
          "theta_deg": (("run", "sample"), hist["theta_deg"]),
          "u_camera_m_s": (("run", "sample"), hist["u_camera_m_s"]),
-         **{k: (("run",), np.asarray(v, dtype=float if k != "outlet" else str)) for k, v in rows.items()}},
+         **{k: (("run",), np.asarray(v, dtype=str if k in ("outlet", "friction") else float))
+            for k, v in rows.items()}},
         coords={"run": np.arange(n), "x_m": hist["x_m"]},
-        attrs=dict(description="granular-jax erosion: depth-averaged mu(I) open chute (paper Section III)",
+        attrs=dict(description="granular-jax erosion: depth-averaged open chute (paper Section III), mu(I) or "
+                               "Pouliquen-Forterre friction",
                    h_units="grain diameters", x="distance from the closed upper end [m]",
                    samples="60 on the ramp, every 0.1 deg of tilt from t = 0, then 100 on the hold at t_start + "
                            "geomspace(0.01 s, hold-max); NaN past detection (ramp) or past t_stop (hold)"),

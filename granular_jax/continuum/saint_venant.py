@@ -59,7 +59,9 @@ class OpenChuteArgs(eqx.Module):
     """Dimensionless inputs of one run (traced leaves: they vmap and differentiate).
 
     H0: h_start / d; dx: cell width / d; mu_s, beta, phi; protocol: time in sqrt(d/g);
-    t_detect: the detection time (inf while ramping): theta = protocol.theta(t, t_detect).
+    t_detect: the time at which the tilt stops (inf while ramping): theta = protocol.theta(t,
+    t_detect); pf: None for mu(I), else the Pouliquen-Forterre law (:class:`PFCell`, lengths in d),
+    which then replaces mu_s and beta.
     """
 
     H0: jax.Array
@@ -69,6 +71,7 @@ class OpenChuteArgs(eqx.Module):
     phi: jax.Array
     protocol: Protocol
     t_detect: jax.Array
+    pf: PFCell | None = None
 
     def theta(self, t):
         return self.protocol.theta(t, self.t_detect)
@@ -125,8 +128,102 @@ def fluxes(h, q, theta, outlet: str):
     return fh, fq
 
 
+NEWTON_ITERATIONS = 8  # safeguarded Newton steps on the intermediate branch (round-off after 3, measured)
+
+
+class PFCell(eqx.Module):
+    """The Pouliquen-Forterre law of :class:`granular_jax.rheology.PouliquenForterre`, dimensionless
+    (L in d, velocities in sqrt(g d)), and its exact backward-Euler step on one cell.
+
+    The implicit step u_1 + dt cos(theta) mu(h_1, |u_1| / c) sgn(u_1) = v (c = sqrt(h_1 cos theta),
+    the static branch a set [-mu_s, mu_s] at u_1 = 0) is solved for U = |u_1| >= 0:
+
+    - rest, U = 0, wherever rest solves it: |v| <= dt cos(theta) mu_s(h_1) (a layer at rest starts
+      exactly when tan theta > mu_s(h); a decelerating one stops at the step where rest becomes
+      admissible);
+    - otherwise the unique positive root of f(U) = U + a mu(h_1, U / c) = |v|, a = dt cos theta:
+      f is increasing on the dynamic branch (Fr >= beta), where with s = U / c + gamma the
+      equation is the quadratic c L s^2 + (c beta h + K L + a (tan z2 - tan z1) L) s + K beta h = 0,
+      K = a tan z1 - |v| - c gamma < 0, whose positive root is taken in closed form; if that root
+      has Fr < beta, the root lies on the intermediate branch, g(w) = beta c w - a D w^kappa = |v|
+      - a mu_s, w = Fr / beta in (0, 1), D = mu_s - mu_d(h, beta): g is convex with g(0) = 0, so
+      the root of g = R > 0 is unique and :data:`NEWTON_ITERATIONS` safeguarded Newton steps from
+      w = 1 find it to round-off; one more Newton step outside ``stop_gradient`` gives the
+      derivative of the root by the implicit function theorem.
+
+    For |v| <= a mu_s a decelerating layer has at most two more roots on the weakening
+    intermediate branch (g(w) <= 0 there): rest is taken. No regularisation: u_1 is exactly 0 at rest.
+    """
+
+    tan1: jax.Array
+    tan2: jax.Array
+    tan3: jax.Array
+    beta: jax.Array
+    L: jax.Array
+    gamma: jax.Array
+    kappa: jax.Array
+
+    def mu_static(self, h):
+        return self.tan3 + (self.tan2 - self.tan1) / (h / self.L + 1.0)
+
+    def mu_dynamic(self, h, froude):
+        s = froude + self.gamma
+        return self.tan1 + (self.tan2 - self.tan1) * self.L * s / (self.beta * h + self.L * s)
+
+    def step(self, h1, v, dt, theta1):
+        """u_1 of the implicit step (class docstring); h1, v of shape (N,), dt, theta1 scalars."""
+        cos_t = jnp.cos(theta1)
+        wet = h1 > H_DRY
+        h = jnp.where(wet, h1, 1.0)
+        c = jnp.sqrt(h * cos_t)
+        a = dt * cos_t
+        av = jnp.abs(v)
+        ms = self.mu_static(h)
+        moves = wet & (av > a * ms)
+        dz = self.tan2 - self.tan1
+        # dynamic branch: the positive root of the quadratic in s = Fr + gamma (stable form)
+        K = jnp.minimum(a * self.tan1 - av - c * self.gamma, -1e-300)
+        B = c * self.beta * h + K * self.L + a * dz * self.L
+        disc = B**2 - 4.0 * c * self.L * K * self.beta * h
+        s = -2.0 * K * self.beta * h / (B + jnp.sqrt(disc))
+        fr_dyn = s - self.gamma
+        # intermediate branch: beta c w - a D w^kappa = R on (0, 1); elsewhere R is set so that w = 1
+        D = ms - self.mu_dynamic(h, self.beta)
+        bc = self.beta * c
+        inter = moves & (fr_dyn < self.beta)
+        R = jnp.where(inter, av - a * ms, bc - a * D)
+
+        def g(w, bc, aD, R):
+            return bc * w - aD * w**self.kappa - R
+
+        def newton(w, bc, aD, R):
+            return w - g(w, bc, aD, R) / (bc - aD * self.kappa * w ** (self.kappa - 1.0))
+
+        coef = (bc, a * D, R)
+        frozen = jax.lax.stop_gradient(coef)
+
+        def body(_, st):
+            w, lo, hi = st
+            gw = g(w, *frozen)
+            lo, hi = jnp.where(gw < 0, w, lo), jnp.where(gw >= 0, w, hi)
+            wn = newton(w, *frozen)
+            ok = (wn >= lo) & (wn <= hi) & jnp.isfinite(wn)
+            return jnp.where(ok, wn, 0.5 * (lo + hi)), lo, hi
+
+        one = jnp.ones_like(h)
+        w, _, _ = jax.lax.fori_loop(0, NEWTON_ITERATIONS, body, (one, 0.0 * one, one))
+        w = jax.lax.stop_gradient(jnp.where(inter & (w > 0), w, 1.0))
+        w = newton(w, *coef)  # one step outside stop_gradient: the implicit-function-theorem derivative
+        fr = jnp.where(inter, self.beta * w, fr_dyn)
+        U = jnp.where(moves, c * fr, 0.0)
+        return jnp.sign(v) * U
+
+
 def _friction_step(h1, v, dt, theta1, args: OpenChuteArgs):
-    """Exact backward-Euler Coulomb + mu(I) friction on one cell (module docstring): u_1."""
+    """Exact backward-Euler Coulomb + mu(I) friction on one cell (module docstring): u_1; with
+    ``args.pf`` the Pouliquen-Forterre step :meth:`PFCell.step`."""
+    if args.pf is not None:
+        return args.pf.step(h1, v, dt, theta1)
     cos_t = jnp.cos(theta1)
     k = 5.0 * args.beta * jnp.sqrt(cos_t) / (2.0 * jnp.sqrt(args.phi))
     hs = jnp.maximum(h1, H_DRY)
@@ -150,11 +247,23 @@ def step(y, dt, t0, args: OpenChuteArgs, outlet: str):
     return (h1, h1 * u1, out + dt * fh[-1:]), courant
 
 
+def _branch_change(y0, y1):
+    """Cells (N,) that start or stop in the step y0 -> y1, or whose neighbour does."""
+    m0, m1 = y0[1] != 0, y1[1] != 0
+    c = m0 != m1
+    c = c | jnp.concatenate([c[1:], c[-1:]]) | jnp.concatenate([c[:1], c[:-1]])
+    return c
+
+
 class OpenChuteEuler(AbstractFirstOrderStep):
     """IMEX Euler for the open chute: explicit fluxes, exact Coulomb friction (order 1, error
     order 2). The error estimate is 0.5 dt (a1 - a0) with a = dy/dt over the current and the
     previous accepted step (first-same-as-last, as ``ViscoplasticEuler``); a step over the
-    Courant limit 0.9 returns an infinite error and is rejected."""
+    Courant limit 0.9 returns an infinite error and is rejected. With the Pouliquen-Forterre law
+    the estimate is left out (set to 0) in the cells that start or stop in the step and their
+    neighbours: the acceleration jumps there (static to dynamic friction), which is no
+    truncation error of the smooth dynamics, and controlling it would shrink the step to nothing
+    at every arrest (measured: 3 of 4 steps rejected, the deposit never completed)."""
 
     outlet: str = eqx.field(static=True, default="free")
 
@@ -166,7 +275,11 @@ class OpenChuteEuler(AbstractFirstOrderStep):
         y1, courant = step(y0, dt, t0, args, self.outlet)
         a1 = jax.tree_util.tree_map(lambda a, b: (b - a) / dt, y0, y1)
         bad = courant > 0.9
-        y_error = jax.tree_util.tree_map(lambda n, o: jnp.where(bad, jnp.inf, 0.5 * dt * (n - o)), a1, solver_state)
+        err = jax.tree_util.tree_map(lambda n, o: 0.5 * dt * (n - o), a1, solver_state)
+        if args.pf is not None:  # set-valued friction: no error estimate across a change of branch
+            near = _branch_change(y0, y1)
+            err = (jnp.where(near, 0.0, err[0]), jnp.where(near, 0.0, err[1]), err[2])
+        y_error = jax.tree_util.tree_map(lambda e: jnp.where(bad, jnp.inf, e), err)
         return y1, y_error, dict(y0=y0, y1=y1), a1, dfx.RESULTS.successful
 
     def func(self, terms, t0, y0, args):
