@@ -144,7 +144,25 @@ EROSION = Table("erosion.csv", (
     Column("detected", "the camera saw u_t before the window drained or 80 deg", "bool"),
     Column("stopped", "the camera's velocity fell below u_stop within the hold limit", "bool"),
     Column("outlet", "lower end: free (zero-gradient outflow) or lip (grains fall off)", "str"),
+    Column("friction", "basal friction: local (mu(I), mu_s and beta) or pouliquen (Pouliquen-Forterre, the "
+                       "columns below; its u_stop_m_s may be 0: the window at rest)", "str"),
+    Column("zeta1_deg", "Pouliquen-Forterre zeta1 [deg]"),
+    Column("zeta2_deg", "Pouliquen-Forterre zeta2 [deg]"),
+    Column("zeta3_deg", "Pouliquen-Forterre zeta3 [deg]"),
+    Column("beta_pf", "Pouliquen-Forterre flow-rule slope beta [-]"),
+    Column("L_m", "Pouliquen-Forterre length L [m]"),
+    Column("gamma", "Pouliquen-Forterre flow-rule offset gamma [-]"),
+    Column("kappa", "Pouliquen-Forterre intermediate-branch exponent kappa [-]"),
+    Column("reaction_s", "reaction time: the ramp tilts on this long after the threshold is crossed [s]"),
+    Column("repeat", "index of the run in its sequence (0: from the filled layer; k: from run k-1's deposit)"),
+    Column("h_initial_over_d", "window's mean h when the run's ramp began / d (h_start, or the previous deposit)"),
+    Column("theta_threshold_deg", "angle at which the camera crossed u_t [deg] (theta_start_deg: the held angle)"),
+    Column("t_hold_s", "time the ramp was stopped, t_start + reaction [s]"),
+    Column("u_t_measured_m_s", "camera's surface velocity when the ramp was stopped [m/s] (u_t without reaction)"),
 ))
+EROSION_NUMERIC_OPTIONAL = ("window_m", "theta_start_qs_deg", "h_stop_qs_over_d", "zeta1_deg", "zeta2_deg",
+                            "zeta3_deg", "beta_pf", "L_m", "gamma", "kappa", "reaction_s", "repeat",
+                            "h_initial_over_d", "theta_threshold_deg", "t_hold_s", "u_t_measured_m_s")
 # JSON documents: the keys a reader needs (numbers unless said), everything else is kept
 CALIBRATION_KEYS = ("mu_s", "beta")
 DEBIAS_KEYS = ("mu_s", "beta", "theta_repose_deg")
@@ -489,11 +507,18 @@ def read_transient_series(path: str, d_default: float = D_DEFAULT) -> dict:
 
 
 def read_erosion(path: str) -> dict:
-    """Read and validate erosion.csv (:data:`EROSION`): numeric columns, positive inputs,
-    ``detected`` / ``stopped`` as bool where present."""
+    """Read and validate erosion.csv (:data:`EROSION`): numeric columns, positive inputs (u_stop
+    may be 0 on ``friction = pouliquen`` rows), ``detected`` / ``stopped`` as bool where present."""
     cols = _read(path, EROSION)
-    _numeric(path, cols, list(EROSION_COLUMNS) + ["window_m", "theta_start_qs_deg", "h_stop_qs_over_d"])
+    _numeric(path, cols, list(EROSION_COLUMNS) + list(EROSION_NUMERIC_OPTIONAL))
+    pf = np.asarray(cols["friction"], dtype=str) == "pouliquen" if "friction" in cols else np.zeros(
+        len(cols["u_stop_m_s"]), bool)
     for k in ("h_start_over_d", "rate_deg_s", "u_t_m_s", "u_stop_m_s", "length_m", "camera_m"):
+        if k == "u_stop_m_s":  # 0 (rest) is a threshold of the Pouliquen-Forterre law, whose layers stop
+            v = cols[k]
+            _where(path, k, v, np.isfinite(v) & ((v > 0) | (pf & (v == 0))),
+                   "must be finite and > 0 (>= 0 on friction=pouliquen rows)")
+            continue
         _where(path, k, cols[k], np.isfinite(cols[k]) & (cols[k] > 0), "must be finite and > 0")
     for k in ("detected", "stopped"):
         if k in cols:
@@ -594,3 +619,101 @@ def write_debias(path: str, summary: dict) -> None:
         if k not in summary:
             raise ValueError(f"debias.json: missing key {k!r}")
     write_json(path, summary)
+
+
+# -------------------------------------------------------------------------------- lab runs (erosion-fit)
+
+LAB_RUNS = Table("runs.csv (lab runs of the open chute: erosion-fit)", (
+    Column("rate_deg_s", "tilt rate |theta_dot| [deg/s], > 0"),
+    Column("u_t_m_s", "detection threshold on the camera's surface velocity [m/s], > 0"),
+    Column("theta_start_deg", "measured angle at which the ramp was held [deg], above theta0 and below 80"),
+), (
+    Column("h_start_m", "layer filled at theta0 [m] (or h_start_over_d with d_m)"),
+    Column("h_start_over_d", "layer filled at theta0 / d [-] (with d_m)"),
+    Column("h_stop_m", "measured deposit at the camera [m] (or h_stop_over_d with d_m), > 0 and below h_start"),
+    Column("h_stop_over_d", "measured deposit / d [-] (with d_m)"),
+    Column("d_m", "grain diameter [m], > 0 (needed by the _over_d columns; default 7.5e-4)"),
+    Column("theta_start_std_deg", "standard deviation of theta_start [deg], > 0 (weights; all rows or none)"),
+    Column("h_stop_std_m", "standard deviation of h_stop [m], > 0 (or h_stop_std_over_d; all rows or none)"),
+    Column("h_stop_std_over_d", "standard deviation of h_stop / d [-], > 0"),
+    Column("reaction_s", "reaction time: the ramp tilts on this long after u_t is seen [s], >= 0 (default 0)"),
+    Column("u_stop_m_s", "end of the run: the camera's velocity below this [m/s], >= 0 and < u_t (default: the "
+                         "command's --u-stop)"),
+    Column("theta0_deg", "filling angle [deg] (default 14.3, the paper's)"),
+))
+LAB_RUNS_COLUMNS = LAB_RUNS.names
+
+
+def _one_of(cols, path, a, b, what):
+    """The name of the column that gives ``what``: ``a`` (SI) or ``b`` (over d); exactly one."""
+    if a in cols and b in cols:
+        raise ValueError(f"{path}: give {what} as {a} or {b}, not both")
+    if a not in cols and b not in cols:
+        raise ValueError(f"{path}: missing column {a} (or {b} with d_m): the {what}")
+    return a if a in cols else b
+
+
+def read_lab_runs(path: str, u_stop_default: float | None = None, theta0_default: float = 14.3) -> dict:
+    """Read and validate a lab ``runs.csv`` of the open chute (:data:`LAB_RUNS`, one row per run,
+    for ``erosion-fit``) and return its normalised columns (numpy, SI and degrees): h_start_m,
+    h_stop_m, d_m, rate_deg_s, u_t_m_s, theta_start_deg, theta0_deg, reaction_s, u_stop_m_s
+    (``u_stop_default`` where the file gives none), theta_start_std_deg and h_stop_std_m (NaN
+    where the file gives none), and ``weighted``: whether both std columns were given.
+
+    A one-line ValueError names the file, the row (row 1: the first data row) and the column: a
+    missing column, a cell that is not a number, a value out of its range (h_stop must be below
+    h_start, u_stop below u_t, theta_start above theta0), a std column filled on some rows only."""
+    cols = _read(path, LAB_RUNS)
+    n = len(cols["rate_deg_s"])
+    _numeric(path, cols, [c.name for c in LAB_RUNS.required + LAB_RUNS.optional])
+    d = _col(cols, "d_m", n, D_DEFAULT)
+    _where(path, "d_m", d, ~np.isfinite(d) | (d > 0), "must be > 0 (empty: 7.5e-4 m)")
+    d = np.where(np.isfinite(d), d, D_DEFAULT)
+    out = dict(d_m=d)
+    for key, si, rel in (("h_start_m", "h_start_m", "h_start_over_d"), ("h_stop_m", "h_stop_m", "h_stop_over_d")):
+        name = _one_of(cols, path, si, rel, key[:-2])
+        v = cols[name]
+        _where(path, name, v, np.isfinite(v) & (v > 0), "must be finite and > 0")
+        out[key] = v if name == si else v * d
+    bad = np.flatnonzero(out["h_stop_m"] >= out["h_start_m"])
+    if bad.size:
+        i = int(bad[0])
+        raise _bad(path, i, "h_stop", f"must be below h_start (the run erodes the filled layer), got h_stop = "
+                   f"{out['h_stop_m'][i] / d[i]:.4g} d >= h_start = {out['h_start_m'][i] / d[i]:.4g} d")
+    for k in ("rate_deg_s", "u_t_m_s"):
+        _where(path, k, cols[k], np.isfinite(cols[k]) & (cols[k] > 0), "must be finite and > 0")
+        out[k] = cols[k]
+    th0 = _col(cols, "theta0_deg", n, theta0_default)
+    th0 = np.where(np.isfinite(th0), th0, theta0_default)
+    _where(path, "theta0_deg", th0, (th0 > 0) & (th0 < 80), "must be in (0, 80) deg")
+    th = cols["theta_start_deg"]
+    _where(path, "theta_start_deg", th, np.isfinite(th) & (th > th0) & (th < 80),
+           "must be finite, above the filling angle theta0_deg and below 80 deg (the ramp tilts up from theta0)")
+    out.update(theta_start_deg=th, theta0_deg=th0)
+    react = _col(cols, "reaction_s", n, 0.0)
+    react = np.where(np.isfinite(react), react, 0.0)
+    _where(path, "reaction_s", react, (react >= 0) & (react <= 60), "must be in [0, 60] s (empty: 0)")
+    out["reaction_s"] = react
+    us = _col(cols, "u_stop_m_s", n, np.nan)
+    if u_stop_default is not None:
+        us = np.where(np.isfinite(us), us, u_stop_default)
+    _where(path, "u_stop_m_s", us, np.isfinite(us) & (us >= 0) & (us < out["u_t_m_s"]),
+           "must be >= 0 and below u_t_m_s (the run ends when the flow slows)")
+    out["u_stop_m_s"] = us
+    sd = _col(cols, "theta_start_std_deg", n)
+    if "h_stop_std_m" in cols or "h_stop_std_over_d" in cols:
+        name = _one_of(cols, path, "h_stop_std_m", "h_stop_std_over_d", "h_stop std")
+        hs = cols[name] if name == "h_stop_std_m" else cols[name] * d
+    else:
+        name, hs = "h_stop_std_m", np.full(n, np.nan)
+    for k, v in (("theta_start_std_deg", sd), (name, hs)):
+        given = np.isfinite(v)
+        if given.any() and not given.all():
+            raise _bad(path, int(np.flatnonzero(~given)[0]), k, "is empty: give the std on every row or on none")
+        _where(path, k, v, ~given | (v > 0), "must be > 0")
+    if np.isfinite(sd).all() != np.isfinite(hs).all():
+        missing = "h_stop_std_m (or h_stop_std_over_d)" if np.isfinite(sd).all() else "theta_start_std_deg"
+        raise ValueError(f"{path}: missing column {missing}: give both std columns or neither (the two residuals "
+                         "must be weighted alike)")
+    out.update(theta_start_std_deg=sd, h_stop_std_m=hs, weighted=bool(np.isfinite(sd).all()))
+    return out

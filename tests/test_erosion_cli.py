@@ -29,6 +29,21 @@ from granular_jax.cli import main
     (["--mu-s", "-0.1"], "mu_s"),
     (["--history", "15,1,0.1"], "history"),
     (["--history", "10,1"], "history"),
+    (["--friction", "coulomb"], "friction"),
+    (["--u-stop", "0"], "u_stop"),  # mu(I) never comes to rest: 0 only with pouliquen
+    (["--friction", "pouliquen", "--u-stop", "-0.1"], "u_stop"),
+    (["--friction", "pouliquen", "--zeta1", "0"], "zeta1"),
+    (["--friction", "pouliquen", "--zeta2", "20"], "zeta2 must be > zeta1"),
+    (["--friction", "pouliquen", "--zeta3", "35"], "zeta3 must be in [zeta1, zeta2]"),
+    (["--friction", "pouliquen", "--zeta3", "20"], "zeta3"),
+    (["--friction", "pouliquen", "--beta-pf", "0"], "beta_pf must be > 0"),
+    (["--friction", "pouliquen", "--L", "0"], "L must be > 0"),
+    (["--friction", "pouliquen", "--L", "5"], "L must be <= 1"),
+    (["--friction", "pouliquen", "--gamma", "-1"], "gamma must be >= 0"),
+    (["--reaction-s", "-0.1"], "reaction_s"),
+    (["--reaction-s", "100"], "reaction_s"),
+    (["--repeat", "0"], "repeat"),
+    (["--repeat", "1000"], "repeat"),
 ])
 def test_bad_input_is_one_line_exit_2_nothing_written(tmp_path, capsys, argv, word):
     out = tmp_path / "out"
@@ -62,3 +77,22 @@ def test_tiny_run_writes_the_tables_and_figures(tmp_path):
     t = ds["t_s"].values[0]
     t = t[np.isfinite(t)]
     assert len(t) > 20 and np.all(np.diff(t) > 0) and t[-1] < rows["t_stop_s"][0]
+
+
+def test_pouliquen_repeated_runs_with_reaction(tmp_path):
+    """--friction pouliquen --repeat 2 --reaction-s 0.25: two rows per sequence, the second from the
+    first's deposit (h_initial = h_stop of run 0) and held angle; theta_start = theta_threshold +
+    0.25 s x 1 deg/s; u_t measured above the threshold; u_stop 0 (rest) read back."""
+    out = tmp_path / "out"
+    rc = main(["erosion", "--friction", "pouliquen", "--h-start", "20", "--rate", "1", "--ut", "0.1", "--n-cells",
+               "40", "--length", "0.5", "--camera", "0.25", "--window", "0.05", "--hold-max", "60", "--repeat", "2",
+               "--reaction-s", "0.25", "--quiet", "--out", str(out)])
+    assert rc == 0
+    rows = tables.read_erosion(str(out / "erosion.csv"))
+    assert list(rows["repeat"]) == [0, 1] and list(rows["friction"]) == ["pouliquen"] * 2
+    assert np.all(rows["u_stop_m_s"] == 0) and np.all(rows["detected"]) and np.all(rows["stopped"])
+    assert rows["h_initial_over_d"][1] == pytest.approx(rows["h_stop_over_d"][0], rel=1e-9)
+    assert np.allclose(rows["theta_start_deg"], rows["theta_threshold_deg"] + 0.25, atol=1e-6)
+    assert rows["theta_threshold_deg"][1] > rows["theta_start_deg"][0]
+    assert np.all(rows["u_t_measured_m_s"] > 0.1)
+    assert rows["zeta1_deg"][0] == 21 and rows["L_m"][0] == pytest.approx(0.65e-3)

@@ -1,14 +1,19 @@
 """The laboratory protocol (paper Section III, Figs 5-6): an open chute of finite length that erodes.
 
-The chute is the depth-averaged mu(I) model of :mod:`granular_jax.continuum.saint_venant`
+The chute is the depth-averaged model of :mod:`granular_jax.continuum.saint_venant`
 (:class:`~granular_jax.continuum.saint_venant.OpenChuteEuler` on N cells, its outlet one of
-:data:`~granular_jax.continuum.saint_venant.OUTLETS`); this module fills it, tilts it, detects
+:data:`~granular_jax.continuum.saint_venant.OUTLETS`), with the basal friction mu(I) (a
+:class:`~granular_jax.params.Rheology`) or the Pouliquen-Forterre law with h_stop(theta) (a
+:class:`~granular_jax.rheology.PouliquenForterre`); this module fills it, tilts it, detects
 and holds (diffrax events with root finding), and reads the camera.
 
 Protocol (:class:`~granular_jax.protocol.Protocol` with ``hold = 1``): at rest at 14.3 deg, tilt
 at theta_dot; detection when the surface velocity averaged over the camera window (centre x_c,
-width w) reaches u_t: theta_start, t_start; the angle is then held; the run ends when that
-velocity falls below u_stop: t_stop, h_stop = the mean h over the window.
+width w) reaches u_t: theta_threshold, t_start; the tilt goes on for the reaction time
+(``reaction_s``, default 0), then the angle is held: theta_start, and the camera's velocity then
+is the measured u_t; the run ends when that velocity falls below u_stop (0 allowed with the
+Pouliquen-Forterre law, whose layers come to rest): t_stop, h_stop = the mean h over the window.
+:func:`erosion_repeat` repeats the protocol from each deposit, as the paper's runs do.
 """
 
 from __future__ import annotations
@@ -148,7 +153,7 @@ def _pf_cell(law: PouliquenForterre, material: Material) -> PFCell:
 
 def open_chute_args(h_start, protocol: Protocol, rheology: Rheology | PouliquenForterre, material: Material,
                     geometry: ChuteGeometry) -> OpenChuteArgs:
-    """Dimensionless, checked :class:`OpenChuteArgs` from SI inputs (h_start [m]); ``rheology``
+    """Dimensionless, checked :class:`~granular_jax.continuum.saint_venant.OpenChuteArgs` from SI inputs (h_start [m]); ``rheology``
     a mu(I) :class:`Rheology` or a :class:`~granular_jax.rheology.PouliquenForterre` law. Needs
     float64 (``jax_enable_x64``; the CLI sets it): in float32 the runs end "not detected" (measured)."""
     if not jax.config.jax_enable_x64:
@@ -329,7 +334,7 @@ def erosion_run(
     """One run of the laboratory protocol (module docstring): theta_start, h_stop, t_start, t_stop.
 
     h_start [m]: the layer filled at protocol.theta0; protocol: :func:`chute_protocol` (a ramp
-    that holds); u_stop [m/s]: > 0 for mu(I), >= 0 for a :class:`PouliquenForterre` law (0: the
+    that holds); u_stop [m/s]: > 0 for mu(I), >= 0 for a :class:`~granular_jax.rheology.PouliquenForterre` law (0: the
     window at rest); reaction_s [s] >= 0: the tilt goes on that long after the detection. Pure:
     vmap over h_start, the protocol's leaves, u_stop and the rheology; differentiable (reverse mode)
     through both detection events: d theta_start and d t_stop match finite differences (0.2 %,
@@ -393,7 +398,8 @@ def erosion_history(
 
     Returns (ErosionResult, dict): ``t_s`` (n_ramp + n_hold,), ``theta_deg`` (same),
     ``h_over_d`` and ``u_s_m_s`` (n_ramp + n_hold, N), ``u_camera_m_s``, ``h_camera_over_d``
-    (n_ramp + n_hold,). Pure and vmappable as :func:`erosion_run`; ``y0`` as :func:`_run`.
+    (n_ramp + n_hold,). Pure and vmappable as :func:`erosion_run`; ``y0``: the initial state (h, q, out) in solver
+    units (None: the uniform layer h_start at rest).
     """
     run = _run(h_start, protocol, u_stop, rheology, material, geometry, options, n_ramp, n_hold, ramp_step_deg,
                reaction_s, y0)
@@ -550,7 +556,7 @@ def quasi_static(h_start, u_t, u_stop, rheology: Rheology | PouliquenForterre = 
                  material: Material = Material()):
     """The protocol without inertia, far from both ends: theta_start = eq 7 at h_start and u_t
     (any rate), then the kinematic-wave deposit :func:`h_stop_kinematic` at that angle. With a
-    :class:`PouliquenForterre` law: theta_start = arctan mu_s(h_start) (any u_t: the layer starts
+    :class:`~granular_jax.rheology.PouliquenForterre` law: theta_start = arctan mu_s(h_start) (any u_t: the layer starts
     there and, friction weakening, reaches any u_t at once) and h_stop(theta_start) (any u_stop).
     Returns (theta_start [rad], h_stop [m])."""
     if _is_pf(rheology):

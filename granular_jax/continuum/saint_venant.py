@@ -38,6 +38,16 @@ whose yield pattern is found in one evaluation). A cell whose driving force is b
 Coulomb limit ends the step exactly at rest; diffrax does the adaptive stepping (PID on the
 trapezoidal error estimate, capped by the CFL bound), the detection events with root finding,
 saving and the adjoint.
+
+With ``OpenChuteArgs.pf`` (a :class:`PFCell`) the basal friction is instead the Pouliquen-Forterre
+law of :class:`granular_jax.rheology.PouliquenForterre` (Edwards & Gray 2015),
+h cos(theta) mu(h, Fr) sgn(u) with Fr = |u| / sqrt(h cos theta) and the static branch
+|mu| <= mu_s(h) at u = 0, stepped as exactly (:meth:`PFCell.step`: rest where admissible, else a
+closed-form root on the dynamic branch or a few Newton steps on the intermediate one). No
+depth-averaged viscous term is added: the system stays hyperbolic with a source for every state
+(well posed), and the exact step is single-valued; Gray & Edwards's (JFM 755, 2014) viscosity
+would give roll waves a short-wave cutoff, which the deposits here do not need (their grid
+convergence is tested in tests/test_pouliquen.py).
 """
 
 from __future__ import annotations
@@ -128,7 +138,8 @@ def fluxes(h, q, theta, outlet: str):
     return fh, fq
 
 
-NEWTON_ITERATIONS = 8  # safeguarded Newton steps on the intermediate branch (round-off after 3, measured)
+NEWTON_ITERATIONS = 8
+"""Safeguarded Newton steps of :meth:`PFCell.step` on the intermediate branch (round-off after 3, measured)."""
 
 
 class PFCell(eqx.Module):
