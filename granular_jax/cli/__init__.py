@@ -13,7 +13,7 @@ import os
 import sys
 
 from .. import __version__
-from . import calibrate, continuum, debias, dem, erosion
+from . import calibrate, continuum, debias, dem, erosion, erosion_fit
 from .common import EXIT_BLOWUP, EXIT_USAGE, Parser, compile_cache
 
 
@@ -22,7 +22,7 @@ def build_parser() -> Parser:
     parser.add_argument("--version", action="version", version=f"granular-jax {__version__}")
     sub = parser.add_subparsers(dest="command", parser_class=Parser)
     sub.required = True
-    for group in (continuum, erosion, calibrate, debias, dem):
+    for group in (continuum, erosion, erosion_fit, calibrate, debias, dem):
         group.register(sub)
     return parser
 

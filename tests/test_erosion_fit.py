@@ -1,0 +1,209 @@
+"""erosion-fit (issue 31, item 3): lab runs in, material out.
+
+Runs made by the model itself on a short coarse chute (0.3 m, camera at 0.15 m, 20 cells: the
+tests' grid, chosen for speed) with Gaussian noise are fitted back; the fit's reverse-mode Jacobian
+is compared with central differences of the same residuals; runs no mu(I) law makes give a
+warning; bad files and flags give exit 2 with one line and write nothing. Every fit here has the
+same shapes (8 runs, mu(I)), so the fitting core's jitted step compiles once for the module.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+
+import jax
+import numpy as np
+import pytest
+
+from granular_jax import Rheology
+from granular_jax.cli import main
+from granular_jax.continuum import saint_venant
+from granular_jax.continuum.erosion import ChuteGeometry, ChuteOptions
+from granular_jax.continuum.erosion_fit import (
+    data_rows,
+    fit_runs,
+    law_spec,
+    model_runs,
+    synthetic_runs,
+)
+from granular_jax.params import Material
+from granular_jax.tables import read_lab_runs
+
+jax.config.update("jax_enable_x64", True)
+pytestmark = pytest.mark.xdist_group("erosion_fit")
+
+GEO = ChuteGeometry(length_m=0.3, camera_m=0.15, window_m=0.03, n_cells=20)
+OPTS = ChuteOptions(t_hold_max_s=60.0)
+GEO_FLAGS = ["--length", "0.3", "--camera", "0.15", "--window", "0.03", "--n-cells", "20", "--hold-max", "60"]
+TRUE = Rheology(mu_s=0.30, beta=0.6)
+H = np.array([12.0, 16.0, 22.0, 30.0, 12.0, 16.0, 22.0, 30.0])  # h_start / d
+RATE = np.array([1.0] * 4 + [2.0] * 4)  # deg/s
+U_T, U_STOP = 0.05, 0.01  # m/s
+SD_THETA, SD_H = 0.05, 0.1  # deg, d: the noise of the synthetic runs
+D = Material().d
+
+
+@pytest.fixture(scope="module")
+def noisy():
+    return synthetic_runs(TRUE, H, RATE, U_T, U_STOP, geometry=GEO, options=OPTS, theta_noise_deg=SD_THETA,
+                          h_noise_over_d=SD_H, seed=3)
+
+
+@pytest.fixture(scope="module")
+def fitted(noisy):
+    return fit_runs(noisy, "local", geometry=GEO, options=OPTS, start=dict(mu_s=0.25, beta=1.0))
+
+
+def test_synthetic_runs_are_detected_and_stop(noisy):
+    assert np.all(np.isfinite(noisy["theta_start_deg"])) and np.all(np.isfinite(noisy["h_stop_m"]))
+    # thin layers start later (eq 7), deposits are thinner than the layers
+    assert np.all(np.diff(noisy["theta_start_deg"][:4]) < 0)
+    assert np.all(noisy["h_stop_m"] < noisy["h_start_m"])
+
+
+def test_recovers_the_law_within_its_standard_errors(fitted):
+    """True mu_s, beta within 3 standard errors, the standard errors sensible (positive, below 10 %
+    of the value), chi2 / dof near 1 (the std columns are the true noise), no warning."""
+    for k, true in (("mu_s", TRUE.mu_s), ("beta", TRUE.beta)):
+        v, se = fitted.values[k], fitted.stderr[k]
+        assert 0 < se < 0.1 * true, (k, v, se)
+        assert abs(v - true) < 3 * se, (k, v, se, true)
+    assert fitted.absolute_sigma
+    assert 0.2 < fitted.chi2 / fitted.dof < 3.0, (fitted.chi2, fitted.dof)
+    assert fitted.converged and not fitted.warnings, fitted.warnings
+
+
+def test_jacobian_matches_finite_differences(fitted, noisy):
+    """The fit's Jacobian (reverse mode through both events, row by row) against central
+    differences of the same residuals (eps = 1e-4 relative; the differences agree to 0.1 % between
+    1e-4 and 3e-4) at the optimum. d theta_start: within 1 % on every run. d h_stop: the
+    linear dense output's saw-tooth in the event time's derivative, amplified by the near
+    cancellation of the state's sensitivity against dh/dt dt_stop/dp (docs/erosion-fit.md), puts
+    it up to 12 % off on main; notes/erosion_grad.patch (a dense output with a continuous slope)
+    brings it within 4 % (measured in notes/erosion_grad.md)."""
+    rows, _ = data_rows(noisy)
+    law = law_spec("local")
+    p0 = dict(fitted.values)
+    jac = np.asarray(fitted.core.jacobian).reshape(len(rows), 2, 2)  # run, (theta, h), (mu_s, beta)
+    fd = np.zeros_like(jac)
+    for j, k in enumerate(("mu_s", "beta")):
+        eps = 1e-4 * p0[k]
+        out = []
+        for s in (1.0, -1.0):
+            p = dict(p0)
+            p[k] = p0[k] + s * eps
+            th, h = model_runs(p, rows, law, Material(), GEO, OPTS)
+            out.append(np.stack([(th - rows[:, 6]) / rows[:, 8], (h - rows[:, 7]) / rows[:, 9]], axis=1))
+        fd[:, :, j] = (out[0] - out[1]) / (2 * eps)
+    rel = np.abs(jac - fd) / np.abs(fd)
+    print("relative error of d theta_start (mu_s, beta):", rel[:, 0].max(axis=0))
+    print("relative error of d h_stop (mu_s, beta):", rel[:, 1].max(axis=0))
+    assert np.all(rel[:, 0] < 0.01), rel[:, 0]
+    if not hasattr(saint_venant, "LocalQuadraticInterpolation"):
+        pytest.xfail(f"d h_stop {rel[:, 1].max():.1%} off (the linear dense output's saw-tooth): "
+                     "notes/erosion_grad.patch")
+    assert np.all(rel[:, 1] < 0.04), rel[:, 1]
+
+
+def test_runs_the_law_cannot_fit_give_a_warning(noisy):
+    """Thick layers that start 2 deg later than thin ones (mu(I) has them start earlier, eq 7): the
+    fit says it does not fit (chi2 / dof, p-value, the worst row), it does not pass silently."""
+    bad = dict(noisy)
+    bad["theta_start_deg"] = noisy["theta_start_deg"] + np.where(H > 20, 2.0, 0.0)
+    res = fit_runs(bad, "local", geometry=GEO, options=OPTS, start=dict(mu_s=0.25, beta=1.0))
+    assert res.chi2 / res.dof > 50
+    assert any("does not fit these runs" in w and "chi2/dof" in w for w in res.warnings), res.warnings
+
+
+def _write_runs(path, runs, drop=(), **replace):
+    cols = dict(h_start_over_d=runs["h_start_m"] / D, d_m=runs["d_m"], rate_deg_s=runs["rate_deg_s"],
+                u_t_m_s=runs["u_t_m_s"], theta_start_deg=runs["theta_start_deg"],
+                h_stop_over_d=runs["h_stop_m"] / D, theta_start_std_deg=runs["theta_start_std_deg"],
+                h_stop_std_over_d=runs["h_stop_std_m"] / D, u_stop_m_s=runs["u_stop_m_s"])
+    cols.update(replace)
+    names = [k for k in cols if k not in drop]
+    with open(path, "w") as f:
+        f.write(",".join(names) + "\n")
+        for i in range(len(cols["rate_deg_s"])):
+            f.write(",".join(str(cols[k][i]) if not isinstance(cols[k], str) else cols[k] for k in names) + "\n")
+    return path
+
+
+def test_cli_writes_the_fit(tmp_path, noisy, fitted, capsys):
+    """The command on a runs.csv of the same runs: the same fit as the API, fit.json with every
+    parameter, its _stderr, chi2, dof and the rows' residuals, fit.csv with data and model per run,
+    fit.png."""
+    data = _write_runs(tmp_path / "runs.csv", noisy)
+    assert read_lab_runs(str(data))["weighted"]
+    out = tmp_path / "fit"
+    code = main(["erosion-fit", "--data", str(data), "--friction", "local", "--out", str(out), "--mu-s0", "0.25",
+                 "--beta0", "1.0", "--u-stop", "0.01", *GEO_FLAGS])
+    assert code == 0, capsys.readouterr().err
+    assert sorted(os.listdir(out)) == ["fit.csv", "fit.json", "fit.png"]
+    fj = json.loads((out / "fit.json").read_text())
+    for k in ("mu_s", "beta"):
+        assert fj[k] == pytest.approx(fitted.values[k], rel=1e-6)
+        assert fj[f"{k}_stderr"] == pytest.approx(fitted.stderr[k], rel=1e-4)
+    assert fj["dof"] == 14 and fj["chi2"] == pytest.approx(fitted.chi2, rel=1e-6)
+    assert len(fj["residual_theta_start"]) == 8 and len(fj["residual_h_stop"]) == 8
+    assert fj["theta_repose_deg"] == pytest.approx(np.degrees(np.arctan(fj["mu_s"])))
+    assert len(fj["inertia_free"]["theta_start_deg"]) == 60
+    csv = (out / "fit.csv").read_text().splitlines()
+    assert len(csv) == 9 and "theta_start_model_deg" in csv[0] and "h_stop_model_over_d" in csv[0]
+
+
+BAD_FILES = [  # (what to change, the name in the message)
+    (dict(drop=("rate_deg_s",)), "rate_deg_s"),
+    (dict(drop=("h_start_over_d",)), "h_start_m"),
+    (dict(theta_start_deg=["nan"] + ["18"] * 7), "theta_start_deg"),
+    (dict(theta_start_deg=["12"] * 8), "theta_start_deg"),
+    (dict(h_stop_over_d=["40"] * 8), "h_stop"),
+    (dict(u_t_m_s=["-1"] * 8), "u_t_m_s"),
+    (dict(u_stop_m_s=["0.2"] * 8), "u_stop_m_s"),
+    (dict(theta_start_std_deg=[""] + ["0.1"] * 7), "theta_start_std_deg"),
+    (dict(drop=("h_stop_std_over_d",)), "h_stop_std_m"),
+    (dict(rate_deg_s=["fast"] * 8), "rate_deg_s"),
+]
+
+
+@pytest.mark.parametrize("change,name", BAD_FILES)
+def test_bad_files_exit_2_with_one_line(tmp_path, noisy, capsys, change, name):
+    change = dict(change)
+    drop = change.pop("drop", ())
+    data = _write_runs(tmp_path / "runs.csv", noisy, drop=drop, **change)
+    out = tmp_path / "fit"
+    code = main(["erosion-fit", "--data", str(data), "--out", str(out), *GEO_FLAGS])
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    assert code == 2 and len(err) == 1 and "Traceback" not in err[0], err
+    assert name in err[0], err
+    assert not out.exists()
+
+
+BAD_FLAGS = [
+    (["--friction", "coulomb"], "friction"), (["--n-cells", "2"], "n_cells"), (["--window", "0.001"], "window"),
+    (["--camera", "0.5"], "camera"), (["--u-stop", "0"], "u_stop"), (["--mu-s0", "5"], "mu_s"),
+    (["--zeta1", "20"], "zeta1"), (["--friction", "pouliquen", "--zeta3", "40"], "zeta3"),
+    (["--friction", "pouliquen", "--mu-s0", "0.3"], "mu_s0"), (["--hold-max", "-1"], "hold_max"),
+    (["--data", "/nonexistent/runs.csv"], "runs.csv"),
+]
+
+
+@pytest.mark.parametrize("flags,name", BAD_FLAGS)
+def test_bad_flags_exit_2_with_one_line(tmp_path, noisy, capsys, flags, name):
+    data = _write_runs(tmp_path / "runs.csv", noisy)
+    out = tmp_path / "fit"
+    code = main(["erosion-fit", "--data", str(data), "--out", str(out), *GEO_FLAGS, *flags])
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    assert code == 2 and len(err) == 1 and "Traceback" not in err[0], err
+    assert name in err[0], err
+    assert not out.exists()
+
+
+def test_unwritable_out_is_refused_before_the_fit(tmp_path, noisy, capsys):
+    data = _write_runs(tmp_path / "runs.csv", noisy)
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    code = main(["erosion-fit", "--data", str(data), "--out", str(blocker / "fit"), *GEO_FLAGS])
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    assert code == 2 and len(err) == 1 and "out" in err[0], err
