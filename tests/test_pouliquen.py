@@ -170,17 +170,21 @@ def test_start_rest_and_arrest_of_a_uniform_layer():
 def test_the_step_solves_the_implicit_equation():
     """Random cells, steps and velocities: either rest with |v| <= dt cos mu_s(h), or |u| solves
     u + dt cos theta mu(h, |u| / c) sgn u = v to round-off (both branches), in 8 Newton steps;
-    also with gamma = 0.5, where the intermediate branch strengthens for thin layers."""
+    also with gamma = 0.5 and 2, where the intermediate branch strengthens for thin layers (there
+    a root below Fr = 1e-300 beta is rest in double precision)."""
     rng = np.random.default_rng(0)
     h = rng.uniform(0.5, 50.0, 4000)
     th = np.deg2rad(23.0)
-    for dt, law in ((1e-3, PF), (0.1, PF), (1.0, PF), (5.0, PF), (1.0, PouliquenForterre(gamma=0.5))):
+    for dt, law in ((1e-3, PF), (0.1, PF), (1.0, PF), (5.0, PF), (1.0, PouliquenForterre(gamma=0.5)),
+                    (5.0, PouliquenForterre(gamma=2.0))):
         c = cell(law)
         v = rng.uniform(-1, 1, h.size) * (3 * np.sqrt(h) + dt) * rng.uniform(0, 1, h.size) ** 3
         u = np.asarray(c.step(jnp.asarray(h), jnp.asarray(v), dt, th))
         a, cc = dt * np.cos(th), np.sqrt(h * np.cos(th))
         mv = u != 0
-        assert np.all(np.abs(v[~mv]) <= a * np.asarray(law.mu_static(h[~mv] * D)))
+        # at rest: rest solves the step, or (strengthening branch) the moving root has Fr < 1e-300 beta
+        bound = np.maximum(law.mu_static(h[~mv] * D), law.mu(h[~mv] * D, 1e-300 * law.beta))
+        assert np.all(np.abs(v[~mv]) <= a * np.asarray(bound) * (1 + 1e-15))
         mu = np.asarray(law.mu(h[mv] * D, np.abs(u[mv]) / cc[mv]))
         assert np.max(np.abs(u[mv] + a * mu * np.sign(u[mv]) - v[mv])) < 1e-13 * np.max(np.abs(v))
         assert np.any(np.abs(u[mv]) / cc[mv] < law.beta) and np.any(np.abs(u[mv]) / cc[mv] > law.beta)
@@ -246,7 +250,7 @@ def test_drained_layer_leaves_h_stop(drained):
         assert abs(drained["h_stop_over_d"][i] / hs - 1) < 0.04
         assert np.all(np.abs(drained["h_over_d"][i][-1] / hs - 1) < 0.05)  # the whole chute at rest at 30 s
     assert drained["h_stop_over_d"][1] < drained["h_stop_over_d"][0]  # smaller L: thinner deposit
-    assert drained["h_stop_over_d"][2] > drained["h_stop_over_d"][0]  # smaller zeta1: larger h_stop
+    assert drained["h_stop_over_d"][2] < drained["h_stop_over_d"][0]  # smaller zeta1: smaller h_stop
     err = drained["mass_left_over_d2"] + drained["mass_out_over_d2"] - drained["mass_in_over_d2"]
     assert np.all(np.abs(err) <= 1e-12 * drained["mass_in_over_d2"])
 

@@ -153,8 +153,9 @@ def _pf_cell(law: PouliquenForterre, material: Material) -> PFCell:
 
 def open_chute_args(h_start, protocol: Protocol, rheology: Rheology | PouliquenForterre, material: Material,
                     geometry: ChuteGeometry) -> OpenChuteArgs:
-    """Dimensionless, checked :class:`~granular_jax.continuum.saint_venant.OpenChuteArgs` from SI inputs (h_start [m]); ``rheology``
-    a mu(I) :class:`Rheology` or a :class:`~granular_jax.rheology.PouliquenForterre` law. Needs
+    """Dimensionless, checked :class:`~granular_jax.continuum.saint_venant.OpenChuteArgs` from SI
+    inputs (h_start [m]); ``rheology`` a mu(I) :class:`Rheology` or a
+    :class:`~granular_jax.rheology.PouliquenForterre` law. Needs
     float64 (``jax_enable_x64``; the CLI sets it): in float32 the runs end "not detected" (measured)."""
     if not jax.config.jax_enable_x64:
         raise RuntimeError("the open chute needs float64: call jax.config.update('jax_enable_x64', True) "

@@ -157,10 +157,12 @@ class PFCell(eqx.Module):
       equation is the quadratic c L s^2 + (c beta h + K L + a (tan z2 - tan z1) L) s + K beta h = 0,
       K = a tan z1 - |v| - c gamma < 0, whose positive root is taken in closed form; if that root
       has Fr < beta, the root lies on the intermediate branch, g(w) = beta c w - a D w^kappa = |v|
-      - a mu_s, w = Fr / beta in (0, 1), D = mu_s - mu_d(h, beta): g is convex with g(0) = 0, so
-      the root of g = R > 0 is unique and :data:`NEWTON_ITERATIONS` safeguarded Newton steps from
-      w = 1 find it to round-off; one more Newton step outside ``stop_gradient`` gives the
-      derivative of the root by the implicit function theorem.
+      - a mu_s, w = Fr / beta in (0, 1), D = mu_s - mu_d(h, beta): for D >= 0 (gamma = 0) g is
+      convex with g(0) = 0, so the root of g = R > 0 is unique and :data:`NEWTON_ITERATIONS`
+      safeguarded Newton steps from w = 1 find it to round-off; for D < 0 (gamma > 0, thin layers)
+      g is increasing and concave, Newton runs from the left, or in y = w^kappa where the root is
+      below double precision's reach in w; one more Newton step outside ``stop_gradient`` gives
+      the derivative of the root by the implicit function theorem.
 
     For |v| <= a mu_s a decelerating layer has at most two more roots on the weakening
     intermediate branch (g(w) <= 0 there): rest is taken. No regularisation: u_1 is exactly 0 at rest.
@@ -198,33 +200,58 @@ class PFCell(eqx.Module):
         disc = B**2 - 4.0 * c * self.L * K * self.beta * h
         s = -2.0 * K * self.beta * h / (B + jnp.sqrt(disc))
         fr_dyn = s - self.gamma
-        # intermediate branch: beta c w - a D w^kappa = R on (0, 1); elsewhere R is set so that w = 1
+        # intermediate branch: g(w) = beta c w - a D w^kappa - R = 0 on (0, 1) (elsewhere R is set so
+        # that the root is w = 1); D >= 0 (weakening): g convex, Newton from w = 1; D < 0
+        # (strengthening, gamma > 0, thin layers): g concave, Newton from w_L = (R + a D) / (beta c)
+        # where that is > 0, else in y = w^kappa, g(y) = beta c y^(1/kappa) - a D y - R, convex,
+        # from y = R / (-a D): monotone from either side, kept inside the bracket [0, 1].
         D = ms - self.mu_dynamic(h, self.beta)
         bc = self.beta * c
         inter = moves & (fr_dyn < self.beta)
-        R = jnp.where(inter, av - a * ms, bc - a * D)
+        aD = a * D
+        R = jnp.where(inter, av - a * ms, bc - aD)
+        in_y = inter & (D < 0) & (R <= -aD)
+        R_w = jnp.where(in_y, bc - aD, R)
+        R_y = jnp.where(in_y, R, bc - aD)
+        k = self.kappa
 
-        def g(w, bc, aD, R):
-            return bc * w - aD * w**self.kappa - R
+        def g_w(w, bc, aD, R):
+            return bc * w - aD * w**k - R
 
-        def newton(w, bc, aD, R):
-            return w - g(w, bc, aD, R) / (bc - aD * self.kappa * w ** (self.kappa - 1.0))
+        def n_w(w, bc, aD, R):
+            return w - g_w(w, bc, aD, R) / (bc - aD * k * w ** (k - 1.0))
 
-        coef = (bc, a * D, R)
-        frozen = jax.lax.stop_gradient(coef)
+        def g_y(y, bc, aD, R):
+            return bc * y ** (1.0 / k) - aD * y - R
 
-        def body(_, st):
-            w, lo, hi = st
-            gw = g(w, *frozen)
-            lo, hi = jnp.where(gw < 0, w, lo), jnp.where(gw >= 0, w, hi)
-            wn = newton(w, *frozen)
-            ok = (wn >= lo) & (wn <= hi) & jnp.isfinite(wn)
-            return jnp.where(ok, wn, 0.5 * (lo + hi)), lo, hi
+        def n_y(y, bc, aD, R):
+            return y - g_y(y, bc, aD, R) / (bc / k * y ** (1.0 / k - 1.0) - aD)
+
+        def solve(g, newton, x0, coef):
+            frozen = jax.lax.stop_gradient(coef)
+
+            def body(_, st):
+                x, lo, hi = st
+                gx = g(x, *frozen)
+                lo, hi = jnp.where(gx < 0, x, lo), jnp.where(gx >= 0, x, hi)
+                xn = newton(x, *frozen)
+                ok = (xn >= lo) & (xn <= hi) & jnp.isfinite(xn)
+                return jnp.where(ok, xn, 0.5 * (lo + hi)), lo, hi
+
+            x0 = jax.lax.stop_gradient(x0)
+            x, _, _ = jax.lax.fori_loop(0, NEWTON_ITERATIONS, body, (x0, jnp.zeros_like(x0), jnp.ones_like(x0)))
+            return x
 
         one = jnp.ones_like(h)
-        w, _, _ = jax.lax.fori_loop(0, NEWTON_ITERATIONS, body, (one, 0.0 * one, one))
-        w = jax.lax.stop_gradient(jnp.where(inter & (w > 0), w, 1.0))
-        w = newton(w, *coef)  # one step outside stop_gradient: the implicit-function-theorem derivative
+        w_left = jnp.clip((R_w + aD) / bc, 0.0, 1.0)
+        w0 = jnp.where(inter & (D < 0) & ~in_y, w_left, one)
+        w = solve(g_w, n_w, w0, (bc, aD, R_w))
+        w = jax.lax.stop_gradient(jnp.where(inter & ~in_y & (w > 0), w, 1.0))
+        w = n_w(w, bc, aD, R_w)  # one step outside stop_gradient: the implicit-function-theorem derivative
+        y0 = jnp.where(in_y, jnp.clip(R_y / jnp.where(in_y, -aD, 1.0), 0.0, 1.0), one)
+        y = solve(g_y, n_y, y0, (bc, aD, R_y))
+        y = jax.lax.stop_gradient(jnp.where(in_y & (y > 0), y, 1.0))
+        w = jnp.where(in_y, n_y(y, bc, aD, R_y) ** (1.0 / k), w)
         fr = jnp.where(inter, self.beta * w, fr_dyn)
         U = jnp.where(moves, c * fr, 0.0)
         return jnp.sign(v) * U
