@@ -34,3 +34,38 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if item.path in shared:
             item.add_marker(pytest.mark.xdist_group("small_packing"))
+
+
+class CliRun:
+    """One in-process command and the checks of its refusal (the bad-input tests)."""
+
+    def __init__(self, capsys):
+        self.capsys = capsys
+
+    def __call__(self, argv):
+        """(status, stderr lines) of ``granular-jax ARGV``."""
+        from granular_jax.cli import main  # noqa: PLC0415
+
+        code = main([str(a) for a in argv])
+        err = [line for line in self.capsys.readouterr().err.splitlines() if line.strip()]
+        return code, err
+
+    @staticmethod
+    def assert_clean(code, err, names, out=None, every=False):
+        """Exit 2, one stderr line without a traceback naming one of ``names`` (``every``: all
+        of them; case-insensitive), nothing written under ``out``."""
+        assert code == 2, (code, err)
+        assert len(err) == 1, err
+        assert "Traceback" not in err[0] and "codec" not in err[0], err
+        names = (names,) if isinstance(names, str) else tuple(names)
+        found = [n.lower() in err[0].lower() for n in names]
+        assert all(found) if every else any(found), (names, err[0])
+        if out is not None:
+            out = str(out)
+            assert not os.path.exists(out) or (os.path.isdir(out) and not os.listdir(out)), out
+
+
+@pytest.fixture
+def cli(capsys):
+    """:class:`CliRun` on pytest's captured stderr."""
+    return CliRun(capsys)

@@ -21,22 +21,8 @@ from granular_jax.cli import main
 jax.config.update("jax_enable_x64", True)
 
 
-def run_cli(argv, capsys):
-    """(status, stderr lines) of one in-process command."""
-    code = main([str(a) for a in argv])
-    err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
-    return code, err
 
 
-def assert_clean(code, err, names, out=None):
-    """Exit 2, one stderr line naming one of ``names``, nothing written under ``out``."""
-    assert code == 2, (code, err)
-    assert len(err) == 1, err
-    assert "Traceback" not in err[0], err
-    names = (names,) if isinstance(names, str) else tuple(names)
-    assert any(n in err[0] for n in names), (names, err[0])
-    if out is not None:
-        assert not os.path.exists(out) or not os.listdir(out), os.listdir(out)
 
 
 SW = ["sweep", "--quiet", "--protocol", "start", "--h", "10", "--rate", "1", "--ut", "0.1"]
@@ -70,11 +56,11 @@ MAGNITUDES = [  # (argv, the name in the message); the probe's cases and their s
 
 
 @pytest.mark.parametrize("argv,name", MAGNITUDES, ids=[" ".join(a[0][-2:]) + f" [{a[0][0]}]" for a in MAGNITUDES])
-def test_magnitudes_refused_with_their_range(argv, name, tmp_path, capsys):
+def test_magnitudes_refused_with_their_range(argv, name, tmp_path, cli):
     out = tmp_path / "out"
     has_out = argv[0] != "quasi-static"
-    code, err = run_cli(argv + (["--out", out] if has_out else []), capsys)
-    assert_clean(code, err, name, out if has_out else None)
+    code, err = cli(argv + (["--out", out] if has_out else []))
+    cli.assert_clean(code, err, name, out if has_out else None)
     if "must be <=" in err[0] or "must be >=" in err[0]:
         assert "(" in err[0], err[0]  # the reason of the range
 
@@ -177,11 +163,11 @@ SIZES = [  # each refused from the flags alone, with the estimate
 
 
 @pytest.mark.parametrize("argv,name", SIZES)
-def test_sizes_refused_with_an_estimate(argv, name, tmp_path, capsys):
+def test_sizes_refused_with_an_estimate(argv, name, tmp_path, cli):
     out = tmp_path / "out"
     has_out = argv[0] != "quasi-static"
-    code, err = run_cli(argv + (["--out", out] if has_out else []), capsys)
-    assert_clean(code, err, name, out if has_out else None)
+    code, err = cli(argv + (["--out", out] if has_out else []))
+    cli.assert_clean(code, err, name, out if has_out else None)
     assert "GiB" in err[0], err[0]
 
 
@@ -206,11 +192,11 @@ RULES = [
 
 
 @pytest.mark.parametrize("argv,name", RULES)
-def test_rules_stated_in_help_are_enforced(argv, name, tmp_path, capsys):
+def test_rules_stated_in_help_are_enforced(argv, name, tmp_path, cli):
     out = tmp_path / "out"
     has_out = argv[0] != "quasi-static"
-    code, err = run_cli(argv + (["--out", out] if has_out else []), capsys)
-    assert_clean(code, err, name, out if has_out else None)
+    code, err = cli(argv + (["--out", out] if has_out else []))
+    cli.assert_clean(code, err, name, out if has_out else None)
 
 
 @pytest.mark.parametrize("command", ["sweep", "history", "quasi-static", "erosion"])
@@ -249,10 +235,10 @@ WRITERS = [SW, SWS, HI, ER]
 
 @pytest.mark.parametrize("how", ["under-a-file", "deep-under-a-file", "the-file", "sysfs"])
 @pytest.mark.parametrize("i", range(len(WRITERS)), ids=["sweep", "sweep-stop", "history", "erosion"])
-def test_unwritable_out_found_before_the_work(i, how, tmp_path, capsys):
+def test_unwritable_out_found_before_the_work(i, how, tmp_path, cli):
     out, says = _unwritable(tmp_path, how)
-    code, err = run_cli(WRITERS[i] + ["--out", out], capsys)
-    assert_clean(code, err, "out")
+    code, err = cli(WRITERS[i] + ["--out", out])
+    cli.assert_clean(code, err, "out")
     assert says in err[0], err[0]
     assert not os.path.exists("/sys/kernel/granular_jax_out_probe")
     assert sorted(os.listdir(tmp_path)) in ([], ["afile"])
@@ -291,16 +277,16 @@ HINTS = [  # (error raised by a command, a fragment the one line must hold, one 
 
 
 @pytest.mark.parametrize("error,says,never", HINTS, ids=["lmp", "mpich", "lammps", "memory", "solver"])
-def test_hints_point_the_right_way(error, says, never, monkeypatch, capsys):
+def test_hints_point_the_right_way(error, says, never, monkeypatch, cli):
     import granular_jax.cli.continuum as cc
 
     monkeypatch.setattr(cc, "cmd_quasi_static", _raise(error))
-    code, err = run_cli(["quasi-static"], capsys)
+    code, err = cli(["quasi-static"])
     assert code == 2 and len(err) == 1, err
     assert says in err[0] and never not in err[0], err[0]
 
 
-def test_history_solver_failure_names_h(monkeypatch, tmp_path, capsys):
+def test_history_solver_failure_names_h(monkeypatch, tmp_path, cli):
     """A solver that gives up on a valid-looking history: one line naming h, exit 2, nothing written."""
     import granular_jax.continuum.ramps as ramps
 
@@ -309,11 +295,11 @@ def test_history_solver_failure_names_h(monkeypatch, tmp_path, capsys):
 
     monkeypatch.setattr(ramps, "flow_development", give_up)
     out = tmp_path / "out"
-    code, err = run_cli(HI + ["--out", out], capsys)
-    assert_clean(code, err, "h = 10 d", out)
+    code, err = cli(HI + ["--out", out])
+    cli.assert_clean(code, err, "h = 10 d", out)
 
 
-def test_traced_error_becomes_one_line(monkeypatch, capsys):
+def test_traced_error_becomes_one_line(monkeypatch, cli):
     """An equinox run-time check escaping a solve: its own message, without the callback traceback."""
     import granular_jax.cli.continuum as cc
 
@@ -321,12 +307,12 @@ def test_traced_error_becomes_one_line(monkeypatch, capsys):
             "equinox._errors._EquinoxRuntimeError: beta must be finite (a traced value, inside jit/vmap/grad)\n"
             "\n--------------------\nAn error occurred during the runtime of your JAX program!")
     monkeypatch.setattr(cc, "cmd_quasi_static", _raise(RuntimeError(text)))
-    code, err = run_cli(["quasi-static"], capsys)
+    code, err = cli(["quasi-static"])
     assert code == 2 and len(err) == 1, err
     assert err[0].startswith("granular-jax: error: beta must be finite"), err[0]
 
 
-def test_missing_lmp_from_the_lammps_module(monkeypatch, capsys):
+def test_missing_lmp_from_the_lammps_module(monkeypatch):
     """The real dem/lammps executable() message reaches the user unchanged (the extra, not pip install lammps)."""
     import shutil
 
@@ -343,7 +329,7 @@ def test_missing_lmp_from_the_lammps_module(monkeypatch, capsys):
 
 @pytest.mark.parametrize("flags,name", [(["--beta", "1e3"], "beta"), (["--mu-s", "5"], "mu_s"),
                                         (["--calibration", "@huge"], "cal.json"), (["--phi", "0.1"], "phi")])
-def test_compare_magnitudes_refused(flags, name, tmp_path, capsys):
+def test_compare_magnitudes_refused(flags, name, tmp_path, cli):
     """compare (its command is in cli/continuum.py): flags and a calibration.json out of range."""
     import json
     import shutil
@@ -354,5 +340,5 @@ def test_compare_magnitudes_refused(flags, name, tmp_path, capsys):
     cal.write_text(json.dumps(dict(mu_s=0.3, beta=1e300)))
     flags = [str(cal) if f == "@huge" else f for f in flags]
     out = tmp_path / "out"
-    code, err = run_cli(["compare", "--quiet", "--dem-angles", angles, *flags, "--out", out], capsys)
-    assert_clean(code, err, name, out)
+    code, err = cli(["compare", "--quiet", "--dem-angles", angles, *flags, "--out", out])
+    cli.assert_clean(code, err, name, out)

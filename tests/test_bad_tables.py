@@ -26,22 +26,8 @@ from granular_jax.cli import main
 DATA = os.path.join(os.path.dirname(os.path.abspath(__file__)), "data")
 
 
-def run_cli(argv, capsys):
-    """(status, stderr lines) of one in-process command."""
-    code = main([str(a) for a in argv])
-    err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
-    return code, err
 
 
-def assert_clean(code, err, names, out=None):
-    """Exit 2, one stderr line containing every one of ``names``, nothing written under ``out``."""
-    assert code == 2, (code, err)
-    assert len(err) == 1, err
-    assert "Traceback" not in err[0] and "codec" not in err[0], err
-    for n in (names,) if isinstance(names, str) else names:
-        assert n.lower() in err[0].lower(), (n, err[0])
-    if out is not None:
-        assert not os.path.exists(out) or not os.listdir(out), os.listdir(out)
 
 
 def _copy(src, dst):
@@ -109,19 +95,19 @@ def _table_cmd(kind, path, tmp_path):
 
 @pytest.mark.parametrize("how", HOW)
 @pytest.mark.parametrize("kind", sorted(TABLES))
-def test_damaged_table_named_with_row_and_column(kind, how, tmp_path, capsys):
+def test_damaged_table_named_with_row_and_column(kind, how, tmp_path, cli):
     table, column = TABLES[kind]
     if kind == "compare" and how == "neg":
         column = "h_over_d"  # a negative angle is an angle; a negative thickness is not
     path, row = damaged(tmp_path, table, how, column)
     out = tmp_path / "out"
-    code, err = run_cli(_table_cmd(kind, path, tmp_path) + ["--out", out], capsys)
+    code, err = cli(_table_cmd(kind, path, tmp_path) + ["--out", out])
     names = [path.name]
     if row is not None:
         names.append(f"row {row}")
     if how in ("nonnum", "nan", "neg", "nocol"):
         names.append(column)
-    assert_clean(code, err, names, out)
+    cli.assert_clean(code, err, names, out, every=True)
 
 
 def test_every_cell_count_and_binary_case_says_what(tmp_path):
@@ -209,12 +195,12 @@ def _run_dir(tmp_path, how="ok", result=None):
 
 @pytest.mark.parametrize("how,words", [("trunc", "row 70"), ("bin", "not a text"), ("nonnum", "row 3: theta_deg"),
                                        ("extra", "row 3")])
-def test_damaged_timeseries_named(how, words, tmp_path, capsys):
+def test_damaged_timeseries_named(how, words, tmp_path, cli):
     ts = _run_dir(tmp_path, how)
     out = tmp_path / "out"
-    code, err = run_cli(["calibrate", "--runs", _copy("runs.csv", tmp_path / "r.csv"), "--timeseries", ts,
-                         "--loss", "transient", "--out", out], capsys)
-    assert_clean(code, err, ["timeseries.csv", words], out)
+    code, err = cli(["calibrate", "--runs", _copy("runs.csv", tmp_path / "r.csv"), "--timeseries", ts,
+                         "--loss", "transient", "--out", out])
+    cli.assert_clean(code, err, ["timeseries.csv", words], out, every=True)
 
 
 @pytest.mark.parametrize("result,words", [
@@ -225,12 +211,12 @@ def test_damaged_timeseries_named(how, words, tmp_path, capsys):
      "material.d"),
     ('{"parameters": {"protocol": "start", "rate_deg_s": 1', "not valid JSON"),
 ])
-def test_damaged_result_json_named(result, words, tmp_path, capsys):
+def test_damaged_result_json_named(result, words, tmp_path, cli):
     ts = _run_dir(tmp_path, result=result)
     out = tmp_path / "out"
-    code, err = run_cli(["calibrate", "--runs", _copy("runs.csv", tmp_path / "r.csv"), "--timeseries", ts,
-                         "--loss", "transient", "--out", out], capsys)
-    assert_clean(code, err, ["result.json", words], out)
+    code, err = cli(["calibrate", "--runs", _copy("runs.csv", tmp_path / "r.csv"), "--timeseries", ts,
+                         "--loss", "transient", "--out", out])
+    cli.assert_clean(code, err, ["result.json", words], out)
 
 
 CALIBRATIONS = {  # class 5 (damaged) and class 1 (out of range): (content, the words)
@@ -251,7 +237,7 @@ CALIBRATIONS = {  # class 5 (damaged) and class 1 (out of range): (content, the 
 
 
 @pytest.mark.parametrize("how", sorted(CALIBRATIONS))
-def test_damaged_or_out_of_range_calibration_json_named(how, tmp_path, capsys):
+def test_damaged_or_out_of_range_calibration_json_named(how, tmp_path, cli):
     cal = tmp_path / f"cal_{how}.json"
     text, words = CALIBRATIONS[how]
     if text is None:
@@ -259,9 +245,9 @@ def test_damaged_or_out_of_range_calibration_json_named(how, tmp_path, capsys):
     else:
         cal.write_text(text)
     out = tmp_path / "out"
-    code, err = run_cli(["compare", "--quiet", "--dem-angles", _copy("angles.csv", tmp_path / "a.csv"),
-                         "--calibration", cal, "--out", out], capsys)
-    assert_clean(code, err, [cal.name, words], out)
+    code, err = cli(["compare", "--quiet", "--dem-angles", _copy("angles.csv", tmp_path / "a.csv"),
+                         "--calibration", cal, "--out", out])
+    cli.assert_clean(code, err, [cal.name, words], out)
     from granular_jax.tables import read_calibration
 
     with pytest.raises(ValueError, match=re.escape(cal.name)):
@@ -274,12 +260,12 @@ def test_damaged_or_out_of_range_calibration_json_named(how, tmp_path, capsys):
 @pytest.mark.parametrize("command", ["calibrate", "debias"])
 @pytest.mark.parametrize("flag,value,name", [("--beta0", "1e300", "beta"), ("--mu-s0", "-1", "mu_s"),
                                              ("--mu-s0", "nan", "mu_s")])
-def test_start_values_out_of_range_refused(command, flag, value, name, tmp_path, capsys):
+def test_start_values_out_of_range_refused(command, flag, value, name, tmp_path, cli):
     out = tmp_path / "out"
     argv = (["calibrate", "--runs", _copy("runs.csv", tmp_path / "r.csv"), "--loss", "steady"] if command == "calibrate"
             else ["debias", "--no-figure", "--n-cells", "16", "--data", _copy("angles.csv", tmp_path / "a.csv")])
-    code, err = run_cli(argv + [flag, value, "--out", out], capsys)
-    assert_clean(code, err, [name, flag], out)
+    code, err = cli(argv + [flag, value, "--out", out])
+    cli.assert_clean(code, err, [name, flag], out)
 
 
 def test_start_values_out_of_range_refused_by_the_api():
@@ -343,15 +329,15 @@ UNFIT = "h_over_d,d_m,rate_deg_s,protocol,theta_deg,u_t_m_s\n10,0.00075,1,start,
     ("10,0.00075,1,stop,89.0,\n40,0.00075,1,stop,1.0,\n", ["row 3", "theta0_deg 24", "above"]),
     ("10,0.00075,1,start,5.0,0.1\n40,0.00075,1,stop,1.0,\n", ["row 3", "theta0_deg 8", "below"]),
 ])
-def test_debias_names_rows_no_ramp_reaches(rows, words, tmp_path, capsys):
+def test_debias_names_rows_no_ramp_reaches(rows, words, tmp_path, cli):
     data = tmp_path / "angles.csv"
     data.write_text(UNFIT + rows)
     out = tmp_path / "out"
-    code, err = run_cli(["debias", "--no-figure", "--n-cells", "16", "--data", data, "--out", out], capsys)
-    assert_clean(code, err, ["angles.csv"] + words, out)
+    code, err = cli(["debias", "--no-figure", "--n-cells", "16", "--data", data, "--out", out])
+    cli.assert_clean(code, err, ["angles.csv"] + words, out)
 
 
-def test_debias_start_the_model_cannot_take_names_rows_and_flags(tmp_path, capsys, monkeypatch):
+def test_debias_start_the_model_cannot_take_names_rows_and_flags(tmp_path, monkeypatch, cli):
     """A fit whose model is not finite at its start: the file's rows and the start-value flags."""
     import granular_jax.debias as db
     from granular_jax.fitting import StartValueError
@@ -362,9 +348,8 @@ def test_debias_start_the_model_cannot_take_names_rows_and_flags(tmp_path, capsy
     monkeypatch.setattr(db, "least_squares", fail)
     out = tmp_path / "out"
     data = _copy("angles.csv", tmp_path / "a.csv")
-    code, err = run_cli(["debias", "--no-figure", "--n-cells", "16", "--data", data, "--mu-s0", "0.4", "--out", out],
-                        capsys)
-    assert_clean(code, err, ["a.csv", "row(s) 3, 6", "mu_s = 0.4", "--mu-s0", "--beta0"], out)
+    code, err = cli(["debias", "--no-figure", "--n-cells", "16", "--data", data, "--mu-s0", "0.4", "--out", out])
+    cli.assert_clean(code, err, ["a.csv", "row(s) 3, 6", "mu_s = 0.4", "--mu-s0", "--beta0"], out)
 
 
 # ------------------------------------------------------------------------------ 4. unwritable --out
@@ -387,11 +372,11 @@ def unwritable(tmp_path):
 
 
 @pytest.mark.parametrize("command", ["calibrate", "debias"])
-def test_unwritable_out_found_before_the_work(command, unwritable, tmp_path, capsys):
+def test_unwritable_out_found_before_the_work(command, unwritable, tmp_path, cli):
     argv = (["calibrate", "--runs", _copy("runs.csv", tmp_path / "r.csv"), "--loss", "steady"] if command == "calibrate"
             else ["debias", "--no-figure", "--n-cells", "16", "--data", _copy("angles.csv", tmp_path / "a.csv")])
-    code, err = run_cli(argv + ["--out", unwritable], capsys)
-    assert_clean(code, err, ["out", os.path.dirname(unwritable)])
+    code, err = cli(argv + ["--out", unwritable])
+    cli.assert_clean(code, err, ["out", os.path.dirname(unwritable)])
     assert not os.path.exists(unwritable)
 
 

@@ -16,6 +16,8 @@ import os
 import sys
 import time
 
+import numpy as np
+
 from .._checks import check_choice, check_nonnegative, check_positive, check_range
 from ..dem.errors import BlowUpError, NotSteadyError
 from ..dem.files import packing_meta, read_npz, save_state, write_profiles
@@ -24,7 +26,7 @@ from ..dem.lammps import LammpsEngine, executable
 from ..dem.plot import plot_run
 from ..dem.prepare import check_geometry, prepare
 from ..dem.protocol_run import run_protocol
-from ..dem.run_files import RunFiles, check_resume
+from ..dem.run_files import RunFiles, check_ensemble, check_resume
 from ..dem.series import series_si
 from ..dem.settings import CAMPAIGN_ANGLES, CAMPAIGN_H, CAMPAIGN_RATES, H_OVER_D, Settings
 from ..dem.system import FLOAT32_MIN_STIFFNESS, Units, check_dt_ratio
@@ -164,18 +166,38 @@ def _validate_run(args) -> tuple[str, float, float]:
     if args.float32 and args.stiffness_scale is not None:
         check_float32(True, args.stiffness_scale)
     check_out(args.out)
-    _, meta = read_npz(args.packing)  # a one-line ValueError unless a packing whose state can run
-    check_kind(args.packing, meta, args.protocol)
-    if args.float32 and args.stiffness_scale is None:
-        check_float32(True, meta["stiffness_scale"], " (the packing's; give --stiffness-scale)")
-    if args.snapshot_every is not None:
-        check_snapshot_every(args, meta)
+    for path in _packings(args):
+        _, meta = read_npz(path)  # a one-line ValueError unless a packing whose state can run
+        check_kind(path, meta, args.protocol)
+        if args.float32 and args.stiffness_scale is None:
+            check_float32(True, meta["stiffness_scale"], " (the packing's; give --stiffness-scale)")
+        if args.snapshot_every is not None:
+            check_snapshot_every(args, meta)
+    if len(_packings(args)) > 1:
+        check_ensemble(_packings(args))
     if args.resume:
         ck = os.path.join(args.out, "checkpoint.npz")
         if not os.path.isfile(ck):
             raise ValueError(f"resume: no checkpoint.npz in {args.out!r}")
         check_resume(ck, args.packing, dict(run_params(args, *run), **resumed_law(args)))
     return run
+
+
+def _packings(args) -> list[str]:
+    return [args.packing] if isinstance(args.packing, str) else list(args.packing)
+
+
+def ensemble_summary(result: dict, keys=("theta_start_deg", "theta_stop_deg", "u_top_m_s")) -> dict:
+    """Mean, sample standard deviation and count over an ensemble's members of each per-member
+    value of ``keys`` in ``result`` (None and NaN left out): {key: dict(mean, std, n)}."""
+    out = {}
+    for k in keys:
+        if isinstance(result.get(k), list):
+            x = np.array([np.nan if v is None else v for v in result[k]], float)
+            x = x[np.isfinite(x)]
+            out[k] = dict(mean=float(x.mean()) if x.size else None,
+                          std=float(x.std(ddof=1)) if x.size > 1 else None, n=int(x.size))
+    return out
 
 
 def run_files(args, params: dict) -> RunFiles:
@@ -188,7 +210,10 @@ def run_files(args, params: dict) -> RunFiles:
 
 
 def cmd_run(args) -> int:
+    args.packing = args.packing[0] if len(args.packing) == 1 else list(args.packing)
     if args.protocol == "erosion":
+        if not isinstance(args.packing, str):
+            raise ValueError(f"packing: --protocol erosion runs one open-chute packing, got {len(args.packing)}")
         return dem_open.cmd_run_erosion(args)
     kind, angle, thr = _validate_run(args)
     enable_x64(not args.float32)
@@ -213,13 +238,26 @@ def cmd_run(args) -> int:
                          "continues it)") from None
     finally:
         run.pbar.close()
-    profiles = res.pop("profiles", None)
-    if profiles is not None:
+    profiles, members = res.pop("profiles", None), res.pop("member_profiles", None)
+    if profiles is not None:  # an ensemble's: the average over its members
         write_profiles(os.path.join(args.out, "profiles.csv"), profiles, sim.units)
-    write_timeseries(os.path.join(args.out, "timeseries.csv"), series_si(sim))
+    ser = series_si(sim)
+    if sim.batched:
+        for k, d in enumerate(run.member_dirs()):
+            write_timeseries(os.path.join(d, "timeseries.csv"), {key: v[:, k] for key, v in ser.items()})
+            if members is not None:
+                write_profiles(os.path.join(d, "profiles.csv"), members[k], sim.units)
+        res["ensemble"] = ensemble_summary(res)
+    else:
+        write_timeseries(os.path.join(args.out, "timeseries.csv"), ser)
     result = run.finish(sim, res)
-    print(f"wrote {args.out}: " + ", ".join(f"{k} = {result[k]}" for k in
-                                             ("theta_start_deg", "theta_stop_deg", "u_top_m_s") if k in result))
+    shown = ("theta_start_deg", "theta_stop_deg", "u_top_m_s")
+    if sim.batched:
+        print(f"wrote {args.out} ({len(run.member_dirs())} packings, per packing in {args.out}/p<k>/): " + ", ".join(
+            f"{k} = {v['mean']:.6g} +- {v['std'] or 0:.3g} (n = {v['n']})" for k, v in result["ensemble"].items()
+            if v["mean"] is not None))
+    else:
+        print(f"wrote {args.out}: " + ", ".join(f"{k} = {result[k]}" for k in shown if k in result))
     return 0
 
 
@@ -330,8 +368,11 @@ def register(subparsers) -> None:
     p.add_argument("--out", required=True, help="packing file (.npz)")
     p.set_defaults(func=reporting_blowups(cmd_prepare))
 
-    r = sub.add_parser("run", help="start, stop or steady run from a packing (exit 3 if it blows up)")
-    r.add_argument("packing")
+    r = sub.add_parser("run", help="start, stop or steady run from a packing, or an ensemble of packings as one "
+                       "program (exit 3 if it blows up)")
+    r.add_argument("packing", nargs="+", help="packing file(s) of dem prepare; several (packings of one thickness "
+                   "and L_x, other seeds) run as one vmapped ensemble: result.json holds each member's values and "
+                   "their mean and spread, OUT/p<k>/ each member's timeseries, profiles and final state")
     flag(r, "--protocol", None, "start, stop, steady, or erosion (an open chute's laboratory protocol: tilt "
           "from --angle, hold at detection, run until the camera's u_top < --u-stop)", type=str, default="steady")
     flag(r, "--rate", "rate_deg_s", "|theta_dot| [deg/s]")

@@ -221,23 +221,51 @@ def load_sim(path: str, *, dtype=jnp.float64, protocol=None, stiffness_scale=Non
     return sim, meta, a
 
 
+def read_meta(path: str) -> dict:
+    """The ``meta`` of one of our .npz files (a packing, a checkpoint, a record) without its
+    arrays; ValueError with one line otherwise."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            meta = json.loads(str(z["meta"]))
+    except Exception:
+        raise ValueError(f"{path!r} is not a granular_jax DEM file (.npz with meta)") from None
+    if meta.get("format") != FORMAT:
+        raise ValueError(f"{path!r} is not a granular_jax DEM file (format {meta.get('format')!r})")
+    return meta
+
+
 def load_checkpoint(path: str, *, dtype=jnp.float64):
-    """A run's checkpoint (:func:`save_state` with ``kind="checkpoint"``, the series as
-    ``extra``, ``meta["run_stage"]``), restored bit for bit. Returns (sim, meta, resume)
-    with resume = dict(stage, series, sums) for :func:`granular_jax.dem.protocol_run.run_protocol`."""
-    sim, meta, arrays = load_sim(path, dtype=dtype, exact=True)
+    """A run's checkpoint (:func:`save_checkpoint`), restored bit for bit. Returns (sim, meta,
+    resume) with resume = dict(stage, series, sums) for
+    :func:`granular_jax.dem.protocol_run.run_protocol`."""
+    if "record" in read_meta(path):  # a batch: a record of the whole vmapped Sim
+        rec, meta = load_record(path)
+        sim = sim_from_record(rec["sim"]).replace(chunk=int(meta.get("chunk", 0)))
+        series = {k: (np.asarray(v),) for k, v in rec["series"].items()}
+        sums = rec["sums"]
+    else:
+        sim, meta, arrays = load_sim(path, dtype=dtype, exact=True)
+        series = {k[2:]: tuple(np.asarray(v)[None]) for k, v in arrays.items() if k.startswith("x_")}
+        sums = _profile_sums_from(arrays)
     if "run_stage" not in meta:
         raise ValueError(f"resume: {path!r} is not a checkpoint of a run (no run stage)")
     sim = sim.replace(stage=int(meta["run_stage"]))
-    series = {k[2:]: tuple(np.asarray(v)[None]) for k, v in arrays.items() if k.startswith("x_")}
-    return sim, meta, dict(stage=sim.stage, series=series, sums=_profile_sums_from(arrays))
+    return sim, meta, dict(stage=sim.stage, series=series, sums=sums)
 
 
 def save_checkpoint(path: str, sim: Sim, meta: dict, **more) -> None:
     """Save a running stage (state, stage index ``sim.stage``, series, running profile sums)
-    so that :func:`load_checkpoint` continues it exactly; ``more`` goes into ``meta``."""
+    so that :func:`load_checkpoint` continues it exactly; ``more`` goes into ``meta``. A
+    single system is a packing-like file (:func:`save_state`, the series as ``x_<name>``), a
+    batch a record of the whole Sim (:func:`sim_record`)."""
     extra = {k: np.concatenate(v, 0) for k, v in sim.series.items()}
-    save_state(path, sim, dict(meta, run_stage=sim.stage, **more), kind="checkpoint", extra=extra)
+    meta = dict(meta, run_stage=sim.stage, **more)
+    if sim.batched:
+        sums = None if sim.profile_sums is None else jax.device_get(sim.profile_sums)
+        save_record(path, dict(sim=sim_record(sim), series=extra, sums=sums), dict(meta, chunk=sim.chunk),
+                    kind="checkpoint")
+    else:
+        save_state(path, sim, meta, kind="checkpoint", extra=extra)
 
 
 def write_xyz(path: str, sim: Sim, time_s: float, append: bool = True) -> None:

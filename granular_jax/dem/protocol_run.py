@@ -13,6 +13,7 @@ from typing import Callable
 import numpy as np
 
 from ..protocol import DETECT_WINDOW_S, Protocol
+from .batch import stack_members
 from .driver import advance, restart
 from .measure import STEADY_TOL, U_FLOW
 from .ramps import RampDone, detection
@@ -29,6 +30,12 @@ def _run_stages(protocol: Protocol, preflow_s: float = 0.0) -> list[str]:
     if kind == "steady":
         return ["steady"]
     return (["preflow"] if kind == "stop" and preflow_s > 0 else []) + ["ramp"]
+
+
+def _per_member(sim: Sim, x):
+    """A per-member statistic as result.json holds it: a float, or a list for a batch."""
+    x = np.atleast_1d(np.asarray(x, float))
+    return [float(v) for v in x] if sim.batched else float(x[0])
 
 
 def run_protocol(sim: Sim, protocol: Protocol, duration_s: float, *, preflow_s: float = 0.0,
@@ -70,6 +77,8 @@ def run_protocol(sim: Sim, protocol: Protocol, duration_s: float, *, preflow_s: 
     for i in range(first, len(stages)):
         name = stages[i]
         stage_protocol = protocol.at_start() if name == "preflow" else protocol
+        if sim.batched:  # one protocol for every member of an ensemble
+            stage_protocol = stack_members([stage_protocol] * int(np.asarray(sim.state.step).shape[0]))
         resumed = resume is not None and i == first
         if resumed:
             sim = sim.replace(protocol=stage_protocol, series=resume["series"], stage=i)
@@ -80,8 +89,8 @@ def run_protocol(sim: Sim, protocol: Protocol, duration_s: float, *, preflow_s: 
         if name == "preflow" and steady_window_s > 0:
             sim, pre = flow_until_steady(sim, preflow_s, window_s=steady_window_s, steady_tol=steady_tol, u_flow=u_flow,
                                     min_s=preflow_min_s, on_chunk=on_chunk, what="the pre-flow of the stop ramp")
-            out.update(ramp_start_u_top_m_s=float(np.atleast_1d(pre["u_top_m_s"])[0]), preflow_s_used=sim.time_s,
-                       preflow_drift=float(np.atleast_1d(pre["drift"])[0]), preflow_window_s=steady_window_s)
+            out.update(ramp_start_u_top_m_s=_per_member(sim, pre["u_top_m_s"]), preflow_s_used=sim.time_s,
+                       preflow_drift=_per_member(sim, pre["drift"]), preflow_window_s=steady_window_s)
             continue
         if name == "steady":
             sim, res = steady_measure(sim, remaining, window_start_s=0.5 * dur, steady_tol=steady_tol, u_flow=u_flow,
@@ -92,16 +101,19 @@ def run_protocol(sim: Sim, protocol: Protocol, duration_s: float, *, preflow_s: 
                           stop_when=RampDone(window_s) if name == "ramp" else None)
         if name == "preflow":  # fixed duration (steady_window_s = 0)
             u = series_si(sim)["u_top_m_s"]
-            out.update(ramp_start_u_top_m_s=float(np.mean(u[len(u) // 2:])), preflow_s_used=sim.time_s)
+            out.update(ramp_start_u_top_m_s=_per_member(sim, np.mean(u[len(u) // 2:], axis=0)),
+                       preflow_s_used=sim.time_s)
     ss = series_si(sim)
     if stages[-1] == "ramp":
         det, _, _ = detection(sim, window_s)
-        f = int(det[0])
-        key = f"theta_{protocol.columns()['protocol']}_deg"
-        out[key] = float(ss["theta_deg"][f]) if f >= 0 else None
-        out["detected"] = f >= 0
-        out["t_detect_s"] = float(ss["t_s"][f]) if f >= 0 else None
-    out["simulated_s"] = float(ss["t_s"][-1])
+        th, t = (ss[k] if sim.batched else ss[k][:, None] for k in ("theta_deg", "t_s"))
+        theta = [float(th[f, i]) if f >= 0 else None for i, f in enumerate(det)]
+        t_det = [float(t[f, i]) if f >= 0 else None for i, f in enumerate(det)]
+        one = (lambda x: x) if sim.batched else (lambda x: x[0])  # noqa: E731
+        out[f"theta_{protocol.columns()['protocol']}_deg"] = one(theta)
+        out["detected"] = one([f >= 0 for f in det.tolist()])
+        out["t_detect_s"] = one(t_det)
+    out["simulated_s"] = float(np.asarray(ss["t_s"][-1]).reshape(-1)[0])
     out["n_reallocations"] = sim.n_realloc
     out["stages"] = stages
     return sim, out

@@ -6,7 +6,8 @@ drives the progress bar, an extended-XYZ snapshot every ``snapshot_every_s`` sim
 seconds and a checkpoint every ``checkpoint_every_s`` wall seconds; :meth:`RunFiles.finish`
 writes ``final.npz``, the last checkpoint and ``result.json`` (last: it marks a finished
 run). Files of OUT: checkpoint.npz, final.npz (:mod:`granular_jax.dem.files`),
-snapshots.xyz, result.json (:func:`granular_jax.tables.write_result`).
+snapshots.xyz, result.json (:func:`granular_jax.tables.write_result`); for an ensemble of
+packings (one vmapped batch) final.npz and snapshots.xyz are per member in ``OUT/p<k>/``.
 """
 
 from __future__ import annotations
@@ -15,11 +16,14 @@ import os
 import time
 
 import jax.numpy as jnp
+import numpy as np
 
 from .. import __version__
 from ..tables import write_result
 from .errors import BlowUpError
-from .files import load_checkpoint, load_sim, packing_hash, read_npz, save_checkpoint, save_state, write_xyz
+from .batch import batch_sims, member
+from .files import (load_checkpoint, load_sim, packing_hash, read_meta, read_npz, save_checkpoint, save_state,
+                    write_xyz)
 from .progress import Progress
 
 # The run's parameters (``RunFiles.params``, a checkpoint's ``meta["run"]``) as flags, in the
@@ -38,11 +42,66 @@ FLAGS = dict(protocol="--protocol", packing_kind="the packing's kind", packing_s
 MAY_GROW = dict(duration_s=("start", "stop", "erosion"), preflow_s=("stop",))
 
 
-def packing_identity(packing: str) -> dict:
+def packing_identity(packing) -> dict:
     """packing_kind (open / periodic) and packing_sha256 (:func:`~granular_jax.dem.files.packing_hash`)
-    of a packing file (read and checked: a one-line ValueError unless a packing)."""
+    of a packing file, or of a list of them (an ensemble: the kind they share, one hash each);
+    each read and checked (a one-line ValueError unless a packing)."""
+    if not isinstance(packing, str):
+        ids = [packing_identity(p) for p in packing]
+        kinds = {i["packing_kind"] for i in ids}
+        if len(kinds) != 1:
+            raise ValueError(f"packing: an ensemble's packings must all be periodic or all open, got {sorted(kinds)}")
+        return dict(packing_kind=kinds.pop(), packing_sha256=[i["packing_sha256"] for i in ids])
     arrays, meta = read_npz(packing)
     return dict(packing_kind="open" if "open_end" in meta else "periodic", packing_sha256=packing_hash(arrays))
+
+
+def check_ensemble(packings) -> None:
+    """Raise a one-line ValueError naming the first packing that cannot join the first one's
+    ensemble (:func:`load_ensemble`), from the files alone (call before any work)."""
+    first = None
+    for p in packings:
+        arrays, meta = read_npz(p)
+        if "open_end" in meta:
+            raise ValueError(f"packing: {p!r} is an open chute: an ensemble is of periodic packings")
+        key = dict(grains=int(np.shape(arrays["diameter"])[0]), base_grains=meta["n_base"], lx=meta["lx"],
+                   material=meta.get("material"), contact=meta.get("contact"),
+                   stiffness_scale=meta.get("stiffness_scale"), dt_over_tcol=meta.get("dt_over_tcol"))
+        if first is None:
+            first = (p, key)
+            continue
+        for k, v in key.items():
+            if v != first[1][k]:
+                raise ValueError(f"packing: {p!r} has {k} {v}, {first[0]!r} {first[1][k]}: an ensemble is packings "
+                                 "of one thickness, period and law (other seeds)")
+
+
+def load_ensemble(packings, *, dtype, stiffness_scale=None, dt_over_tcol=None):
+    """(sim, meta, identity) of one packing file, or of several as one vmapped batch
+    (:func:`~granular_jax.dem.batch.batch_sims`: packings of one thickness, same grain count,
+    base and L_x, same material, contact law, stiffness scale and time step; a one-line
+    ValueError naming the first packing that differs). ``meta`` is the first packing's."""
+    paths = [packings] if isinstance(packings, str) else list(packings)
+    loaded = [load_sim(p, dtype=dtype, stiffness_scale=stiffness_scale, dt_over_tcol=dt_over_tcol) for p in paths]
+    ids = [dict(packing_kind="open" if "open_end" in m else "periodic", packing_sha256=packing_hash(a))
+           for _, m, a in loaded]
+    if len(paths) == 1:
+        return loaded[0][0], loaded[0][1], ids[0]
+    sim0, meta0 = loaded[0][0], loaded[0][1]
+    for p, (sim, meta, _) in zip(paths[1:], loaded[1:]):
+        if "open_end" in meta or "open_end" in meta0:
+            raise ValueError("packing: an ensemble of open-chute packings is not supported; run them one by one")
+        for key in ("material", "contact", "stiffness_scale", "dt_over_tcol"):
+            if meta.get(key) != meta0.get(key):
+                raise ValueError(f"packing: {p!r} has another {key} than {paths[0]!r} "
+                                 f"({meta.get(key)} against {meta0.get(key)}): an ensemble shares its law")
+        got, want = (sim.chute.n, sim.chute.n_base, sim.chute.lx), (sim0.chute.n, sim0.chute.n_base, sim0.chute.lx)
+        if got != want:
+            raise ValueError(f"packing: {p!r} has (grains, base grains, L_x) = {got}, {paths[0]!r} {want}: an "
+                             "ensemble is packings of one thickness and period (different seeds)")
+    sim = batch_sims([s for s, _, _ in loaded])
+    return sim, dict(meta0, packings=paths), dict(packing_kind="periodic",
+                                                  packing_sha256=[i["packing_sha256"] for i in ids])
 
 
 def _shown(key, value) -> str:
@@ -59,7 +118,7 @@ def check_resume(checkpoint: str, packing: str, run: dict) -> None:
     file ``packing`` are those the checkpoint ``checkpoint`` recorded (its ``meta["run"]``:
     protocol, parameters, the packing's kind and content hash). Reads only the files (no
     load): call before any work. :data:`MAY_GROW`: the values a resume may raise."""
-    _, meta = read_npz(checkpoint)
+    meta = read_meta(checkpoint)
     if "run_stage" not in meta:
         raise ValueError(f"resume: {checkpoint!r} is not a checkpoint of a run (no run stage)")
     old = meta.get("run") or {}
@@ -84,7 +143,8 @@ def check_resume(checkpoint: str, packing: str, run: dict) -> None:
 class RunFiles:
     """One run's directory ``out`` and its bookkeeping.
 
-    ``packing``: the packing file the run starts from; ``resume``: continue from
+    ``packing``: the packing file the run starts from, or a list of them (an ensemble run as one
+    vmapped batch, :func:`load_ensemble`; its per-member files go to ``out/p<k>/``); ``resume``: continue from
     ``out/checkpoint.npz`` instead (bit for bit); ``stiffness_scale`` / ``dt_over_tcol``: None
     keeps the packing's. ``params``: the run's parameters for result.json (protocol, rate, ...),
     to which the law's stiffness_scale, dt_over_tcol, float32 and the packing's identity
@@ -107,11 +167,9 @@ class RunFiles:
             old = self.meta.get("run") or {}
             ident = {k: old[k] for k in ("packing_kind", "packing_sha256") if k in old}
         else:
-            self.sim, self.meta, arrays = load_sim(packing, dtype=dtype, stiffness_scale=stiffness_scale,
-                                                   dt_over_tcol=dt_over_tcol)
+            self.sim, self.meta, ident = load_ensemble(packing, dtype=dtype, stiffness_scale=stiffness_scale,
+                                                       dt_over_tcol=dt_over_tcol)
             self.resume, self.wall_used = None, 0.0
-            ident = dict(packing_kind="open" if "open_end" in self.meta else "periodic",
-                         packing_sha256=packing_hash(arrays))
         if stiffness_scale is not None:
             self.meta["stiffness_scale"] = stiffness_scale
         if dt_over_tcol is not None:
@@ -123,12 +181,20 @@ class RunFiles:
         """Create OUT (a fresh run removes an old snapshots.xyz), start the clocks and the bar
         (``total_s`` [s] simulated at most, ``desc`` its label)."""
         os.makedirs(self.out, exist_ok=True)
-        self.xyz = os.path.join(self.out, "snapshots.xyz")
-        if not self.resumed and os.path.exists(self.xyz):
-            os.remove(self.xyz)
+        for d in self.member_dirs():
+            os.makedirs(d, exist_ok=True)
+        self.xyz = [os.path.join(d, "snapshots.xyz") for d in self.member_dirs() or [self.out]]
+        for path in self.xyz:
+            if not self.resumed and os.path.exists(path):
+                os.remove(path)
         self.t_wall0 = time.time()
         self.last_ck, self.next_snap = time.time(), 0.0
         self.pbar = Progress(desc, total_s, disable=not self.progress)
+
+    def member_dirs(self) -> list[str]:
+        """``out/p<k>/`` of each member of an ensemble (its timeseries, final state, snapshots);
+        [] for a single packing."""
+        return [os.path.join(self.out, f"p{k}") for k in range(len(self.meta.get("packings", [])))]
 
     def wall_s(self) -> float:
         """Wall seconds spent on the run, earlier sessions of a resumed run included."""
@@ -143,7 +209,8 @@ class RunFiles:
         self.sim = sim
         self.pbar(sim, ser)
         if self.snapshot_every_s is not None and sim.time_s >= self.next_snap:
-            write_xyz(self.xyz, sim, sim.time_s)
+            for k, path in enumerate(self.xyz):
+                write_xyz(path, member(sim, k) if sim.batched else sim, sim.time_s)
             self.next_snap = sim.time_s + self.snapshot_every_s
         if time.time() - self.last_ck >= self.checkpoint_every_s:
             self.checkpoint(sim)
@@ -163,7 +230,13 @@ class RunFiles:
         out = dict(parameters=self.params, version=__version__,
                    packing_meta={k: v for k, v in self.meta.items() if k != "capacities"}, **result)
         out["wall_s"] = self.wall_s()
-        save_state(os.path.join(self.out, "final.npz"), sim, dict(self.meta, run=self.params), kind="packing")
+        meta = {k: v for k, v in self.meta.items() if k != "packings"}
+        if sim.batched:
+            for k, (d, path) in enumerate(zip(self.member_dirs(), self.meta["packings"])):
+                save_state(os.path.join(d, "final.npz"), member(sim, k), dict(meta, run=self.params, packing=path),
+                           kind="packing")
+        else:
+            save_state(os.path.join(self.out, "final.npz"), sim, dict(meta, run=self.params), kind="packing")
         self.checkpoint(sim)
         write_result(os.path.join(self.out, "result.json"), out)  # last: marks a finished run
         return out

@@ -1,13 +1,10 @@
 """The paper's Fig. 4 from the DEM: theta_start against the threshold u_t at 1 deg/s.
 
-    python studies/dem_fig4/dem_fig4.py [--runs studies/dem_fig4/runs] [--out studies/dem_fig4]
+    python studies/dem_fig4/dem_fig4.py [--crossings studies/dem_fig4/crossings.csv] [--out studies/dem_fig4]
 
-Reads every finished start ramp ``RUNS/h{h}_p{k}/timeseries.csv`` of ``run_campaign.sh`` (one
-1 deg/s ramp per packing, from rest at 8 deg, run until the windowed u_top passes 0.2 m/s) and
-finds, on the ramp's own series, the first crossing of each threshold u_t in ``--ut`` with the
-detection the DEM runs use (:func:`granular_jax.protocol.first_detection`: u_top averaged over
-the trailing ``DETECT_WINDOW_S``): one ramp gives every threshold's angle, kept in the run's
-``crossings.csv`` (then its series and states may go). Writes
+Reads the crossings of every threshold u_t in ``--ut`` that ``campaign.py`` found on each
+packing's 1 deg/s start ramp (from rest at 8 deg, until the windowed u_top passes 0.2 m/s;
+detection as in the DEM runs: u_top averaged over the trailing ``DETECT_WINDOW_S``). Writes
 
 - ``angles.csv`` (:data:`granular_jax.tables.ANGLES`): one row per packing and threshold;
 - ``fig4_continuum.csv``: the continuum's theta_start (transient, 1 deg/s) and eq 7's
@@ -22,11 +19,8 @@ Prints ``key: value`` lines (mean +- sample std per (h, u_t) and the continuum's
 from __future__ import annotations
 
 import argparse
-import csv
-import glob
 import json
 import os
-import re
 import sys
 
 import numpy as np
@@ -35,47 +29,22 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 UTS = "0.01,0.02,0.05,0.1,0.15,0.2"
 
 
-def crossings(series: dict, u_ts, rate_deg_s: float, theta0_deg: float) -> np.ndarray:
-    """theta [deg] at the first detection of each threshold in ``u_ts`` on one ramp's series
-    (NaN where the ramp never reached it)."""
-    from granular_jax.protocol import DETECT_WINDOW_S, Protocol, first_detection
+def dem_angles(path: str, u_ts) -> list[dict]:
+    """The rows of ``angles.csv`` from the campaign's ``crossings.csv`` (:mod:`campaign`: one
+    row per thickness, packing and threshold; NaN where a packing never reached u_t)."""
+    from granular_jax.dem.files import read_meta
+    from granular_jax.io import read_csv
 
-    out = []
-    for u_t in u_ts:
-        first, _ = first_detection(Protocol.start(rate_deg_s, u_t, theta0_deg), series["t_s"],
-                                   series["u_top_m_s"], DETECT_WINDOW_S)
-        k = int(np.asarray(first).reshape(-1)[0])
-        out.append(series["theta_deg"][k] if k >= 0 else np.nan)
-    return np.array(out)
-
-
-def dem_angles(runs_dir: str, u_ts) -> list[dict]:
-    from granular_jax.io import write_csv
-    from granular_jax.tables import read_result, read_timeseries
-
+    c = read_csv(path)
     rows = []
-    for d in sorted(glob.glob(os.path.join(runs_dir, "h*_p*"))):
-        if not os.path.isfile(os.path.join(d, "result.json")):
-            continue  # a ramp still running
-        m = re.fullmatch(r"h([0-9.]+)_p([0-9]+)", os.path.basename(d))
-        h, k = float(m.group(1)), int(m.group(2))
-        res = read_result(os.path.join(d, "result.json"))
-        params, meta = res["parameters"], res["packing_meta"]
-        rate, theta0 = float(params["rate_deg_s"]), float(params["angle_deg"])
-        kept = os.path.join(d, "crossings.csv")  # the ramp's crossings, kept when its series is deleted
-        if os.path.isfile(kept):
-            with open(kept) as f:
-                got = {float(r["u_t_m_s"]): float(r["theta_deg"] or "nan") for r in csv.DictReader(f)}
-            ths = [got.get(u, np.nan) for u in u_ts]
-        else:
-            ths = crossings(read_timeseries(os.path.join(d, "timeseries.csv")), u_ts, rate, theta0)
-            write_csv(kept, dict(u_t_m_s=u_ts, theta_deg=ths))
-        for u_t, th in zip(u_ts, ths):
-            if np.isfinite(th):
-                rows.append(dict(protocol="start", h_over_d=h, d_m=float(meta["material"]["d"]),
-                                 rate_deg_s=rate, u_t_m_s=u_t, theta_deg=float(th), packing=k, theta0_deg=theta0,
-                                 lx_over_d=float(meta["lx_over_d"]),
-                                 stiffness_scale=float(meta["stiffness_scale"])))
+    for h, k, u_t, th, rate, th0 in zip(c["h_over_d"], c["packing"], c["u_t_m_s"], c["theta_deg"], c["rate_deg_s"],
+                                        c["theta0_deg"]):
+        if not (np.isfinite(th) and any(abs(u_t - u) < 1e-12 for u in u_ts)):
+            continue
+        meta = read_meta(os.path.join(HERE, "packings", f"h{h:g}_p{int(k)}.npz"))
+        rows.append(dict(protocol="start", h_over_d=float(h), d_m=float(meta["material"]["d"]), rate_deg_s=float(rate),
+                         u_t_m_s=float(u_t), theta_deg=float(th), packing=int(k), theta0_deg=float(th0),
+                         lx_over_d=float(meta["lx"]), stiffness_scale=float(meta["stiffness_scale"])))
     return rows
 
 
@@ -138,7 +107,7 @@ def figure(path: str, dem: list[dict], cont: list[dict], hs, u_ts, calibrated: s
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--runs", default=os.path.join(HERE, "runs"))
+    ap.add_argument("--crossings", default=os.path.join(HERE, "crossings.csv"), help="the campaign's table")
     ap.add_argument("--out", default=HERE)
     ap.add_argument("--ut", default=UTS, help="thresholds [m/s]")
     ap.add_argument("--calibration", default=os.path.join(HERE, "..", "dem_calibration", "combined", "cal_steady",
@@ -151,9 +120,9 @@ def main(argv=None) -> int:
     from granular_jax.tables import write_angles
 
     u_ts = [float(x) for x in a.ut.split(",")]
-    dem = dem_angles(a.runs, u_ts)
+    dem = dem_angles(a.crossings, u_ts)
     if not dem:
-        print(f"no finished ramp under {a.runs}", file=sys.stderr)
+        print(f"no finished ramp in {a.crossings}", file=sys.stderr)
         return 2
     hs = sorted({r["h_over_d"] for r in dem})
     with open(a.calibration) as f:

@@ -18,20 +18,8 @@ import pytest
 from granular_jax.cli import main
 
 
-def run_cli(argv, capsys):
-    code = main([str(a) for a in argv])
-    err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
-    return code, err
 
 
-def assert_clean(code, err, names, out=None):
-    assert code == 2, (code, err)
-    assert len(err) == 1 and "Traceback" not in err[0], err
-    names = (names,) if isinstance(names, str) else tuple(names)
-    assert any(n.lower() in err[0].lower() for n in names), (names, err[0])
-    if out is not None:
-        out = str(out)
-        assert not os.path.exists(out) or (os.path.isdir(out) and not os.listdir(out)), out
 
 
 def edit_packing(src, dst, **edits):
@@ -100,10 +88,10 @@ def _argv(argv, packing, open_packing=None):
 
 
 @pytest.mark.parametrize("argv,out,names", SIZES, ids=[f"size{i}" for i in range(len(SIZES))])
-def test_sizes_refused_with_an_estimate(argv, out, names, packing, tmp_path, capsys):
+def test_sizes_refused_with_an_estimate(argv, out, names, packing, tmp_path, cli):
     out = tmp_path / out
-    code, err = run_cli(_argv(argv, packing) + ["--out", out], capsys)
-    assert_clean(code, err, names, out)
+    code, err = cli(_argv(argv, packing) + ["--out", out])
+    cli.assert_clean(code, err, names, out)
     assert "GB" in err[0] or "steps" in err[0], err[0]
 
 
@@ -149,10 +137,10 @@ RULES = [  # (argv, out name, the name in the line)
 
 
 @pytest.mark.parametrize("argv,out,name", RULES, ids=[f"rule{i}" for i in range(len(RULES))])
-def test_rules_stated_in_help_are_enforced(argv, out, name, packing, open_packing, tmp_path, capsys):
+def test_rules_stated_in_help_are_enforced(argv, out, name, packing, open_packing, tmp_path, cli):
     out = tmp_path / out
-    code, err = run_cli(_argv(argv, packing, open_packing) + ["--out", out], capsys)
-    assert_clean(code, err, name, out)
+    code, err = cli(_argv(argv, packing, open_packing) + ["--out", out])
+    cli.assert_clean(code, err, name, out)
 
 
 def test_rules_by_the_api():
@@ -195,9 +183,9 @@ WRITERS = [
 
 
 @pytest.mark.parametrize("argv", WRITERS, ids=[f"writer{i}" for i in range(len(WRITERS))])
-def test_unwritable_out_found_before_the_work(argv, packing, open_packing, unwritable, capsys):
-    code, err = run_cli(_argv(argv, packing, open_packing) + ["--out", unwritable], capsys)
-    assert_clean(code, err, "out")
+def test_unwritable_out_found_before_the_work(argv, packing, open_packing, unwritable, cli):
+    code, err = cli(_argv(argv, packing, open_packing) + ["--out", unwritable])
+    cli.assert_clean(code, err, "out")
     assert not os.path.exists(unwritable) and not os.path.exists(unwritable + ".npz")
 
 
@@ -233,11 +221,11 @@ COMMANDS = {
 
 @pytest.mark.parametrize("i", range(12))
 @pytest.mark.parametrize("command", sorted(COMMANDS))
-def test_bad_packing_refused_at_load(i, command, packing, tmp_path, capsys):
+def test_bad_packing_refused_at_load(i, command, packing, tmp_path, cli):
     path, name = _bad_packings(packing, tmp_path)[i]
     out = tmp_path / "out"
-    code, err = run_cli(COMMANDS[command] + [path, "--out", out], capsys)
-    assert_clean(code, err, name, out)
+    code, err = cli(COMMANDS[command] + [path, "--out", out])
+    cli.assert_clean(code, err, name, out)
     assert os.path.basename(path) in err[0]
 
 
@@ -249,10 +237,10 @@ def test_bad_packing_refused_at_load(i, command, packing, tmp_path, capsys):
     (EXPORT + ["@open"], ("open",)),
     (EXPORT + ["--protocol", "start", "@open"], ("open",)),
 ], ids=["open-steady", "open-start", "open-stop", "periodic-erosion", "open-export", "open-export-start"])
-def test_packing_of_the_wrong_kind(argv, names, packing, open_packing, tmp_path, capsys):
+def test_packing_of_the_wrong_kind(argv, names, packing, open_packing, tmp_path, cli):
     out = tmp_path / "out"
-    code, err = run_cli(_argv(argv, packing, open_packing) + ["--out", out], capsys)
-    assert_clean(code, err, names, out)
+    code, err = cli(_argv(argv, packing, open_packing) + ["--out", out])
+    cli.assert_clean(code, err, names, out)
     assert "packing" in err[0]
 
 
@@ -308,18 +296,18 @@ RESUMES = [  # (flags, the name of the first difference)
 
 
 @pytest.mark.parametrize("flags,name", RESUMES, ids=[n + str(i) for i, (f, n) in enumerate(RESUMES)])
-def test_resume_with_other_values_names_the_first_difference(flags, name, checkpointed, packing, tmp_path, capsys):
+def test_resume_with_other_values_names_the_first_difference(flags, name, checkpointed, packing, tmp_path, cli):
     out = tmp_path / "run"
     shutil.copytree(checkpointed, out)
     flags = flags if "--duration" in flags else flags + ["--duration", "1.0"]
-    code, err = run_cli(["dem", "run", "--quiet", *flags, "--resume", packing, "--out", out], capsys)
+    code, err = cli(["dem", "run", "--quiet", *flags, "--resume", packing, "--out", out])
     assert code == 2 and len(err) == 1, (code, err)
     assert name in err[0] and "resume" in err[0] and "checkpoint" in err[0], err
     assert sorted(os.listdir(out)) == ["checkpoint.npz"]
 
 
 @pytest.mark.parametrize("which", ["other", "open", "periodic-as-erosion"])
-def test_resume_from_another_packing_named(which, checkpointed, packing, open_packing, tmp_path, capsys):
+def test_resume_from_another_packing_named(which, checkpointed, packing, open_packing, tmp_path, cli):
     out = tmp_path / "run"
     shutil.copytree(checkpointed, out)
     if which == "other":  # the same kind and shapes, one grain moved
@@ -329,7 +317,7 @@ def test_resume_from_another_packing_named(which, checkpointed, packing, open_pa
         argv = ["--protocol", "erosion", "--rate", "10", open_packing]
     else:  # the AttributeError: a periodic run's checkpoint resumed as erosion
         argv = ["--protocol", "erosion", "--rate", "10", packing]
-    code, err = run_cli(["dem", "run", "--quiet", "--duration", "1.0", *argv, "--resume", "--out", out], capsys)
+    code, err = cli(["dem", "run", "--quiet", "--duration", "1.0", *argv, "--resume", "--out", out])
     assert code == 2 and len(err) == 1, err
     assert ("--protocol" if which == "open" else "packing") in err[0], err  # the first difference
     assert sorted(os.listdir(out)) == ["checkpoint.npz"]

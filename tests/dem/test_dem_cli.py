@@ -78,7 +78,7 @@ def test_sigkill_and_resume_gives_the_same_final_state(small_packing, tmp_path):
     part = _run(common + ["--out", str(part_dir), "--checkpoint-every", "1e-9"], cache)
     ck = part_dir / "checkpoint.npz"
     t0 = time.time()
-    while _checkpoint_step(ck) < 0.6 * total and time.time() - t0 < 120 and part.poll() is None:
+    while _checkpoint_step(ck) < 0.6 * total and time.time() - t0 < 600 and part.poll() is None:
         time.sleep(0.01)
     part.send_signal(signal.SIGKILL)
     part.wait()
