@@ -249,7 +249,7 @@ def _check_order(name, value, lo, hi, lo_name, hi_name, unit="deg"):
 
 class PouliquenForterre(eqx.Module):
     """Pouliquen & Forterre's basal friction law with h_stop(theta), in the form of Edwards & Gray
-    (JFM 762, 2015, eqs 2.9-2.12; the offset gamma of Edwards et al., JFM 823, 2017): the friction
+    (JFM 762, 2015; the offset gamma of Edwards et al., JFM 823, 2017): the friction
     coefficient mu = |tau_b| / (rho phi g h cos theta) of a depth-averaged layer of thickness h [m]
     moving at the Froude number Fr = |u| / sqrt(g h cos theta),
 

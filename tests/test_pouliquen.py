@@ -307,15 +307,19 @@ def test_ramped_start_at_mu_s(runs):
     <= arctan mu_s(h) + sqrt(6 u_t cos theta theta_dot / (5 g)), the bounds of the acceleration
     g (sin theta - cos theta mu) with mu between mu_d(h, beta) (the weakest friction) and mu_s(h)
     (the friction stays below it up to u_s = 0.36 m/s): tau_min = 3 u_t / (5 g cos theta (tan
-    theta_threshold - mu_d(h, beta))). Measured excess 0.008-0.030 deg at 1 deg/s, 0.001 at 0.1."""
+    theta_threshold - mu_d(h, beta))), less one step (8 ms here: the exact step starts the layer at
+    the end of the step in which tan theta passes mu_s(h), with that whole step's acceleration).
+    Measured excess 0.023 and 0.245 deg at 1 deg/s (u_t = 0.01, 0.1 m/s), 0.0024 deg at 0.1 deg/s."""
     th_s = float(PF.theta_start(20 * D))
     mu_min = float(PF.mu_dynamic(20 * D, PF.beta))
+    opts, H0 = ChuteOptions(), 20.0
+    dt_max = opts.cfl * (RUN_GEOMETRY.length_m / RUN_GEOMETRY.n_cells / D) / (2.5 * np.sqrt(H0) + 2) * np.sqrt(D / G)
     for row, th in zip(RUNS[:3], runs.theta_threshold_deg[:3]):
         rate = np.deg2rad(row[0])
         thr = np.deg2rad(th)
         tau_min = 3 * row[1] / (5 * G * np.cos(thr) * (np.tan(thr) - mu_min))
         hi = np.sqrt(6 * row[1] * np.cos(th_s) * rate / (5 * G))
-        assert th_s + rate * tau_min <= thr <= th_s + hi
+        assert th_s + rate * (tau_min - dt_max) <= thr <= th_s + hi
 
 
 def test_protocol_holds_and_leaves_h_stop(runs):
@@ -354,3 +358,25 @@ def test_repeated_runs_from_the_previous_deposit():
     for k in (1, 2):
         th_s = np.rad2deg(float(PF.theta_start(res.h_initial_over_d[k] * D)))
         assert abs(res.theta_threshold_deg[k] - th_s) < 0.3
+
+
+def test_chute_gradients_match_finite_differences():
+    """Reverse mode through the open chute (diffrax, the exact friction steps): d u_s(camera, 1 s
+    after release at 24 deg) / d (zeta1, zeta2, L) against central differences (eps = 1e-4 deg,
+    1e-4 deg, 1e-8 m; the differences agree to 1e-9 with eps / 4): measured 1.4e-5, 1.8e-6,
+    2.2e-6 relative."""
+    geo = ChuteGeometry(n_cells=50)
+    w = jnp.asarray(geo.camera_weights())
+
+    def f(p):
+        law = PouliquenForterre(zeta1_deg=p[0], zeta2_deg=p[1], L_m=p[2])
+        r = drainage(20 * D, 24.0, 0.0, np.array([1.0]), law, geometry=geo, options=ChuteOptions(t_hold_max_s=1.0))
+        return r["u_s_m_s"][0] @ w
+
+    p = jnp.array([21.0, 30.7, 0.65e-3])
+    g = jax.jit(jax.grad(f))(p)
+    ff = jax.jit(f)
+    for k, eps in enumerate((1e-4, 1e-4, 1e-8)):
+        e = jnp.zeros(3).at[k].set(eps)
+        fd = (ff(p + e) - ff(p - e)) / (2 * eps)
+        assert float(g[k]) == pytest.approx(float(fd), rel=1e-4)

@@ -27,7 +27,7 @@ from .continuum import H_RANGE, RATE_RANGE, UT_RANGE, _range_help, check_h, chec
 LENGTH_MAX_M = 10.0  # laboratory chutes are 1-5 m long (the paper's 1 m)
 
 RATES_DEG_S = [0.1, 1.0]  # the paper's two rates (Section III.A)
-PF_SOURCE = "glass beads of Pouliquen & Forterre, JFM 453, 2002, as quoted in issue 31"
+PF_SOURCE = "glass beads of Pouliquen & Forterre, JFM 453, 2002"
 # --flag -> the PouliquenForterre field it sets (errors name the flag)
 PF_FLAGS = dict(zeta1="zeta1_deg", zeta2="zeta2_deg", zeta3="zeta3_deg", beta_pf="beta", L="L_m", gamma="gamma")
 REPEAT_MAX = 100
