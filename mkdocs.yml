@@ -73,6 +73,7 @@ nav:
   - Fitting:
       - Calibration: calibration.md
       - De-biasing lab angles: debias.md
+      - Lab runs of the open chute: erosion-fit.md
   - Scaling over devices and hosts: scaling.md
   - Benchmarks: benchmarks.md
   - Notebooks: []

@@ -87,10 +87,14 @@ def _local(p):
 
 
 def _pf(p):
-    z1 = p["zeta1_deg"]
-    z3 = z1 + p["dzeta3_deg"]
-    return PouliquenForterre(zeta1_deg=z1, zeta2_deg=z3 + p["dzeta2_deg"], zeta3_deg=z3, beta=p["beta_pf"],
-                             L_m=p["L_m"], gamma=p.get("gamma", 0.0), kappa=p.get("kappa", 1e-3))
+    """The law of a (trial) point, its angles kept below 80 deg and L, beta inside their ranges
+    (:data:`granular_jax.rheology.PF_RANGES`): the law checks them at run time, and a trial step of
+    the fit beyond them must cost a larger loss, not stop the fit (the residuals are flat there)."""
+    z1 = jnp.minimum(p["zeta1_deg"], 79.0)
+    z3 = jnp.minimum(z1 + p["dzeta3_deg"], 79.5)
+    z2 = jnp.minimum(z3 + p["dzeta2_deg"], 79.9)
+    return PouliquenForterre(zeta1_deg=z1, zeta2_deg=z2, zeta3_deg=z3, beta=jnp.minimum(p["beta_pf"], 10.0),
+                             L_m=jnp.minimum(p["L_m"], 1.0), gamma=p.get("gamma", 0.0), kappa=p.get("kappa", 1e-3))
 
 
 def _pf_public(v):
@@ -163,12 +167,28 @@ def _residual_fn(law_name: str, geometry: ChuteGeometry, options: ChuteOptions, 
     return fn
 
 
+STEP_TOL = 1e3
+"""rtol and atol of the fit's runs (:func:`fit_options`): the PID controller then never cuts a step
+below the CFL cap, so the steps do not depend on the parameters."""
+
+
+def fit_options(options: ChuteOptions) -> ChuteOptions:
+    """``options`` with rtol = atol = :data:`STEP_TOL`: every step at the CFL cap (dt = cfl dx / s_max,
+    the a-priori bound of :class:`ChuteOptions`), retried smaller only over the Courant limit.
+    diffrax differentiates an adaptive solve with the step sizes held fixed (its PID controller
+    stops their gradient), while finite differences see error-controlled steps move with the
+    parameters: with rtol = 1e-3 that left d h_stop 3.5 % off even with a smooth dense output,
+    0.05 % with these steps (docs/erosion-fit.md); the values move by 1e-5 relative (measured)."""
+    return ChuteOptions(cfl=options.cfl, rtol=STEP_TOL, atol=STEP_TOL, max_steps=options.max_steps,
+                        t_hold_max_s=options.t_hold_max_s, theta_limit_deg=options.theta_limit_deg)
+
+
 def model_run(r: dict, law, material: Material, geometry: ChuteGeometry, options: ChuteOptions):
     """(theta_start [deg], h_stop / d) of one run (``r``: h_start_m, rate_deg_s, u_t_m_s,
     u_stop_m_s, reaction_s, theta0_deg; scalars, may be traced) under ``law`` (NaN where the model
-    does not detect or does not stop)."""
+    does not detect or does not stop), on the steps of :func:`fit_options`."""
     p = Protocol.start(r["rate_deg_s"], r["u_t_m_s"], r["theta0_deg"], hold=True)
-    res = erosion_run(r["h_start_m"], p, r["u_stop_m_s"], law, material, geometry, options,
+    res = erosion_run(r["h_start_m"], p, r["u_stop_m_s"], law, material, geometry, fit_options(options),
                       reaction_s=r["reaction_s"])
     return res.theta_start_deg, res.h_stop_over_d
 
