@@ -67,7 +67,7 @@ def register(subparsers) -> None:
                         "Pouliquen-Forterre "
                         "law with h_stop(theta) of Edwards & Gray (JFM 762, 2015) (--zeta1 ... --gamma)")
     p.add_argument("--zeta1", type=float, default=pf.zeta1_deg,
-                   help=f"pouliquen: zeta1 [deg], in (0, 80) (default {pf.zeta1_deg:g}, the {PF_SOURCE})")
+                   help=f"pouliquen: zeta1 [deg], in (0, 80] (default {pf.zeta1_deg:g}, the {PF_SOURCE})")
     p.add_argument("--zeta2", type=float, default=pf.zeta2_deg,
                    help=f"pouliquen: zeta2 [deg], > zeta1 and <= 80 (default {pf.zeta2_deg:g}, {PF_SOURCE})")
     p.add_argument("--zeta3", type=float, default=pf.zeta3_deg,
