@@ -11,6 +11,7 @@ from importlib.metadata import PackageNotFoundError, version
 from .params import Contact as Contact, Material as Material, Rheology as Rheology
 from .protocol import Protocol as Protocol
 from .rheology import (
+    PouliquenForterre as PouliquenForterre,
     critical_thickness as critical_thickness,
     critical_thickness_deg_reading as critical_thickness_deg_reading,
     inertia_rate_threshold as inertia_rate_threshold,

@@ -264,7 +264,8 @@ def figure6(rows: dict, path: str) -> None:
     largest u_t; b) h_start and h_stop against u_t, the bar is the erosion Delta h, per h_start
     at the fastest rate; c) Delta h against h_start per rate (largest u_t); d) Delta h against
     u_t per h_start (fastest rate). Dashed/dotted grey: the quasi-static protocol (eq 7, then
-    kinematic-wave drainage; no inertia, any rate) where the rows carry it. Runs that were never
+    kinematic-wave drainage; no inertia, any rate) where the rows carry it; with the rows'
+    ``friction`` "pouliquen", arctan mu_s(h_start) and the deposit h_stop(theta_start). Runs that were never
     detected (the window drained first) or never stopped are left out and counted in the title.
     """
     r = {k: np.asarray(v) for k, v in rows.items()}
@@ -287,8 +288,11 @@ def figure6(rows: dict, path: str) -> None:
     if qs:
         s = (rate == rates[0]) & (ut == u_max)
         o = np.argsort(h[s])
-        a.plot(h[s][o], r["theta_start_qs_deg"][s][o], "-", color="0.5", lw=1, label="quasi-static (eq 7)")
-        a2.plot(h[s][o], r["h_stop_qs_over_d"][s][o], ":", color="0.5", lw=1.2, label="quasi-static + kinematic wave")
+        pf = "friction" in r and str(r["friction"][0]) == "pouliquen"
+        a.plot(h[s][o], r["theta_start_qs_deg"][s][o], "-", color="0.5", lw=1,
+               label=r"$\arctan \mu_s(h)$" if pf else "quasi-static (eq 7)")
+        a2.plot(h[s][o], r["h_stop_qs_over_d"][s][o], ":", color="0.5", lw=1.2,
+                label=r"$h_{stop}(\theta_{start})$" if pf else "quasi-static + kinematic wave")
         c.plot(h[s][o], (h - r["h_stop_qs_over_d"])[s][o], ":", color="0.5", lw=1.2, label="quasi-static")
     a.set_xlabel(r"$h_{start}$ / d")
     a.set_ylabel(r"$\theta_{start}$ [deg]")

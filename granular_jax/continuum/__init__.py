@@ -8,6 +8,7 @@ from .erosion import (
     chute_protocol as chute_protocol,
     drainage as drainage,
     erosion_history as erosion_history,
+    erosion_repeat as erosion_repeat,
     erosion_run as erosion_run,
     erosion_sweep as erosion_sweep,
     h_stop_kinematic as h_stop_kinematic,
