@@ -442,7 +442,9 @@ def fit_figure(fit: ErosionFit, rows: dict, curves: dict, path: str | None = Non
     groups = np.unique(key, axis=0)
     fig = Figure(figsize=(14, 4.3))
     a, b, c = fig.subplots(1, 3)
-    sd_t = np.asarray(rows["theta_std_deg"]) if fit.absolute_sigma and "theta_std_deg" in rows else None
+    with_sd = fit.absolute_sigma and "theta_std_deg" in rows and "h_stop_std_over_d" in rows
+    sd_t = np.asarray(rows["theta_std_deg"]) if with_sd else None
+    sd_h = np.asarray(rows["h_stop_std_over_d"]) if with_sd else None
     for i, g in enumerate(groups):
         s = np.all(key == g, axis=1)
         o = np.argsort(h[s])
@@ -450,7 +452,8 @@ def fit_figure(fit: ErosionFit, rows: dict, curves: dict, path: str | None = Non
         lab = f"{g[0]:g} deg/s, $u_t$ = {g[1]:g} m/s" + (f", {g[2]:g} s" if g[2] > 0 else "")
         a.errorbar(h[s][o], th[s][o], yerr=None if sd_t is None else sd_t[s][o], fmt="o", color=col, label=lab)
         a.plot(h[s][o], thm[s][o], "-", color=col)
-        b.plot(h[s][o], hs[s][o], "s", color=col, mfc="white", label=lab)
+        b.errorbar(h[s][o], hs[s][o], yerr=None if sd_h is None else sd_h[s][o], fmt="s", color=col, mfc="white",
+                   label=lab)
         b.plot(h[s][o], hsm[s][o], "-", color=col)
         c.plot(th[s], hs[s], "o", color=col, label=lab)
         c.plot(thm[s][o], hsm[s][o], "-", color=col)
