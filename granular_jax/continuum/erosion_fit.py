@@ -19,6 +19,10 @@ chi^2 / dof). Laws (:data:`LAWS`, pluggable: a :class:`Law` each):
   law's order zeta1 <= zeta3 < zeta2 holds at every trial step), reported as the zetas with the
   covariance carried over.
 
+Status: ``local`` is tested (tests/test_erosion_fit.py); ``pouliquen`` runs end to end but on runs
+made by that law the fit does not leave its start values (docs/erosion-fit.md: no derivative with
+respect to zeta3 reaches it, a hypothesis), and says so in its warnings.
+
 The answer is the inertia-free pair of curves: theta_start(h) and h_stop(theta) (mu(I): eq 7 at
 u_t and the kinematic-wave deposit at u_stop, both tending to arctan mu_s; Pouliquen-Forterre:
 arctan mu_s(h) and L (tan z2 - tan theta) / (tan theta - tan z1)). A fit the law cannot make is
