@@ -18,7 +18,6 @@ import pytest
 
 from granular_jax import Rheology
 from granular_jax.cli import main
-from granular_jax.continuum import saint_venant
 from granular_jax.continuum.erosion import ChuteGeometry, ChuteOptions
 from granular_jax.continuum.erosion_fit import (
     data_rows,
@@ -80,9 +79,9 @@ def test_jacobian_matches_finite_differences(fitted, noisy):
     differences of the same residuals (eps = 1e-4 relative) at the optimum. d theta_start within 1 %
     on every run (measured 0.04 %), d h_stop / d beta too (1e-7). d h_stop / d mu_s: the linear dense
     output's saw-tooth in the event time's derivative, amplified by the near cancellation of the
-    state's sensitivity against dh/dt dt_stop / dp (docs/erosion-fit.md), puts it 12 % off on main
-    (measured 11.9 %): an expected failure until notes/erosion_grad.patch (a dense output with a
-    continuous slope) is in saint_venant.py, then asserted (1 %)."""
+    state's sensitivity against dh/dt dt_stop / dp (docs/erosion-fit.md), put it 12 % off (measured
+    11.9 %); with the open chute's dense output of continuous slope
+    (``saint_venant.LocalQuadraticInterpolation``) it is asserted (1 %)."""
     rows, _ = data_rows(noisy)
     law = law_spec("local")
     p0 = dict(fitted.values)
@@ -106,9 +105,6 @@ def test_jacobian_matches_finite_differences(fitted, noisy):
     print("relative error of d h_stop (mu_s, beta):", rel[:, 1].max(axis=0))
     assert np.all(rel[:, 0] < 0.01), rel[:, 0]
     assert np.all(rel[:, 1, 1] < 0.01), rel[:, 1, 1]  # d h_stop / d beta (measured 1e-7)
-    if not hasattr(saint_venant, "LocalQuadraticInterpolation"):
-        pytest.xfail(f"d h_stop {rel[:, 1].max():.1%} off (the linear dense output's saw-tooth): "
-                     "notes/erosion_grad.patch")
     # With the patch (measured): 7 runs within 0.3 % at eps = 1e-4; the 14 d run at 1 deg/s has a
     # kink of its discrete h_stop(mu_s) (a switch of the discrete solution, not located) between eps = 3e-5
     # and 3e-4: its differences are 1.11 d per unit mu_s above it, 1.3336 below (1e-5 and 3e-5 agree

@@ -217,9 +217,12 @@ def test_gradients_match_finite_differences():
     """d theta_start / d mu_s (through the detection event) and d t_stop / d mu_s (through both
     events and the hold) in reverse mode against central differences (eps = 3e-4; the
     differences agree to 0.01 % between eps = 1e-3 and 3e-4), on a short coarse chute: measured
-    0.2 % and 0.8 %. (d h_stop / d mu_s is 12 % off: h_stop(t_stop) is the difference of the
-    state's sensitivity at fixed t and dh/dt times dt_stop / d mu_s, which nearly cancel, so the
-    ~2 % error of the reverse-mode state sensitivity is amplified; not asserted.)"""
+    0.2 % and 0.8 %. (d h_stop / d mu_s is not asserted here: h_stop(t_stop) is the difference of
+    the state's sensitivity at fixed t and dh/dt times dt_stop / d mu_s, which nearly cancel
+    (168 - 163 d per unit mu_s at detection), so any error of the event times' derivatives is
+    amplified. With error-controlled steps, which diffrax's controller holds fixed in reverse mode,
+    it is 3.5 % off; with steps at the CFL cap, as ``erosion-fit`` runs, 0.05 %:
+    tests/test_erosion_fit.py asserts it there.)"""
     geo = ChuteGeometry(length_m=0.5, camera_m=0.25, window_m=0.05, n_cells=50)
 
     def f(mu_s):

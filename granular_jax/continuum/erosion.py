@@ -339,8 +339,9 @@ def erosion_run(
     window at rest); reaction_s [s] >= 0: the tilt goes on that long after the detection. Pure:
     vmap over h_start, the protocol's leaves, u_stop and the rheology; differentiable (reverse mode)
     through both detection events: d theta_start and d t_stop match finite differences (0.2 %,
-    0.8 %, mu(I) tests); d h_stop does not for mu(I) (12 %: it is a near cancellation of the
-    state's sensitivity and dh/dt times dt_stop, which amplifies the reverse-mode error of the former).
+    0.8 %, mu(I) tests); d h_stop is a near cancellation of the state's sensitivity and dh/dt
+    times dt_stop: 0.05 % with steps at the CFL cap (rtol = atol large), 3.5 % with
+    error-controlled steps (diffrax holds their sizes fixed in reverse mode).
     """
     return _result(_run(h_start, protocol, u_stop, rheology, material, geometry, options, reaction_s=reaction_s),
                    geometry, material)

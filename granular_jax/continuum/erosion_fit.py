@@ -30,11 +30,11 @@ reported, not hidden: :attr:`ErosionFit.warnings` (chi^2 / dof with its p-value,
 bound of its range, non-convergence, the fitting core's own warnings).
 
 Gradient note (docs/erosion-fit.md): the derivative of an event time through diffrax's root find is
-that of the step's linear dense output, whose slope jumps at every step while the state's
-sensitivity does not, so d t_event / dp is a saw-tooth of one step's period about the trend (0.2 %
-for theta_start); h at the event nearly cancels (dh/dt dt/dp against the state's sensitivity) and
-amplified that to 12 % in d h_stop. The fix (a dense output with a continuous slope) lives in the
-solver: notes/erosion_grad.patch.
+that of the step's dense output; with a linear one (a slope jumping at every step) d t_event / dp
+is a saw-tooth of one step's period, and h at the event nearly cancels (dh/dt dt/dp against the
+state's sensitivity), which made d h_stop 12 % off. The solver's dense output has a continuous
+slope (``saint_venant.LocalQuadraticInterpolation``) and the fit steps at the CFL cap (diffrax
+holds error-controlled steps fixed in reverse mode): 0.05 %.
 """
 
 from __future__ import annotations

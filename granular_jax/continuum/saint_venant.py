@@ -52,6 +52,9 @@ convergence is tested in tests/test_pouliquen.py).
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from typing import Any, ClassVar
+
 import diffrax as dfx
 import equinox as eqx
 import jax
@@ -293,6 +296,39 @@ def _branch_change(y0, y1):
     return c
 
 
+class LocalQuadraticInterpolation(dfx.AbstractLocalInterpolation):
+    """Dense output of one step of :class:`OpenChuteEuler`: the quadratic through the previous
+    accepted step's start, y0 and y1 (Newton form y0 + a1 (t - t0) + c (t - t0)(t - t1), with
+    a1 = (y1 - y0) / dt the step's chord, a0 the previous step's and c = (a1 - a0) / (dt + dt0);
+    linear for the first step of a solve, dt0 = 0). Its slope is continuous across steps to
+    O(dt^2), where the linear interpolant's jumps by (a1 - a0) at every step: an event's
+    reverse-mode time derivative -(dg/dp) / (dg/dt) then follows the step-to-step trend instead of
+    a saw-tooth of period one step (about 0.2 % of d theta_start, which the near cancellation in
+    d h_stop amplified to 12 %)."""
+
+    t0: Any
+    t1: Any
+    y0: Any
+    y1: Any
+    a0: Any
+    dt0: Any
+
+    def evaluate(self, t0, t1=None, left=True):
+        del left
+        if t1 is not None:
+            return jax.tree_util.tree_map(lambda a, b: b - a, self.evaluate(t0), self.evaluate(t1))
+        dt = self.t1 - self.t0
+        has = self.dt0 > 0
+        den = jnp.where(has, dt + self.dt0, 1.0)
+
+        def one(y0, y1, a0):
+            a1 = (y1 - y0) / dt
+            c = jnp.where(has, (a1 - a0) / den, 0.0)
+            return y0 + a1 * (t0 - self.t0) + c * (t0 - self.t0) * (t0 - self.t1)
+
+        return jax.tree_util.tree_map(one, self.y0, self.y1, self.a0)
+
+
 class OpenChuteEuler(AbstractFirstOrderStep):
     """IMEX Euler for the open chute: explicit fluxes, exact Coulomb friction (order 1, error
     order 2). The error estimate is 0.5 dt (a1 - a0) with a = dy/dt over the current and the
@@ -305,20 +341,23 @@ class OpenChuteEuler(AbstractFirstOrderStep):
 
     outlet: str = eqx.field(static=True, default="free")
 
+    interpolation_cls: ClassVar[Callable[..., LocalQuadraticInterpolation]] = LocalQuadraticInterpolation
+
     def init(self, terms, t0, t1, y0, args):
-        return jax.tree_util.tree_map(jnp.zeros_like, y0)
+        return jax.tree_util.tree_map(jnp.zeros_like, y0), jnp.zeros_like(jnp.asarray(t0, dtype=float))
 
     def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
         dt = t1 - t0
+        a0, dt0 = solver_state
         y1, courant = step(y0, dt, t0, args, self.outlet)
         a1 = jax.tree_util.tree_map(lambda a, b: (b - a) / dt, y0, y1)
         bad = courant > 0.9
-        err = jax.tree_util.tree_map(lambda n, o: 0.5 * dt * (n - o), a1, solver_state)
+        err = jax.tree_util.tree_map(lambda n, o: 0.5 * dt * (n - o), a1, a0)
         if args.pf is not None:  # set-valued friction: no error estimate across a change of branch
             near = _branch_change(y0, y1)
             err = (jnp.where(near, 0.0, err[0]), jnp.where(near, 0.0, err[1]), err[2])
         y_error = jax.tree_util.tree_map(lambda e: jnp.where(bad, jnp.inf, e), err)
-        return y1, y_error, dict(y0=y0, y1=y1), a1, dfx.RESULTS.successful
+        return y1, y_error, dict(y0=y0, y1=y1, a0=a0, dt0=dt0), (a1, dt), dfx.RESULTS.successful
 
     def func(self, terms, t0, y0, args):
         return terms.vf(t0, y0, args)
