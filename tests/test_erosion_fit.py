@@ -3,8 +3,8 @@
 Runs made by the model itself on a short coarse chute (0.2 m, camera at 0.1 m, 10 cells: the
 tests' grid, chosen for speed) with Gaussian noise are fitted back; the fit's reverse-mode Jacobian
 is compared with central differences of the same residuals; runs no mu(I) law makes give a
-warning; bad files and flags give exit 2 with one line and write nothing. Every fit here has the
-same shapes (8 runs, mu(I)), so the fitting core's jitted step compiles once for the module.
+warning; bad files and flags give exit 2 with one line and write nothing. Every fit of a law here
+has the same shapes (8 runs), so the fitting core's jitted step compiles once per law.
 """
 
 from __future__ import annotations
@@ -23,10 +23,12 @@ from granular_jax.continuum.erosion_fit import (
     data_rows,
     fit_runs,
     law_spec,
+    model_run,
     model_runs,
     synthetic_runs,
 )
 from granular_jax.params import Material
+from granular_jax.rheology import PouliquenForterre
 from granular_jax.tables import read_lab_runs
 
 jax.config.update("jax_enable_x64", True)
@@ -121,6 +123,49 @@ def test_runs_the_law_cannot_fit_give_a_warning(noisy):
     res = fit_runs(bad, "local", geometry=GEO, options=OPTS, start=dict(mu_s=TRUE.mu_s, beta=TRUE.beta))
     assert res.chi2 / res.dof > 50
     assert any("does not fit these runs" in w and "chi2/dof" in w for w in res.warnings), res.warnings
+
+
+PF_TRUE = PouliquenForterre()  # glass beads: zeta 21, 30.7, 22.2 deg, L = 0.65 mm, beta 0.136
+PF_H = np.array([8.0, 12.0, 16.0, 24.0] * 2)
+
+
+@pytest.fixture(scope="module")
+def pf_noisy():
+    return synthetic_runs(PF_TRUE, PF_H, RATE, U_T, 0.0, geometry=GEO, options=OPTS, theta_noise_deg=SD_THETA,
+                          h_noise_over_d=SD_H, seed=3)
+
+
+def test_pouliquen_fit_recovers_the_law_within_its_standard_errors(pf_noisy):
+    """Eight runs made by the Pouliquen-Forterre model (8-24 d, 1 and 3 deg/s, u_stop = 0: the deposit
+    at rest), fitted from zeta = 20.5, 31.5, 22.5 deg, L = 0.7 mm: converged, each true value within
+    3 standard errors. zeta3 is the best-determined parameter (theta_start = arctan mu_s(h) plus the
+    inertia of the ramp); it reaches the fit only because the ramp's solve starts at the onset angle
+    in closed form (``saint_venant.rest_onset_theta``): with the onset a switch of the exact step,
+    d theta_start / d zeta3 was 0 and the fit stayed at its start (chi2/dof 62). Measured: zeta1
+    20.96 +- 0.11, zeta2 30.0 +- 2.1, zeta3 22.163 +- 0.041 deg, L 0.72 +- 0.22 mm, chi2 27.6 on 12
+    dof (this seed's noise alone: 29.3 on 16 values)."""
+    res = fit_runs(pf_noisy, "pouliquen", geometry=GEO, options=OPTS,
+                   start=dict(zeta1_deg=20.5, zeta2_deg=31.5, zeta3_deg=22.5, L_m=0.7e-3))
+    assert res.converged, res.warnings
+    for k in ("zeta1_deg", "zeta2_deg", "zeta3_deg", "L_m"):
+        v, se, true = res.values[k], res.stderr[k], getattr(PF_TRUE, k)
+        assert 0 < se and abs(v - true) < 3 * se, (k, v, se, true)
+    assert res.stderr["zeta3_deg"] < 0.1
+    assert not any("does not fit" in w for w in res.warnings), res.warnings
+
+
+def test_pouliquen_theta_start_follows_zeta3():
+    """d theta_start / d zeta3 by reverse mode through one run (16 d, 1 deg/s) against central
+    differences (eps = 1e-3 deg): within 1e-4 (measured 1e-6), and nonzero (0.89: the onset's)."""
+    r = dict(h_start_m=16 * D, rate_deg_s=1.0, u_t_m_s=U_T, u_stop_m_s=0.0, reaction_s=0.0, theta0_deg=14.3)
+
+    def theta_start(z3):
+        return model_run(r, PouliquenForterre(zeta3_deg=z3), Material(), GEO, OPTS)[0]
+
+    fn = jax.jit(theta_start)
+    g = float(jax.jit(jax.grad(theta_start))(22.2))
+    fd = (float(fn(22.201)) - float(fn(22.199))) / 2e-3
+    assert 0.5 < g < 1.0 and g == pytest.approx(fd, rel=1e-4), (g, fd)
 
 
 def _write_runs(path, runs, drop=(), **replace):

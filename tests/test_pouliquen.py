@@ -307,19 +307,17 @@ def test_ramped_start_at_mu_s(runs):
     <= arctan mu_s(h) + sqrt(6 u_t cos theta theta_dot / (5 g)), the bounds of the acceleration
     g (sin theta - cos theta mu) with mu between mu_d(h, beta) (the weakest friction) and mu_s(h)
     (the friction stays below it up to u_s = 0.36 m/s): tau_min = 3 u_t / (5 g cos theta (tan
-    theta_threshold - mu_d(h, beta))), less one step (8 ms here: the exact step starts the layer at
-    the end of the step in which tan theta passes mu_s(h), with that whole step's acceleration).
+    theta_threshold - mu_d(h, beta))). The solve starts at the onset angle itself
+    (``saint_venant.rest_onset_theta``), so no step's slack enters the lower bound.
     Measured excess 0.023 and 0.245 deg at 1 deg/s (u_t = 0.01, 0.1 m/s), 0.0024 deg at 0.1 deg/s."""
     th_s = float(PF.theta_start(20 * D))
     mu_min = float(PF.mu_dynamic(20 * D, PF.beta))
-    opts, H0 = ChuteOptions(), 20.0
-    dt_max = opts.cfl * (RUN_GEOMETRY.length_m / RUN_GEOMETRY.n_cells / D) / (2.5 * np.sqrt(H0) + 2) * np.sqrt(D / G)
     for row, th in zip(RUNS[:3], runs.theta_threshold_deg[:3]):
         rate = np.deg2rad(row[0])
         thr = np.deg2rad(th)
         tau_min = 3 * row[1] / (5 * G * np.cos(thr) * (np.tan(thr) - mu_min))
         hi = np.sqrt(6 * row[1] * np.cos(th_s) * rate / (5 * G))
-        assert th_s + rate * (tau_min - dt_max) <= thr <= th_s + hi
+        assert th_s + rate * tau_min <= thr <= th_s + hi
 
 
 def test_protocol_holds_and_leaves_h_stop(runs):

@@ -37,6 +37,7 @@ from .saint_venant import (
     SURFACE_FACTOR,
     OpenChuteArgs,
     OpenChuteEuler,
+    rest_onset_theta,
     PFCell,
     vector_field,
     velocity,
@@ -212,6 +213,20 @@ def _solve(args, y0, t0, t1, geometry, options, saveat, cond_fn=None):
         event=event, max_steps=options.max_steps, adjoint=dfx.RecursiveCheckpointAdjoint(), throw=False)
 
 
+def _onset_time(args: OpenChuteArgs, y0, geometry: ChuteGeometry, t_limit):
+    """Where the ramp's solve starts: 0, or with the Pouliquen-Forterre law and y0 at rest
+    everywhere the time the ramp reaches the layer's onset angle
+    (:func:`~granular_jax.continuum.saint_venant.rest_onset_theta`; nothing moves before it, and
+    theta_start then follows zeta3 in reverse mode), within [0, t_limit]."""
+    zero = jnp.zeros_like(args.H0)
+    if args.pf is None:
+        return zero
+    tan_on = rest_onset_theta(y0[0], args.dx, args.pf, geometry.outlet)
+    known = jnp.all(y0[1] == 0) & jnp.isfinite(tan_on) & (args.protocol.theta_dot > 0)
+    t_on = args.protocol.time_at(jnp.arctan(jnp.where(known, tan_on, 0.0)))
+    return jnp.where(known, jnp.clip(t_on, 0.0, t_limit), zero)
+
+
 def _initial(args: OpenChuteArgs, n: int):
     """The uniform layer at rest: (h, q, out)."""
     return jnp.full((n,), 1.0) * args.H0, jnp.zeros((n,)), jnp.zeros((1,))
@@ -287,6 +302,7 @@ class _Run(eqx.Module):
     stopped: jax.Array
     t_react: jax.Array
     y0: tuple
+    ts_ramp: jax.Array  # the ramp's sample times (before the onset the state is y0)
 
 
 def _run(h_start, protocol, u_stop, rheology, material, geometry, options, n_ramp=0, n_hold=0, ramp_step_deg=0.1,
@@ -306,9 +322,11 @@ def _run(h_start, protocol, u_stop, rheology, material, geometry, options, n_ram
     ramp_cond, is_detection = _ramp_condition(weights, u_scale)
     t_limit = args.protocol.limit_time(options.theta_limit_deg)
     t_hold = options.t_hold_max_s / material.time_scale
-    ts1 = jnp.arange(n_ramp, dtype=float) * (jnp.deg2rad(ramp_step_deg) / jnp.abs(args.protocol.theta_dot))
-    save1 = _saveat(jnp.minimum(ts1, t_limit), n_ramp)
-    s1 = _solve(args, y0, jnp.zeros_like(args.H0), t_limit, geometry, options, save1, ramp_cond)
+    t0 = _onset_time(args, y0, geometry, t_limit)
+    ts1 = jnp.minimum(jnp.arange(n_ramp, dtype=float) * (jnp.deg2rad(ramp_step_deg) / jnp.abs(args.protocol.theta_dot)),
+                      t_limit)
+    save1 = _saveat(jnp.maximum(ts1, t0), n_ramp)
+    s1 = _solve(args, y0, t0, t_limit, geometry, options, save1, ramp_cond)
     t_det, y_det = _final(s1)
     detected = (s1.result == dfx.RESULTS.event_occurred) & is_detection(y_det, args)
     t_react = t_det + jnp.asarray(reaction_s, dtype=float) / material.time_scale
@@ -319,7 +337,7 @@ def _run(h_start, protocol, u_stop, rheology, material, geometry, options, n_ram
     s2 = _solve(args2, y_det, t_det, t_end, geometry, options, save2,
                 _stop_condition(protocol, u_stop, weights, u_scale))
     stopped = detected & (s2.result == dfx.RESULTS.event_occurred)
-    return _Run(args, weights, s1, s2, detected, stopped, t_react, y0)
+    return _Run(args, weights, s1, s2, detected, stopped, t_react, y0, ts1)
 
 
 def erosion_run(
@@ -411,7 +429,7 @@ def erosion_history(
 
 def _history(run: _Run, material):
     args, weights, s1, s2, detected = run.args, run.weights, run.s1, run.s2, run.detected
-    (t1, y1), (t2, y2) = (s1.ts[0], s1.ys[0]), (s2.ts[1], s2.ys[1])
+    (t1, y1), (t2, y2) = (jnp.where(jnp.isfinite(s1.ts[0]), run.ts_ramp, jnp.inf), s1.ys[0]), (s2.ts[1], s2.ys[1])
     t_stop = _final(s2)[0]
     ok = jnp.concatenate([jnp.isfinite(t1) & (t1 <= _final(s1)[0]), jnp.isfinite(t2) & detected & (t2 < t_stop)])
     t = jnp.where(ok, jnp.concatenate([t1, t2]), jnp.nan)

@@ -19,9 +19,9 @@ chi^2 / dof). Laws (:data:`LAWS`, pluggable: a :class:`Law` each):
   law's order zeta1 <= zeta3 < zeta2 holds at every trial step), reported as the zetas with the
   covariance carried over.
 
-Status: ``local`` is tested (tests/test_erosion_fit.py); ``pouliquen`` runs end to end but on runs
-made by that law the fit does not leave its start values (docs/erosion-fit.md: no derivative with
-respect to zeta3 reaches it, a hypothesis), and says so in its warnings.
+Both laws are tested on runs made by the model itself (tests/test_erosion_fit.py). With
+Pouliquen-Forterre, theta_start depends on zeta3 through the layer's onset, which the ramp's solve
+starts at in closed form (``saint_venant.rest_onset_theta``), so reverse mode sees it.
 
 The answer is the inertia-free pair of curves: theta_start(h) and h_stop(theta) (mu(I): eq 7 at
 u_t and the kinematic-wave deposit at u_stop, both tending to arctan mu_s; Pouliquen-Forterre:

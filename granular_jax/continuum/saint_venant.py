@@ -260,6 +260,27 @@ class PFCell(eqx.Module):
         return jnp.sign(v) * U
 
 
+def rest_onset_theta(h, dx, pf: PFCell, outlet: str):
+    """tan(theta) at which a layer h (N,) at rest (q = 0 in every cell) first leaves rest under the
+    Pouliquen-Forterre law on a rising ramp, or inf where it cannot be told from h alone.
+
+    At rest every face carries the mean hydrostatic pressure p = cos(theta) (h_L^2 + h_R^2) / 4
+    (:func:`fluxes`; wall and free outlet: zero-gradient ghosts), so the exact step keeps cell i at
+    rest while |tan theta - P_i| <= mu_s(h_i), P_i = (p_{i+1/2} - p_{i-1/2}) / (dx h_i cos theta):
+    the layer leaves rest at tan theta = min_i (P_i + mu_s(h_i)) over the wet cells. Closed form in
+    h and the law, so differentiable: the solve can start there, and an onset that the stepping
+    would place only to within one step (a switch reverse mode does not see: the layer jumps from
+    rest to the weak dynamic friction, so nothing after it depends on zeta3) moves with the law.
+    With the ``lip`` outlet the last cell is never at rest (inf: no shortcut)."""
+    if outlet != "free":
+        return jnp.full_like(h[0], jnp.inf)
+    wet = h > H_DRY
+    hh = jnp.concatenate([h[:1], h, h[-1:]])
+    p = 0.25 * (hh[:-1] ** 2 + hh[1:] ** 2)
+    P = (p[1:] - p[:-1]) / (dx * jnp.where(wet, h, 1.0))
+    return jnp.min(jnp.where(wet, P + pf.mu_static(jnp.where(wet, h, 1.0)), jnp.inf))
+
+
 def _friction_step(h1, v, dt, theta1, args: OpenChuteArgs):
     """Exact backward-Euler Coulomb + mu(I) friction on one cell (module docstring): u_1; with
     ``args.pf`` the Pouliquen-Forterre step :meth:`PFCell.step`."""
