@@ -326,7 +326,8 @@ def figure6(rows: dict, path: str) -> None:
         x.grid(alpha=0.3)
     missing = int((~ok).sum())
     geo = f"L = {float(r['length_m'][0]):g} m, camera at {float(r['camera_m'][0]):g} m"
-    fig.suptitle(f"Open chute, depth-averaged mu(I) ({geo}, u_stop = {float(r['u_stop_m_s'][0]):g} m/s)"
+    law = "Pouliquen-Forterre" if str(r.get("friction", ["local"])[0]) == "pouliquen" else "mu(I)"
+    fig.suptitle(f"Open chute, depth-averaged {law} ({geo}, u_stop = {float(r['u_stop_m_s'][0]):g} m/s)"
                  + (f"; {missing} of {len(ok)} runs not detected or not stopped (left out)" if missing else ""),
                  fontsize=10)
     fig.tight_layout()

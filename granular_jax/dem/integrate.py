@@ -52,21 +52,22 @@ def gravity_vector(theta, dtype):
 
 
 def _flat_take(axis_size, in_batched, x, idx, fill):
-    """vmap rule of :func:`take_rows` (fill None: clamp) and :func:`take_or_zero` (fill 0): one
-    gather from the flattened (B M,) batch at idx + b M (XLA's batched gather, with operand
-    batching dims, measured 1.8x slower per element on CPU). Negative indices count from the
-    end, as in JAX indexing."""
+    """vmap rule of :func:`take_rows` (fill None: clamp) and :func:`take_rows_or_zero` (fill 0:
+    zero out of range): one gather of rows from the flattened (B M, ...) batch at idx + b M (XLA's
+    batched gather, with operand batching dims, measured 1.8x slower per element on CPU).
+    Negative indices count from the end, as in JAX indexing."""
     if not in_batched[0]:
-        return (x[idx] if fill is None else jnp.take(x, idx, mode="fill", fill_value=fill)), True
+        return (x[idx] if fill is None else jnp.take(x, idx, axis=0, mode="fill", fill_value=fill)), True
     m = x.shape[1]
     if not in_batched[1]:
         idx = jnp.broadcast_to(idx, (axis_size,) + idx.shape)
     off = (jnp.arange(axis_size, dtype=idx.dtype) * m).reshape((axis_size,) + (1,) * (idx.ndim - 1))
     idx = jnp.where(idx < 0, idx + m, idx)
+    flat_x = x.reshape((-1,) + x.shape[2:])
     if fill is None:
-        return x.reshape(-1)[jnp.clip(idx, 0, m - 1) + off], True
+        return flat_x[jnp.clip(idx, 0, m - 1) + off], True
     flat = jnp.where((idx >= 0) & (idx < m), idx + off, axis_size * m)
-    return jnp.take(x.reshape(-1), flat, mode="fill", fill_value=fill), True
+    return jnp.take(flat_x, flat, axis=0, mode="fill", fill_value=fill), True
 
 
 @jax.custom_batching.custom_vmap
@@ -78,14 +79,14 @@ def take_rows(x, idx):
 
 
 @jax.custom_batching.custom_vmap
-def take_or_zero(x, idx):
-    """x[idx] for x (M,), 0 where idx is out of [-M, M) (jnp.take mode "fill"); batched as
-    :func:`take_rows`."""
-    return jnp.take(x, idx, mode="fill", fill_value=0)
+def take_rows_or_zero(x, idx):
+    """x[idx] for x (M, ...) (rows), 0 where idx is out of [-M, M) (jnp.take mode "fill");
+    batched as :func:`take_rows`."""
+    return jnp.take(x, idx, axis=0, mode="fill", fill_value=0)
 
 
 take_rows.def_vmap(partial(_flat_take, fill=None))
-take_or_zero.def_vmap(partial(_flat_take, fill=0))
+take_rows_or_zero.def_vmap(partial(_flat_take, fill=0))
 
 
 def grain_forces(pos, vel, omega, contacts: Contacts, chute: Chute, law: Law):
@@ -107,15 +108,13 @@ def grain_forces(pos, vel, omega, contacts: Contacts, chute: Chute, law: Law):
     w_sum = (rad * omega)[None, :] + contacts.hr_j * take_rows(omega, h)
     fx, fz, ft, shear, _, slide = contact_forces(dx, dz, dux, duz, w_sum, contacts.hr_sum, contacts.hm_eff,
                                                  contacts.hshear, valid, law)
-    rev = contacts.rev
-
-    def partner(f):  # (W, N) per owner slot -> the partner's (W, N) share via the reverse table
-        return take_or_zero(f.reshape(-1), rev)  # rev = W N: no partner
-
-    fxs = jnp.sum(fx, axis=0) - jnp.sum(partner(fx), axis=0)
-    fzs = jnp.sum(fz, axis=0) - jnp.sum(partner(fz), axis=0)
-    fts = jnp.sum(ft, axis=0) + jnp.sum(partner(ft), axis=0)
-    return fxs, fzs, fts, shear, slide
+    # the three fields packed (W, N, 3) and gathered once through the reverse table (rev = W N: no
+    # partner): gathered one by one, each gather fused the contact law into itself and recomputed
+    # it for every slot of every field (measured at N = 400: 90 -> 45 us a step in float32)
+    f = jnp.stack([fx, fz, ft], axis=-1)
+    own = jnp.sum(f, axis=0)
+    other = jnp.sum(take_rows_or_zero(f.reshape(-1, 3), contacts.rev), axis=0)
+    return own[:, 0] - other[:, 0], own[:, 1] - other[:, 1], own[:, 2] + other[:, 2], shear, slide
 
 
 def base_forces(pos, vel, omega, contacts: Contacts, chute: Chute, law: Law):

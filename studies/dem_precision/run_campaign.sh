@@ -20,7 +20,7 @@ for prec in float32 float64; do
   flag=""; [ $prec = float32 ] && flag="--float32"
   for job in "steady24:--protocol steady --angle 24 --duration 3" "steady22:--protocol steady --angle 22 --duration 3" \
              "start10:--protocol start --rate 10" "stop10:--protocol stop --rate 10"; do
-    name=${job%%:*}; args=${job#*:}; out=runs/$prec/$name
+    name=${job%%:*}; args=${job#*:}; out=runs/$prec/$name; mkdir -p runs/$prec
     [ -f "$out/result.json" ] && continue
     resume=""; [ -f "$out/checkpoint.npz" ] && resume="--resume"
     echo "== $prec $name $resume $(date -u +%FT%TZ) code: $(cat "$SRC/COMMIT" 2>/dev/null || git rev-parse --short HEAD)"

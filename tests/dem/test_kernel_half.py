@@ -194,21 +194,26 @@ def test_half_table_holds_every_contact_within_the_motion_bound(small_packing):
 
 
 def test_flat_batched_gathers_equal_per_member_gathers():
-    """take_rows / take_or_zero under vmap (one flat gather at idx + b M) against the plain
+    """take_rows / take_rows_or_zero under vmap (one flat gather at idx + b M) against the plain
     per-member gathers, out-of-range indices included (clamped / zero), with the indices
-    batched or shared and the data batched or shared."""
-    from granular_jax.dem.integrate import take_or_zero, take_rows
+    batched or shared and the data batched or shared; take_rows_or_zero on vectors and on rows
+    (M, 3), as the kernel gathers the packed pair forces."""
+    from granular_jax.dem.integrate import take_rows, take_rows_or_zero
 
     rng = np.random.default_rng(3)
     b, m = 3, 7
-    x = jnp.asarray(rng.normal(size=(b, m)))
     idx = jnp.asarray(rng.integers(-2, m + 3, size=(b, 4, 5)), jnp.int32)
-    for fn, ref in ((take_rows, lambda xs, i: xs[i]),
-                    (take_or_zero, lambda xs, i: jnp.take(xs, i, mode="fill", fill_value=0))):
+    for fn, ref, shape in ((take_rows, lambda xs, i: xs[i], (b, m)),
+                           (take_rows_or_zero, lambda xs, i: jnp.take(xs, i, axis=0, mode="fill", fill_value=0),
+                            (b, m)),
+                           (take_rows_or_zero, lambda xs, i: jnp.take(xs, i, axis=0, mode="fill", fill_value=0),
+                            (b, m, 3))):
+        x = jnp.asarray(rng.normal(size=shape))
         want = np.stack([np.asarray(ref(x[k], idx[k])) for k in range(b)])
         np.testing.assert_array_equal(np.asarray(jax.vmap(fn)(x, idx)), want)
         shared_i = np.stack([np.asarray(ref(x[k], idx[0])) for k in range(b)])
         np.testing.assert_array_equal(np.asarray(jax.vmap(fn, in_axes=(0, None))(x, idx[0])), shared_i)
         shared_x = np.stack([np.asarray(ref(x[0], idx[k])) for k in range(b)])
         np.testing.assert_array_equal(np.asarray(jax.vmap(fn, in_axes=(None, 0))(x[0], idx)), shared_x)
+        assert np.all(want[np.asarray(idx) >= m] == 0) if fn is take_rows_or_zero else True
     assert np.any(np.asarray(idx) < 0) and np.any(np.asarray(idx) >= m)
