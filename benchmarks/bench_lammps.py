@@ -32,9 +32,9 @@ from __future__ import annotations
 
 import argparse
 import os
-import re
-import tempfile
 import time
+
+from granular_jax.dem import timing
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 STATE = os.path.join(HERE, "..", "studies", "dem_stiffness", "state")
@@ -119,15 +119,8 @@ def block_se(u, blocks=10):
 
 
 def lammps_run(sim, protocol, duration, np_=1, **kw):
-    from granular_jax.dem import lammps as L
-    d = tempfile.mkdtemp(prefix="bench_lammps_")
+    d, wall, loops = timing.lammps_run(sim, protocol, duration, np_, **kw)
     _LAST_DIR[:] = [d]
-    L.export(sim, d, protocol, duration, profile_snapshots=0, **kw)
-    t0 = time.perf_counter()
-    L.run(d, np_, progress=False)
-    wall = time.perf_counter() - t0
-    with open(os.path.join(d, "log.lammps")) as f:
-        loops = [float(m.group(1)) for m in re.finditer(r"Loop time of ([0-9.eE+-]+)", f.read())]
     return d, wall, loops
 
 

@@ -36,7 +36,11 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import importlib
+import importlib.util
 import math
+import sys
+import types
 from typing import TYPE_CHECKING
 
 import equinox as eqx
@@ -51,12 +55,27 @@ if TYPE_CHECKING:
 
 
 def _partition():
-    """``jax_md.partition``, imported on first use: importing jax-md builds its rigid-body
-    shapes (seconds, and with dtype mixing that strict promotion rejects), which a command
-    line that never runs the DEM should not pay."""
-    with jax.numpy_dtype_promotion("standard"):
-        from jax_md import partition
-    return partition
+    """``jax_md.partition``, imported on first use and alone: jax-md's package ``__init__`` imports
+    every module, its neural networks (e3nn) and rigid-body shapes included (12 s of a 22 s
+    ``dem run`` start-up, measured), of which the neighbour lists need none. So where jax-md is not
+    imported yet, its package is stood in for by a bare module with the package's path while
+    ``partition`` and what it imports (space, util, dataclasses) load, then removed: a later
+    ``import jax_md`` runs the real ``__init__`` and finds these submodules loaded."""
+    name = "jax_md.partition"
+    if name in sys.modules:
+        return sys.modules[name]
+    stub = None
+    if "jax_md" not in sys.modules:
+        spec = importlib.util.find_spec("jax_md")
+        stub = types.ModuleType("jax_md")
+        stub.__path__ = list(spec.submodule_search_locations)
+        sys.modules["jax_md"] = stub
+    try:
+        with jax.numpy_dtype_promotion("standard"):
+            return importlib.import_module(name)
+    finally:
+        if stub is not None and sys.modules.get("jax_md") is stub:
+            del sys.modules["jax_md"]
 
 
 CUTOFF_GRID = 20  # per d: R_max is rounded up to a multiple of 1/CUTOFF_GRID d in the cutoff

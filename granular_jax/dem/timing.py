@@ -117,3 +117,22 @@ def loop_time(fn, carry, reps):
         jax.block_until_ready(run(carry, reps))
         best = min(best, time.perf_counter() - t0)
     return best / reps
+
+
+def lammps_run(sim, protocol, duration, np_=1, **kw):
+    """LAMMPS on ``sim``'s packing and protocol for ``duration`` [s] (``np_`` MPI processes), in a
+    fresh temporary directory: (directory, wall s, the log's loop times [s])."""
+    import os
+    import re
+    import tempfile
+
+    from . import lammps as L
+
+    d = tempfile.mkdtemp(prefix="bench_lammps_")
+    L.export(sim, d, protocol, duration, profile_snapshots=0, **kw)
+    t0 = time.perf_counter()
+    L.run(d, np_, progress=False)
+    wall = time.perf_counter() - t0
+    with open(os.path.join(d, "log.lammps")) as f:
+        loops = [float(m.group(1)) for m in re.finditer(r"Loop time of ([0-9.eE+-]+)", f.read())]
+    return d, wall, loops
