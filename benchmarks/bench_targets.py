@@ -11,6 +11,8 @@
   1.5e7 for four.
 - LAMMPS on packing 0 (one process, float64; the same contact law, stiffness, base and dt), the
   loop time of a D-second steady run.
+- ``XLA_FLAGS`` as the user set them, else the command's own (one device per core, one thread
+  each: ``granular_jax.cli.common.dem_threads``).
 - the kernel at N = 4000 and N = 20 000 (float32, one core: ``benchmarks/bench_dem.py``'s cases):
   target N = 20 000 within 10 % of N = 4000.
 
@@ -74,6 +76,8 @@ def main(argv=None):
     ap.add_argument("--packings", type=int, default=4)
     ap.add_argument("--no-large", action="store_true", help="skip the N = 4000 / 20 000 kernel")
     ap.add_argument("--no-lammps", action="store_true")
+    ap.add_argument("--from", dest="files", nargs="+", default=None,
+                    help="these packing files (``dem prepare``'s) instead of poured ones")
     a = ap.parse_args(argv)
 
     import jax
@@ -85,7 +89,15 @@ def main(argv=None):
     kv("date", time.strftime("%Y-%m-%d"))
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.process_time()
-        paths, sim0, n_mob, dt_s = make_packings(tmp, a.packings)
+        if a.files:
+            from granular_jax.dem.files import load_sim
+
+            paths = a.files
+            a.packings = len(paths)
+            sim0 = load_sim(paths[0])[0]
+            n_mob, dt_s = int(sim0.chute.n_mobile), float(sim0.law.dt) * sim0.units.time
+        else:
+            paths, sim0, n_mob, dt_s = make_packings(tmp, a.packings)
         kv("packings_cpu_s", f"{time.process_time() - t0:.1f}")
         kv("grains_mobile", n_mob)
         env = dict(os.environ, GRANULAR_JAX_CACHE=os.path.join(tmp, "cache"))

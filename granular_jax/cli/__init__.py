@@ -14,7 +14,7 @@ import sys
 
 from .. import __version__
 from . import calibrate, continuum, debias, dem, erosion, erosion_fit
-from .common import EXIT_BLOWUP, EXIT_USAGE, Parser, compile_cache
+from .common import EXIT_BLOWUP, EXIT_USAGE, Parser, compile_cache, dem_threads
 
 
 def build_parser() -> Parser:
@@ -34,6 +34,7 @@ def main(argv=None) -> int:
     (:func:`.common.compile_cache`)."""
     if argv is None:
         compile_cache()
+        dem_threads(sys.argv[1:])
     argv = list(sys.argv[1:] if argv is None else argv)
     try:
         args = build_parser().parse_args(argv)
