@@ -67,21 +67,16 @@ def compile_cache() -> str | None:
 
 
 def dem_threads(argv) -> str | None:
-    """For a ``dem`` command run as a program on a CPU, where the user set no ``XLA_FLAGS``: one
-    XLA device per core with one thread each (``--xla_force_host_platform_device_count=cores
-    --xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1``). XLA's intra-op threads
-    slow the DEM's small per-step operations down (a 395-grain chunk: 234-310 us a step with the
-    default threads on 2 cores, 171-178 us with one thread, measured), and an ensemble of packings
-    is spread over the devices by member (:func:`granular_jax.dem.sim.new_sim`). Call before any
-    JAX array exists. Returns the flags set, or None."""
+    """For a ``dem`` command run as a program on a CPU, where the user set no ``XLA_FLAGS``: XLA
+    on one thread (``--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1``). XLA's
+    intra-op threads slow the DEM's small per-step operations down (a 395-grain chunk: 234-310 us
+    a step with the default threads on 2 cores, 171-178 us with one thread, measured). One device:
+    an ensemble spread over two host devices ran slower than on one (2.18e6 against 3.01e6
+    particle-steps/s for 4 x 395 grains, measured; the flat batched gathers merge the member axis
+    that the devices split). Call before any JAX array exists. Returns the flags set, or None."""
     if not argv or argv[0] != "dem" or "XLA_FLAGS" in os.environ:
         return None
-    try:
-        cores = len(os.sched_getaffinity(0))
-    except AttributeError:  # not Linux
-        cores = os.cpu_count() or 1
-    flags = (f"--xla_force_host_platform_device_count={cores} --xla_cpu_multi_thread_eigen=false "
-             "intra_op_parallelism_threads=1")
+    flags = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
     os.environ["XLA_FLAGS"] = flags
     return flags
 
