@@ -309,7 +309,7 @@ def test_ramped_start_at_mu_s(runs):
     (the friction stays below it up to u_s = 0.36 m/s): tau_min = 3 u_t / (5 g cos theta (tan
     theta_threshold - mu_d(h, beta))). The solve starts at the onset angle itself
     (``saint_venant.rest_onset_theta``), so no step's slack enters the lower bound.
-    Measured excess 0.023 and 0.245 deg at 1 deg/s (u_t = 0.01, 0.1 m/s), 0.0024 deg at 0.1 deg/s."""
+    Measured excess 0.027 and 0.249 deg at 1 deg/s (u_t = 0.01, 0.1 m/s), 0.0027 deg at 0.1 deg/s."""
     th_s = float(PF.theta_start(20 * D))
     mu_min = float(PF.mu_dynamic(20 * D, PF.beta))
     for row, th in zip(RUNS[:3], runs.theta_threshold_deg[:3]):
