@@ -72,8 +72,8 @@ def dem_threads(argv) -> str | None:
     intra-op threads slow the DEM's small per-step operations down (a 395-grain chunk: 234-310 us
     a step with the default threads on 2 cores, 171-178 us with one thread, measured). One device:
     an ensemble spread over two host devices ran slower than on one (2.18e6 against 3.01e6
-    particle-steps/s for 4 x 395 grains, measured; the flat batched gathers merge the member axis
-    that the devices split). Call before any JAX array exists. Returns the flags set, or None."""
+    particle-steps/s for 4 x 395 grains, measured; not understood). Call before any JAX array
+    exists. Returns the flags set, or None."""
     if not argv or argv[0] != "dem" or "XLA_FLAGS" in os.environ:
         return None
     flags = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
