@@ -89,6 +89,12 @@ take_rows.def_vmap(partial(_flat_take, fill=None))
 take_rows_or_zero.def_vmap(partial(_flat_take, fill=0))
 
 
+PACKED_GATHER_MAX_N = 1500
+"""Grains (base included) up to which :func:`grain_forces` gathers the partner's share packed (one
+gather of (W, N, 3) rows) rather than field by field: the crossover lies between the measured
+N = 400 (packed 2x faster) and N = 4000 (field by field 2x faster); not located closer."""
+
+
 def grain_forces(pos, vel, omega, contacts: Contacts, chute: Chute, law: Law):
     """Grain-grain part: per-grain sums (fx, fz, ft) (N,), new history (W, N) of the half
     table, sliding mask (W, N).
@@ -108,13 +114,24 @@ def grain_forces(pos, vel, omega, contacts: Contacts, chute: Chute, law: Law):
     w_sum = (rad * omega)[None, :] + contacts.hr_j * take_rows(omega, h)
     fx, fz, ft, shear, _, slide = contact_forces(dx, dz, dux, duz, w_sum, contacts.hr_sum, contacts.hm_eff,
                                                  contacts.hshear, valid, law)
-    # the three fields packed (W, N, 3) and gathered once through the reverse table (rev = W N: no
-    # partner): gathered one by one, each gather fused the contact law into itself and recomputed
-    # it for every slot of every field (measured at N = 400: 90 -> 45 us a step in float32)
-    f = jnp.stack([fx, fz, ft], axis=-1)
-    own = jnp.sum(f, axis=0)
-    other = jnp.sum(take_rows_or_zero(f.reshape(-1, 3), contacts.rev), axis=0)
-    return own[:, 0] - other[:, 0], own[:, 1] - other[:, 1], own[:, 2] + other[:, 2], shear, slide
+    # the partner's share through the reverse table (rev = W N: no partner). Gathered field by
+    # field, XLA fuses the contact law into each gather and recomputes it per gathered slot; packed
+    # (W, N, 3) and gathered once, it is computed once but gathered as rows. Measured (float32, one
+    # core, step): N = 400 packed 48 us against 96 us field by field; N = 4000 packed 521-608 us
+    # against 279-315 us. So small systems gather packed (:data:`PACKED_GATHER_MAX_N`).
+    if n <= PACKED_GATHER_MAX_N:
+        f = jnp.stack([fx, fz, ft], axis=-1)
+        own = jnp.sum(f, axis=0)
+        other = jnp.sum(take_rows_or_zero(f.reshape(-1, 3), contacts.rev), axis=0)
+        return own[:, 0] - other[:, 0], own[:, 1] - other[:, 1], own[:, 2] + other[:, 2], shear, slide
+
+    def partner(f):
+        return take_rows_or_zero(f.reshape(-1), contacts.rev)
+
+    fxs = jnp.sum(fx, axis=0) - jnp.sum(partner(fx), axis=0)
+    fzs = jnp.sum(fz, axis=0) - jnp.sum(partner(fz), axis=0)
+    fts = jnp.sum(ft, axis=0) + jnp.sum(partner(ft), axis=0)
+    return fxs, fzs, fts, shear, slide
 
 
 def base_forces(pos, vel, omega, contacts: Contacts, chute: Chute, law: Law):

@@ -217,3 +217,26 @@ def test_flat_batched_gathers_equal_per_member_gathers():
         np.testing.assert_array_equal(np.asarray(jax.vmap(fn, in_axes=(None, 0))(x[0], idx)), shared_x)
         assert np.all(want[np.asarray(idx) >= m] == 0) if fn is take_rows_or_zero else True
     assert np.any(np.asarray(idx) < 0) and np.any(np.asarray(idx) >= m)
+
+
+def test_packed_and_field_by_field_partner_gathers_agree(monkeypatch):
+    """The two ways grain_forces gathers the partner's share (packed (W, N, 3) rows for small
+    systems, field by field above ``PACKED_GATHER_MAX_N``) give the same per-grain sums to
+    round-off (the same terms summed in the same order), on a settled packing."""
+    import jax.numpy as jnp
+
+    import os
+
+    from granular_jax.dem import integrate as ig
+    from granular_jax.dem.files import load_sim
+
+    sim = load_sim(os.path.join(os.path.dirname(__file__), "..", "data", "packing_h10_lx40_rest.npz"))[0]
+    st = sim.state  # a settled packing: every grain in contact
+    args = (st.pos, st.vel, st.omega, st.contacts, sim.chute, sim.law)
+    assert sim.chute.n <= ig.PACKED_GATHER_MAX_N
+    packed = ig.grain_forces(*args)
+    monkeypatch.setattr(ig, "PACKED_GATHER_MAX_N", 0)
+    fields = ig.grain_forces(*args)
+    assert float(jnp.max(jnp.abs(packed[0]))) > 0
+    for a, b in zip(packed[:3], fields[:3]):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=0, atol=1e-12 * float(jnp.max(jnp.abs(a))))
