@@ -3,16 +3,15 @@
     python benchmarks/bench_targets.py [--duration 1.0] [--packings 4] [--no-large] [--no-lammps]
 
 - ``dem run`` end to end, as a user types it: ``granular-jax dem run PACKING --protocol steady
-  --angle 24 --duration D`` as a subprocess on its defaults (float64; all cores, XLA's default
-  threads), wall time from start to exit (imports, compile, progress, checkpoints, files), with a
+  --angle 24 --duration D`` as a subprocess on its defaults (float64; one XLA thread unless
+  ``XLA_FLAGS`` is set: ``granular_jax.cli.common.dem_threads``), wall time from start to exit
+  (imports, compile, progress, checkpoints, files), with a
   cold compilation cache (a fresh ``GRANULAR_JAX_CACHE``) and warm; the same with ``--float32``;
   and an ensemble of ``--packings`` packings in one program (``dem run P1 ... Pn``). Particle-steps
   = mobile grains x steps (D / dt) x packings. Targets: 8e6 for one packing on its defaults,
   1.5e7 for four.
 - LAMMPS on packing 0 (one process, float64; the same contact law, stiffness, base and dt), the
   loop time of a D-second steady run.
-- ``XLA_FLAGS`` as the user set them, else the command's own (one device per core, one thread
-  each: ``granular_jax.cli.common.dem_threads``).
 - the kernel at N = 4000 and N = 20 000 (float32, one core: ``benchmarks/bench_dem.py``'s cases):
   target N = 20 000 within 10 % of N = 4000.
 

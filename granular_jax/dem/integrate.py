@@ -121,17 +121,12 @@ def grain_forces(pos, vel, omega, contacts: Contacts, chute: Chute, law: Law):
     # against 279-315 us. So small systems gather packed (:data:`PACKED_GATHER_MAX_N`).
     if n <= PACKED_GATHER_MAX_N:
         f = jnp.stack([fx, fz, ft], axis=-1)
-        own = jnp.sum(f, axis=0)
-        other = jnp.sum(take_rows_or_zero(f.reshape(-1, 3), contacts.rev), axis=0)
-        return own[:, 0] - other[:, 0], own[:, 1] - other[:, 1], own[:, 2] + other[:, 2], shear, slide
-
-    def partner(f):
-        return take_rows_or_zero(f.reshape(-1), contacts.rev)
-
-    fxs = jnp.sum(fx, axis=0) - jnp.sum(partner(fx), axis=0)
-    fzs = jnp.sum(fz, axis=0) - jnp.sum(partner(fz), axis=0)
-    fts = jnp.sum(ft, axis=0) + jnp.sum(partner(ft), axis=0)
-    return fxs, fzs, fts, shear, slide
+        own = jnp.sum(f, axis=0).T
+        other = jnp.sum(take_rows_or_zero(f.reshape(-1, 3), contacts.rev), axis=0).T
+    else:
+        own = [jnp.sum(g, axis=0) for g in (fx, fz, ft)]
+        other = [jnp.sum(take_rows_or_zero(g.reshape(-1), contacts.rev), axis=0) for g in (fx, fz, ft)]
+    return own[0] - other[0], own[1] - other[1], own[2] + other[2], shear, slide
 
 
 def base_forces(pos, vel, omega, contacts: Contacts, chute: Chute, law: Law):
