@@ -88,8 +88,8 @@ def advance(sim: Sim, n_chunks: int | None = None, *, duration_s: float | None =
                     k, p, c, w = grow
                     grow = (int(math.ceil(1.25 * k)) + 1, int(math.ceil(1.25 * p)) + 2, int(math.ceil(1.25 * c)) + 1,
                             w + 1)
-                contacts, _ = allocate(sim.state.pos, sim.chute, sim.skin, old=sim.state.contacts,
-                                       min_capacity=grow)
+                old = sim.state.contacts if sim.regrow_history is None else sim.regrow_history
+                contacts, _ = allocate(sim.state.pos, sim.chute, sim.skin, old=old, min_capacity=grow)
                 sim = sim.replace(state=eqx.tree_at(lambda s: s.contacts, sim.state, contacts),
                                   n_realloc=sim.n_realloc + 1)
                 continue
@@ -102,7 +102,7 @@ def advance(sim: Sim, n_chunks: int | None = None, *, duration_s: float | None =
                 raise BlowUpError(_blowup_message(sim, flags), sim)
             break
         good = sim
-        sim = sim.replace(state=new, chunk=sim.chunk + 1)
+        sim = sim.replace(state=new, chunk=sim.chunk + 1, regrow_history=None)
         if sim.open_end is not None:  # the grains past the open end leave the dynamics
             sim = sim.open_end.remove_outflow(sim, last_good=good)
         ser = jax.device_get(ser)

@@ -52,6 +52,10 @@ class Sim:
     profile_sums: object = None  # running ProfileSums of a steady measurement (checkpointed)
     stage: int = 0  # the stage of run_protocol being run (checkpointed)
     open_end: object = None  # an open chute's layout (granular_jax.dem.open_chute.OpenEnd) or None: periodic
+    # a resumed run whose tables, rebuilt at the checkpoint's shapes, overflow: the checkpoint's
+    # history, which the first chunk's reallocation carries (as the uninterrupted run carries its
+    # own tables'); None once a chunk has run
+    regrow_history: object = None
 
     def replace(self, **changes) -> Sim:
         """A copy with ``changes`` (fields by name)."""
@@ -90,8 +94,11 @@ def new_sim(pos, vel, omega, chute: Chute, law: Law, protocol: Protocol, units: 
     if batched:
         pos, vel, omega, chute, law, protocol, history = over_devices(
             (pos, vel, omega, chute, law, protocol, history), pos.shape[0])
+    # resumed at the checkpoint's shapes, an overflowing table is not an error: the uninterrupted
+    # run's next chunk overflows there too, and the driver grows the tables as it did
     contacts, _ = allocate(pos, chute, skin, old=history, min_capacity=min_capacity, exact=exact_capacity,
-                           fit=fit_capacity)
+                           fit=fit_capacity, check=not exact_capacity)
+    overflowed = exact_capacity and bool(jnp.any(contacts.overflow))
     tu = units.time
     stp = jnp.asarray(step, jnp.int32)
     if batched:
@@ -103,7 +110,8 @@ def new_sim(pos, vel, omega, chute: Chute, law: Law, protocol: Protocol, units: 
                          (jnp.asarray(force, pos.dtype), jnp.asarray(torque, pos.dtype),
                           jnp.asarray(n_sliding, jnp.int32)))
     return Sim(st, chute, law, protocol, units, skin=skin, block_steps=block_steps, blocks_per_chunk=blocks_per_chunk,
-               max_block_steps=max(block_steps, max_block_steps), schedule=schedule, batched=batched)
+               max_block_steps=max(block_steps, max_block_steps), schedule=schedule, batched=batched,
+               regrow_history=history if overflowed else None)
 
 
 def over_devices(tree, batch: int):

@@ -5,11 +5,11 @@ times in x: 183 grains + 18 base, stiffness / 1000, float64), with random veloci
 fresh springs, our DEM and LAMMPS run the same steps at the same dt. The tolerance comes
 from our own round-off growth: the same run started from positions perturbed by 1e-16
 (relative) diverges as e_self(k); the LAMMPS difference e_L(k) grows at the same rate from
-a seed about 5e3 times larger (measured: 6.6e3 at step 300, 6.7e3 at step 1000), which is
-gran/hooke/history's projection of the spring (module docstring of
+a seed about 1e4 times larger (measured on the tests' packing: 4.1e3 to 1.7e4 over steps
+300-790), which is gran/hooke/history's projection of the spring (module docstring of
 :mod:`granular_jax.dem.lammps`). Hence e_L(k) <= 1e5 e_self(k), and the growth from step 300
-on matches to a factor e, up to the first step at which a contact forms or ends in one engine
-only (a near-tie met 1e-7 d apart; beyond step 1000 on the packing above, step 801 on another).
+on (fitted slopes of log e) matches to a factor e, up to the first step at which a contact
+forms or ends in one engine only (a near-tie met 1e-7 d apart; step 791 on the tests' packing).
 
 The statistics, protocol and MPI checks take minutes (benchmarks/bench_lammps.py
 runs the same cases).
@@ -212,8 +212,13 @@ def test_same_trajectory(trajectories):
     assert end > COUNT_STEPS
     assert e_l[0] < 1e-14  # the first step: round-off only
     assert np.all(e_l[:end] <= 1e5 * e_self[:end]), np.max(e_l[:end] / e_self[:end])
-    growth_l = np.log(e_l[end - 1] / e_l[299])
-    growth_self = np.log(e_self[end - 1] / e_self[299])
+    # the growth from step 300 to ``end``: the least-squares slope of log e times the window. Both
+    # e are maxima over grains, and their ratio wanders by 4x from step to step (4.1e3 to 1.7e4
+    # over steps 300-790 on the tests' packing), so a two-point ratio e(end) / e(300) measures the
+    # step it starts at as much as the rate (there: 3.12 against 4.38, the ratio at its peak at 299)
+    k = np.arange(COUNT_STEPS, end)
+    growth_l = np.polyfit(k, np.log(e_l[k]), 1)[0] * (end - COUNT_STEPS)
+    growth_self = np.polyfit(k, np.log(e_self[k]), 1)[0] * (end - COUNT_STEPS)
     assert abs(growth_l - growth_self) < 1.0, (growth_l, growth_self)
     assert e_l[COUNT_STEPS - 1] < 1e-7  # d, after 300 steps
     # contacts (LAMMPS: compute contact/atom, summed / 2) and kinetic energy, step by step

@@ -159,3 +159,41 @@ def test_packings_of_one_size_law_share_the_tables_functions(small_packing):
     c, _ = allocate(pos, chute, SKIN, min_capacity=(1, 1, 1, 1), fit=True)
     ref, _ = allocate(pos, chute, SKIN, min_capacity=(1, 1, 1, 1))
     assert not bool(c.overflow) and capacities(c) == capacities(ref) and capacities(c)[0] > 1
+
+
+def test_resume_whose_tables_overflow_at_the_checkpoint_shapes_carries_its_springs(small_packing, tmp_path):
+    """A checkpoint whose table shapes no longer hold its positions (the uninterrupted run's next
+    chunk would overflow there and grow its tables) resumes without error, and the regrown tables
+    carry the checkpoint's springs: one chunk later the state is the one resumed from ample
+    shapes (the same pairs, springs and forces; shapes differ, so to round-off)."""
+    import json
+
+    from granular_jax.dem.driver import advance
+    from granular_jax.dem.files import load_checkpoint, save_checkpoint
+    from granular_jax.dem.neighbors import capacities
+    from granular_jax.protocol import Protocol
+
+    sim, meta, _ = load_sim(small_packing[0], protocol=Protocol.constant(24.0))
+    sim = sim.replace(blocks_per_chunk=2)  # short chunks: round-off stays round-off
+    assert float(jnp.max(jnp.abs(sim.state.contacts.shear))) > 0  # settled: springs in its contacts
+    ample, tight = str(tmp_path / "ample.npz"), str(tmp_path / "tight.npz")
+    save_checkpoint(ample, sim, meta)
+    with np.load(ample) as z:
+        arrays = {k: z[k] for k in z.files}
+    m = json.loads(str(arrays["meta"]))
+    k, p, c, w = m["capacities"]
+    m["capacities"] = [2, p, c, w]  # two neighbours a grain: a dense layer has more
+    arrays["meta"] = np.array(json.dumps(m))
+    np.savez(tight, **arrays)
+
+    ref, _, _ = load_checkpoint(ample)
+    cut, _, _ = load_checkpoint(tight)
+    assert ref.regrow_history is None and cut.regrow_history is not None
+    assert bool(jnp.any(cut.state.contacts.overflow)) and capacities(cut.state.contacts)[0] == 2
+    lost = advance(cut.replace(regrow_history=None), 1)  # regrown from the overflowed tables
+    ref, cut = advance(ref, 1), advance(cut, 1)
+    assert cut.n_realloc == ref.n_realloc + 1 and cut.regrow_history is None
+    assert capacities(cut.state.contacts)[0] > 2
+    dev = lambda s: float(jnp.max(jnp.abs(s.state.vel - ref.state.vel)))  # noqa: E731
+    print(f"velocity deviation after one chunk: carried {dev(cut):.2e}, lost {dev(lost):.2e}")
+    assert dev(cut) < 1e-12 < 1e-6 < dev(lost)
