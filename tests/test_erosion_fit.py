@@ -152,6 +152,7 @@ def test_pouliquen_fit_recovers_the_law_within_its_standard_errors(pf_noisy):
         assert 0 < se and abs(v - true) < 3 * se, (k, v, se, true)
     assert res.stderr["zeta3_deg"] < 0.1
     assert not any("does not fit" in w for w in res.warnings), res.warnings
+    assert not any("dzeta" in w for w in res.warnings), res.warnings  # the law's angles, not the fit's differences
 
 
 def test_pouliquen_theta_start_follows_zeta3():

@@ -349,7 +349,9 @@ def fit_runs(runs: dict, friction: str = "local", *, material: Material = Materi
     stderr = {k: float(se[i]) for i, k in enumerate(law.public)}
     th_m = rows[:, 6] + r[:, 0] * rows[:, 8]
     h_m = rows[:, 7] + r[:, 1] * rows[:, 9]
-    warn = list(res.warnings)
+    # the fitting core names the fitted differences; a user reads the law's own angles
+    warn = [w.replace("dzeta3_deg", "zeta3_deg - zeta1_deg").replace("dzeta2_deg", "zeta2_deg - zeta3_deg")
+            for w in res.warnings]
     if dof > 0 and p_value < P_VALUE_WARN:
         how = "the files' std columns" if absolute else (f"the default precision {THETA_STD_DEG:g} deg and "
                                                           f"{H_STOP_STD_OVER_D:g} d (no std columns)")
