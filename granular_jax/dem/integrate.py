@@ -334,10 +334,43 @@ run_blocks_jit = jax.jit(run_blocks, static_argnames=("observe", "n_blocks", "sk
 initial_state_jit = jax.jit(initial_state, static_argnames=("time_unit",))
 
 
-@partial(jax.jit, static_argnames=("observe", "n_blocks", "skin", "schedule"))
-def run_blocks_batch(state, chute, law, protocol, time_unit, observe, *, n_blocks, block_steps, skin,
-                     schedule="fixed"):
-    """:func:`run_blocks` vmapped over a leading batch axis of state, chute, law and protocol."""
+def _vmapped_blocks(state, chute, law, protocol, time_unit, block_steps, *, observe, n_blocks, skin, schedule):
     f = partial(run_blocks, observe=observe, n_blocks=n_blocks, block_steps=block_steps, skin=skin,
                 schedule=schedule)
     return jax.vmap(f, in_axes=(0, 0, 0, 0, None))(state, chute, law, protocol, time_unit)
+
+
+@partial(jax.jit, static_argnames=("observe", "n_blocks", "skin", "schedule"))
+def _run_blocks_batch_jit(state, chute, law, protocol, time_unit, observe, *, n_blocks, block_steps, skin,
+                          schedule="fixed"):
+    return _vmapped_blocks(state, chute, law, protocol, time_unit, block_steps, observe=observe, n_blocks=n_blocks,
+                           skin=skin, schedule=schedule)
+
+
+_SHARDED: dict = {}
+
+
+def run_blocks_batch(state, chute, law, protocol, time_unit, observe, *, n_blocks, block_steps, skin,
+                     schedule="fixed"):
+    """:func:`run_blocks` vmapped over a leading batch axis of state, chute, law and protocol.
+
+    A batch spread member-wise over several devices (:func:`granular_jax.dem.sim.over_devices`)
+    runs as one ``shard_map``: each device steps its own members. Under a plain jit the batched
+    gathers (``take_rows``: one gather from the flattened members) index across the devices'
+    shards, and XLA all-gathered positions and forces over the devices at every step (six
+    all-gathers in the step's loop body of the compiled HLO)."""
+    sh = getattr(state.pos, "sharding", None)
+    mesh = getattr(sh, "mesh", None)
+    if mesh is None or mesh.size < 2:
+        return _run_blocks_batch_jit(state, chute, law, protocol, time_unit, observe, n_blocks=n_blocks,
+                                     block_steps=block_steps, skin=skin, schedule=schedule)
+    key = (id(mesh), mesh.axis_names, observe, int(n_blocks), float(skin), schedule)
+    fn = _SHARDED.get(key)
+    if fn is None:
+        spec = jax.sharding.PartitionSpec(mesh.axis_names[0])
+        local = partial(_vmapped_blocks, observe=observe, n_blocks=n_blocks, skin=skin, schedule=schedule)
+        rep = jax.sharding.PartitionSpec()
+        fn = jax.jit(jax.shard_map(local, mesh=mesh, in_specs=(spec, spec, spec, spec, rep, rep), out_specs=spec,
+                                   check_vma=False))
+        _SHARDED[key] = fn
+    return fn(state, chute, law, protocol, jnp.asarray(time_unit, state.pos.dtype), jnp.asarray(block_steps))
