@@ -410,7 +410,9 @@ def register(subparsers) -> None:
                    "duration) and a larger --preflow (to continue a stop run whose pre-flow was not steady in "
                    "time); --stiffness-scale, --dt, --camera, --camera-width left out: the checkpoint's")
     r.add_argument("--float32", action="store_true", help="single precision (needs a stiffness scale >= "
-                   f"{FLOAT32_MIN_STIFFNESS:g}: --stiffness-scale, or the packing's)")
+                   f"{FLOAT32_MIN_STIFFNESS:g}: --stiffness-scale, or the packing's). Faster, but biased at "
+                   "stiffness / 100: steady u_top 2 %% lower and start angles 0.4 deg lower than float64, the "
+                   "default (studies/dem_precision)")
     r.add_argument("--quiet", action="store_true")
     r.add_argument("--out", required=True, help="output directory")
     r.set_defaults(func=reporting_blowups(cmd_run))
