@@ -59,7 +59,8 @@ def case(mode: str, packings, chunks: int) -> None:
     if mode == "plain":
         hlo = fn.lower(sim.state, *args, **kw).compile().as_text()
     elif mode == "sharded":
-        f = list(integrate._SHARDED.values())[0]
+        f = integrate.sharded_blocks(sim.state.pos.sharding.mesh, observe, sim.blocks_per_chunk, sim.skin,
+                                     sim.schedule)
         hlo = f.lower(sim.state, sim.chute, sim.law, sim.protocol, jnp.asarray(sim.units.time, jnp.float32),
                       jnp.asarray(sim.block_steps)).compile().as_text()
     else:

@@ -364,7 +364,15 @@ def run_blocks_batch(state, chute, law, protocol, time_unit, observe, *, n_block
     if mesh is None or mesh.size < 2:
         return _run_blocks_batch_jit(state, chute, law, protocol, time_unit, observe, n_blocks=n_blocks,
                                      block_steps=block_steps, skin=skin, schedule=schedule)
-    key = (id(mesh), mesh.axis_names, observe, int(n_blocks), float(skin), schedule)
+    fn = sharded_blocks(mesh, observe, n_blocks, skin, schedule)
+    return fn(state, chute, law, protocol, jnp.asarray(time_unit, state.pos.dtype), jnp.asarray(block_steps))
+
+
+def sharded_blocks(mesh, observe, n_blocks: int, skin: float, schedule: str = "fixed"):
+    """The jitted ``shard_map`` chunk of :func:`run_blocks_batch` over ``mesh`` (members split on
+    its first axis), called as fn(state, chute, law, protocol, time_unit, block_steps); cached by
+    value (a Mesh of the same devices is the same key, so a new Sim does not recompile)."""
+    key = (mesh, observe, int(n_blocks), float(skin), schedule)
     fn = _SHARDED.get(key)
     if fn is None:
         spec = jax.sharding.PartitionSpec(mesh.axis_names[0])
@@ -373,4 +381,4 @@ def run_blocks_batch(state, chute, law, protocol, time_unit, observe, *, n_block
         fn = jax.jit(jax.shard_map(local, mesh=mesh, in_specs=(spec, spec, spec, spec, rep, rep), out_specs=spec,
                                    check_vma=False))
         _SHARDED[key] = fn
-    return fn(state, chute, law, protocol, jnp.asarray(time_unit, state.pos.dtype), jnp.asarray(block_steps))
+    return fn
