@@ -49,6 +49,8 @@ def _args(argv):
     ap.add_argument("--preflow-s", type=float, default=15.0)
     ap.add_argument("--settle-s", type=float, default=2.0)
     ap.add_argument("--out", default="studies/dem_fig3")
+    ap.add_argument("--until-s24", action="store_true", help="run the pour and s24 stages only (the start "
+                    "state of a steady ladder: studies/dem_calibration/dem_calibration.py --from-state OUT/state)")
     ap.add_argument("--table", action="store_true", help="print the summary of OUT/angles.csv and exit")
     ap.add_argument("--quiet", action="store_true")
     return ap.parse_args(argv)
@@ -193,6 +195,12 @@ def main(argv=None):
         if rows:
             write_angles(csv_path, rows)
 
+    if a.until_s24:
+        for h, sg in campaigns.items():
+            info = sg["s24"][1]
+            kv(f"s24_h{h:g}", f"u_top {', '.join(f'{x:.4f}' for x in info['u'])} m/s after {info['flowed_s']:.2f} s, "
+               f"cpu {sg.timing('pour', 's24')['cpu_s']:.0f} s")
+        return 0
     for r in rates:
         for h, sg in campaigns.items():
             for kind in ("stop", "start"):
