@@ -13,8 +13,9 @@ the continuum's, and the lowest angle at which each stop ramp still flows (u_top
 ``protocol.STOP_U_DEM``).
 
 The DEM profiles' heights are taken above the base surface (z - ``measure.Z_BASE``), as the
-continuum's, and drawn where phi >= ``PHI_PLOT``. Time origins, as the paper's: a start ramp's t = 0 where theta = arctan mu_s (of the calibration
-each curve uses); a stop ramp's t = 0 at its steady start.
+continuum's, and drawn where phi >= ``PHI_PLOT``. Time origins, as the paper's: a start ramp's
+t = 0 where theta = arctan mu_s (of the calibration each curve uses); a stop ramp's t = 0 at its
+steady start.
 """
 
 from __future__ import annotations
@@ -130,7 +131,8 @@ def main(argv=None) -> int:
         th = qs["theta_deg"]
         keep = th >= 8.0 if prot == "start" else th <= 24.0
         ax_th.plot(th[keep], qs["u_top_m_s"][keep], "k--")
-        ax_p.set(xlabel="u [m/s]", ylabel="z / d (above the base surface)", title=f"{'ad'[row]}) {prot}: u(z) at θ = {PROFILE_DEG:g}°")
+        ax_p.set(xlabel="u [m/s]", ylabel="z / d (above the base surface)",
+                 title=f"{'ad'[row]}) {prot}: u(z) at θ = {PROFILE_DEG:g}°")
         ax_th.set(xlabel="θ [deg]", ylabel="u_top [m/s]", title=f"{'be'[row]}) {prot}: u_top against θ")
         ax_t.set(xlabel="t [s]" + (" (0 at θ = arctan μ_s)" if prot == "start" else " (0 at the steady start)"),
                  ylabel="u_top [m/s]", title=f"{'cf'[row]}) {prot}: u_top against t")
