@@ -49,6 +49,7 @@ ROOT = os.path.dirname(os.path.dirname(HERE))
 RUNS = os.path.join(ROOT, "studies", "dem_calibration", "combined", "runs_steady_balance.csv")
 STIFFNESS = os.path.join(ROOT, "studies", "dem_stiffness", "stiffness.csv")
 LAMMPS = os.path.join(ROOT, "studies", "lammps_engine", "bench_steady_long.txt")
+THICK = os.path.join(HERE, "thick", "runs_steady_balance.csv")  # run_thick.sh: the h = 60, 80 d ladders
 TABLE2 = dict(mu_s=0.274, beta=0.93, phi=0.52)
 OFF0 = 20.0  # the offset is fitted as off = delta / d + OFF0 > 0 (log-parameters): delta > -20 d
 COLUMNS = ("factor", "setting", "mu_s", "mu_s_stderr", "beta", "beta_stderr", "n_runs", "chi2_dof", "note")
@@ -144,6 +145,12 @@ def read_calibration(path=RUNS):
     s.update(h_over_d=runs["h_over_d"][rows], packing=runs["packing"][rows],
              h_surface_over_d=runs["h_surface_over_d"][rows])
     return s
+
+
+def merged(a, b):
+    """Two read_calibration dicts as one (their per-run arrays concatenated)."""
+    n = len(a["angle_deg"])
+    return {k: np.concatenate([a[k], b[k]]) for k, v in a.items() if isinstance(v, np.ndarray) and len(v) == n}
 
 
 def term_of(s, mask=None, h_m=None, phi=None, sigma="table"):
@@ -299,6 +306,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--out", default=HERE, help="folder of factors.csv, nonlinear_profile.csv, factors.png")
     ap.add_argument("--no-figure", action="store_true")
+    ap.add_argument("--thick", default=THICK, help="runs_steady_balance.csv of the thick ladders (if it exists)")
     a = ap.parse_args(argv)
     t0, w0 = time.process_time(), time.perf_counter()
     out = []
@@ -350,7 +358,7 @@ def main(argv=None) -> int:
           f"betas); reaches 0.93 at h = {(0.93 - icpt) / slope:.0f} d if extrapolated linearly")
     thick = steady_linear(term_of(s, h >= 30))
     out[1]["note"] = diff_note(thick, base, "baseline (overlapping data: the stderrs are not independent)")
-    out.append(missing("thickness", "h = 60, 80 d (layers to >= 80 d)", "needs new runs (README)"))
+    trend = (slope, icpt)
 
     # offset
     off = fit_offset(full)
@@ -365,6 +373,26 @@ def main(argv=None) -> int:
     out.append(row("offset", "eq 6 with h = measured surface (h_surface_over_d)", surf, n,
                    f"h_surface - h = {np.min(s['h_surface_over_d'] - h):g} to "
                    f"{np.max(s['h_surface_over_d'] - h):g} d (1 d bins)"))
+
+    # thick layers (run_thick.sh): each h beside what the linear trend and the offset model predict for it
+    if os.path.isfile(a.thick):
+        t = read_calibration(a.thick)
+        for hh in sorted(set(t["h_over_d"])):
+            m = t["h_over_d"] == hh
+            r = steady_linear(term_of(t, m))
+            lin, offp = trend[1] + trend[0] * hh, off.values["beta"] * (hh / (hh - delta)) ** 1.5
+            out.append(row("thickness", f"h = {hh:g} d (run_thick.sh)", r, m.sum(),
+                           f"beta predicted: {lin:.3f} by the linear trend of h = 10-40 d, {offp:.3f} by the offset "
+                           f"fit (delta {delta:+.2f} d)"))
+            print(f"thick_h{hh:g}: mu_s {r.values['mu_s']:.4f} +- {r.stderr['mu_s']:.4f}, beta {r.values['beta']:.3f} "
+                  f"+- {r.stderr['beta']:.3f} ({m.sum()} runs); predicted beta {lin:.3f} (linear), {offp:.3f} (offset)")
+        both = merged(s, t)
+        r = steady_linear(term_of(both))
+        hs = sorted(set(both["h_over_d"]))
+        out.append(row("thickness", f"h = {', '.join(f'{x:g}' for x in hs)} d (all)", r, len(both["angle_deg"]),
+                       diff_note(r, base, "baseline (overlapping data)")))
+    else:
+        out.append(missing("thickness", "h = 60, 80 d (layers to >= 80 d)", "needs new runs (README: run_thick.sh)"))
 
     phi_ref = 0.52  # granular_jax.dem.prepare: h = M / (rho phi_ref d L_x), the mass thickness at 0.52
     mass = steady_linear(term_of(s, h_m=s["h_m"] * phi_ref / s["phi"]))
@@ -468,6 +496,8 @@ def main(argv=None) -> int:
 
     order = ("baseline", "engine", "box", "thickness", "stiffness", "offset", "nonlinear", "range")
     out.sort(key=lambda r: order.index(r["factor"]))
+    first = {f: i for i, f in reversed(list(enumerate(r["factor"] for r in out)))}
+    out.sort(key=lambda r: first[r["factor"]])  # stable: each factor's rows together, in the order computed
     write_table(os.path.join(a.out, "factors.csv"), [{c: r[c] for c in COLUMNS} for r in out])
     for r in out:
         print(f"row: {r['factor']} | {r['setting']} | mu_s {r['mu_s']:.4f} +- {r['mu_s_stderr']:.4f} | "
