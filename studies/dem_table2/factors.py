@@ -49,7 +49,7 @@ ROOT = os.path.dirname(os.path.dirname(HERE))
 RUNS = os.path.join(ROOT, "studies", "dem_calibration", "combined", "runs_steady_balance.csv")
 STIFFNESS = os.path.join(ROOT, "studies", "dem_stiffness", "stiffness.csv")
 LAMMPS = os.path.join(ROOT, "studies", "lammps_engine", "bench_steady_long.txt")
-THICK = os.path.join(HERE, "thick", "runs_steady_balance.csv")  # run_thick.sh: the h = 60, 80 d ladders
+THICK = os.path.join(HERE, "thick", "runs_steady_balance.csv")  # run_ladder.sh: the h = 60, 80 d ladders
 TABLE2 = dict(mu_s=0.274, beta=0.93, phi=0.52)
 OFF0 = 20.0  # the offset is fitted as off = delta / d + OFF0 > 0 (log-parameters): delta > -20 d
 COLUMNS = ("factor", "setting", "mu_s", "mu_s_stderr", "beta", "beta_stderr", "n_runs", "chi2_dof", "note")
@@ -374,14 +374,14 @@ def main(argv=None) -> int:
                    f"h_surface - h = {np.min(s['h_surface_over_d'] - h):g} to "
                    f"{np.max(s['h_surface_over_d'] - h):g} d (1 d bins)"))
 
-    # thick layers (run_thick.sh): each h beside what the linear trend and the offset model predict for it
+    # thick layers (run_ladder.sh): each h beside what the linear trend and the offset model predict for it
     if os.path.isfile(a.thick):
         t = read_calibration(a.thick)
         for hh in sorted(set(t["h_over_d"])):
             m = t["h_over_d"] == hh
             r = steady_linear(term_of(t, m))
             lin, offp = trend[1] + trend[0] * hh, off.values["beta"] * (hh / (hh - delta)) ** 1.5
-            out.append(row("thickness", f"h = {hh:g} d (run_thick.sh)", r, m.sum(),
+            out.append(row("thickness", f"h = {hh:g} d (run_ladder.sh)", r, m.sum(),
                            f"beta predicted: {lin:.3f} by the linear trend of h = 10-40 d, {offp:.3f} by the offset "
                            f"fit (delta {delta:+.2f} d)"))
             print(f"thick_h{hh:g}: mu_s {r.values['mu_s']:.4f} +- {r.stderr['mu_s']:.4f}, beta {r.values['beta']:.3f} "
@@ -392,7 +392,7 @@ def main(argv=None) -> int:
         out.append(row("thickness", f"h = {', '.join(f'{x:g}' for x in hs)} d (all)", r, len(both["angle_deg"]),
                        diff_note(r, base, "baseline (overlapping data)")))
     else:
-        out.append(missing("thickness", "h = 60, 80 d (layers to >= 80 d)", "needs new runs (README: run_thick.sh)"))
+        out.append(missing("thickness", "h = 60, 80 d (layers to >= 80 d)", "needs new runs (README: run_ladder.sh)"))
 
     phi_ref = 0.52  # granular_jax.dem.prepare: h = M / (rho phi_ref d L_x), the mass thickness at 0.52
     mass = steady_linear(term_of(s, h_m=s["h_m"] * phi_ref / s["phi"]))
