@@ -8,9 +8,13 @@ stiffness Table I / 100 (``Settings``), the stages:
 
 1. ``pour``: random pour at theta = 0 until at rest (at most ``--pour-s``);
 2. ``s24``: flow at 24 deg (the package's stop start, ``protocol.STOP_THETA0_DEG``), from the
-   poured layer given eq 6's profile of this DEM's own calibration (``CALIBRATION``, downslope
-   velocity of each grain at its height above the base; ``--initial rest``: from rest, which takes
-   about 10 s more at h = 110 d: the continuum reaches 0.95 u_ss after 16 s), until every
+   poured layer stretched in z by ``--dilate`` about the base surface and given eq 6's profile of
+   this DEM's own calibration (``CALIBRATION``: each grain's downslope velocity at its height above
+   the base); ``--initial rest``: from rest, which takes about 10 s more at h = 110 d (the continuum
+   reaches 0.95 u_ss after 16 s). The stretch (default 5 %: the poured solid fraction, about 0.55,
+   to about 0.52, the flowing one) matters: sheared at once, the jammed packing must dilate, and
+   measured at h = 110 d it jumps at 1.1 m/s and grains leave the box after 0.085 s; stretched by
+   5 %, the surface stays below 116 d over the first 0.06 s. Then it flows until every
    member is steady by the drift test *and* the momentum balance |dU/dt| / (g cos theta) < 0.005
    over the trailing ``--window`` (:func:`granular_jax.dem.steady.flow_until_balanced`), at most
    ``--preflow-s``;
@@ -52,6 +56,7 @@ def _args(argv):
     ap.add_argument("--preflow-s", type=float, default=40.0)
     ap.add_argument("--initial", choices=("eq6", "rest"), default="eq6",
                     help="s24 starts from eq 6's profile of CALIBRATION or from rest")
+    ap.add_argument("--dilate", type=float, default=1.05, help="with --initial eq6: stretch the layer in z by this")
     ap.add_argument("--window", type=float, default=1.0, help="trailing window of both steadiness tests [s]")
     ap.add_argument("--steady-tol", type=float, default=0.05, help="max relative drift of u_top (the drift test)")
     ap.add_argument("--settle-s", type=float, default=2.0)
@@ -123,7 +128,7 @@ def main(argv=None) -> int:
         if not resumed:
             sim = restart(sim, stack_members([Protocol.constant(STOP_THETA0_DEG)] * b))
             if a.initial == "eq6":
-                sim = sim.replace(state=eqx.tree_at(lambda s: s.vel, sim.state, eq6_velocity(sim)))
+                sim = sim.replace(state=eqx.tree_at(lambda s: (s.pos, s.vel), sim.state, eq6_start(sim)))
         sim, r = flow_until_balanced(sim, a.preflow_s, window_s=a.window, steady_tol=a.steady_tol, on_chunk=cb,
                                     carry=carry)
         if not np.all(r["steady_balance"]):
@@ -133,16 +138,19 @@ def main(argv=None) -> int:
         return sim, dict(u=[float(x) for x in np.atleast_1d(r["u_top_m_s"])], flowed_s=float(r["flowed_s"]),
                          accel_over_g_cos=[float(x) for x in np.atleast_1d(r["accel_over_g_cos"])])
 
-    def eq6_velocity(sim):
-        """The grains' velocities plus eq 6's u(z - Z_BASE) of CALIBRATION downslope (phi 0.52, the
-        package's h), in sqrt(g d); the base grains are left at rest."""
-        z = np.asarray(sim.state.pos)[..., 1] - Z_BASE
+    def eq6_start(sim):
+        """(pos, vel): the mobile grains' heights above Z_BASE stretched by --dilate, and eq 6's
+        u(z - Z_BASE) of CALIBRATION (phi 0.52, the package's h) added downslope, in sqrt(g d); the
+        base grains are left as they are (the tables are rebuilt at the next block)."""
+        mobile = np.asarray(sim.chute.inv_mass) > 0
+        pos = np.asarray(sim.state.pos).copy()
+        pos[..., 1] = np.where(mobile, Z_BASE + (pos[..., 1] - Z_BASE) * a.dilate, pos[..., 1])
+        z = pos[..., 1] - Z_BASE
         u = np.asarray(steady_velocity(np.clip(z, 0.0, h) * units.length, np.deg2rad(STOP_THETA0_DEG),
                                        h * units.length, Rheology(**CALIBRATION))) / units.velocity
-        mobile = np.asarray(sim.chute.inv_mass) > 0
         vel = np.asarray(sim.state.vel).copy()
         vel[..., 0] += np.where(mobile, u, 0.0)
-        return jnp.asarray(vel, sim.state.vel.dtype)
+        return jnp.asarray(pos, sim.state.pos.dtype), jnp.asarray(vel, sim.state.vel.dtype)
 
     def with_profile(cb, carry, edges):
         """on_chunk: add the chunk-end snapshot's profile sums to carry['sums'] within the band."""
