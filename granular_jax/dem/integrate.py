@@ -216,7 +216,7 @@ def motion_ratio(pos, ref_pos, chute: Chute, skin: float):
 
     Grain-grain: a pair missing from the half table was >= R_i + R_j + skin apart at the
     rebuild, so it can touch only once |d_i - d_j| > skin (d: displacements since the rebuild).
-    Two bounds on |d_i - d_j|, the smaller is used:
+    Three bounds on |d_i - d_j|, the smallest is used:
     - one common shift s (the mid-range of the mobile displacements, which in a shear flow
       halves the bound of the usual s = 0): |d_i - d_j| <= 2 max_i |d_i - s|;
     - an affine field s(z) = a + b z of the rebuild heights (least squares over the mobile
@@ -226,10 +226,17 @@ def motion_ratio(pos, ref_pos, chute: Chute, skin: float):
       steady chute flow this is 2.2x below the first (benchmarks/bench_dem.py, h = 20 d), so
       the tables last twice as many steps. Any (a, b) gives a valid bound: the fit only
       makes it tight.
-    Grain-base (reach R_i + R_k + skin, base fixed): a grain that can reach the base must move
-    less than skin; a grain whose rebuild height is 4 skin + R_max above the base top would
-    have to move 4 skin. Returns max(min(max_i |d_i - s| / (skin/2), (|b| R_max + e) /
-    ((1 - |b|) skin/2)), max_i |d_i| / (skin or 4 skin)) over mobile grains.
+    - a cubic field s(z) of the rebuild heights (least squares, per component): any field with
+      |s'| <= L over the mobile grains' rebuild heights gives |d_i - d_j| <= 2 (L R_max + e) /
+      (1 - L) the same way, e = max_i |d_i - s(z_i)|. A Bagnold profile's displacement,
+      1 - (1 - z/h)^{3/2}, leaves an affine residual of 0.081 of the top's displacement and a
+      cubic one of 0.0045 (L 1.46 against 1.03 of the top's over h): at h = 110 d, 9 m/s, blocks
+      stay fresh about 7 times longer.
+    Grain-base (reach R_i + R_k + skin, base fixed): a pair missing from the table needs
+    |d_i| > skin; and a base grain k lies below the base top (z_k + R_k <= top), so grain i
+    touches it only once z_i0 + d_z < top + R_i: |d_i| > z_i0 - top - R_i. Each grain may move
+    lim_i = max(skin, z_i0 - top - R_i). Returns max(min(the three grain-grain bounds) /
+    (skin/2), max_i |d_i| / lim_i) over mobile grains.
     """
     mob = chute.inv_mass > 0
     d = pos - ref_pos
@@ -254,12 +261,40 @@ def motion_ratio(pos, ref_pos, chute: Chute, skin: float):
     e = jnp.sqrt(jnp.max(jnp.where(mob, (dx - ax - bx * zc) ** 2 + (dz - az - bz * zc) ** 2, 0.0)))
     b = jnp.sqrt(bx * bx + bz * bz)
     aff = jnp.where(b < 0.5, (b * r_max + e) / (1.0 - jnp.minimum(b, 0.5)), jnp.inf)
-    grain = jnp.minimum(rel, aff) / (0.5 * skin)
+    lip3, e3 = _cubic_field(z0, dx, dz, w, mid)
+    cub = jnp.where(lip3 < 0.5, (lip3 * r_max + e3) / (1.0 - jnp.minimum(lip3, 0.5)), jnp.inf)
+    grain = jnp.minimum(rel, jnp.minimum(aff, cub)) / (0.5 * skin)
     base_top = jnp.max(jnp.where(mob, -jnp.inf, ref_pos[:, 1] + chute.radius))
-    near = ref_pos[:, 1] < base_top + r_max + 4.0 * skin
-    lim = jnp.where(near, skin, 4.0 * skin)
+    lim = jnp.maximum(skin, ref_pos[:, 1] - base_top - chute.radius)
     absr = jnp.max(jnp.where(mob, (dx * dx + dz * dz) / (lim * lim), 0.0))
     return jnp.maximum(grain, jnp.sqrt(absr))
+
+
+def _cubic_field(z0, dx, dz, w, mid):
+    """(L, e) of the least-squares cubic s(z) = (s_x, s_z)(z) of the displacements (dx, dz) on the
+    rebuild heights z0 over the grains of weight w = 1 (0: left out): L = sqrt(max|s_x'|^2 +
+    max|s_z'|^2) over [min z0, max z0] of those grains (>= max |s'|), e = max |d - s(z0)| with each
+    component's residual centred on its mid-range (``mid``). In z scaled to [-1, 1] (conditioning)."""
+    on = w > 0
+    lo = jnp.min(jnp.where(on, z0, jnp.inf))
+    hi = jnp.max(jnp.where(on, z0, -jnp.inf))
+    half = jnp.maximum(0.5 * (hi - lo), 1e-6)
+    t = jnp.where(on, (z0 - 0.5 * (lo + hi)) / half, 0.0)
+    x = jnp.stack([jnp.ones_like(t), t, t * t, t * t * t], axis=1) * w[:, None]  # (N, 4)
+    gram = x.T @ x + 1e-9 * jnp.eye(4, dtype=t.dtype)
+    coef = jnp.linalg.solve(gram, x.T @ jnp.stack([dx * w, dz * w], axis=1))  # (4, 2)
+
+    def max_slope(c):  # max |s'(t)| / half on [-1, 1]: s' = c1 + 2 c2 t + 3 c3 t^2
+        q = lambda tt: c[1] + 2.0 * c[2] * tt + 3.0 * c[3] * tt * tt  # noqa: E731
+        vertex = jnp.clip(-c[2] / jnp.where(c[3] != 0, 3.0 * c[3], 1.0), -1.0, 1.0)
+        return jnp.maximum(jnp.maximum(jnp.abs(q(-1.0)), jnp.abs(q(1.0))), jnp.abs(q(vertex))) / half
+
+    lip = jnp.sqrt(max_slope(coef[:, 0]) ** 2 + max_slope(coef[:, 1]) ** 2)
+    basis = jnp.stack([jnp.ones_like(t), t, t * t, t * t * t], axis=1)
+    rx, rz = dx - basis @ coef[:, 0], dz - basis @ coef[:, 1]
+    rx, rz = rx - mid(rx), rz - mid(rz)
+    e = jnp.sqrt(jnp.max(jnp.where(on, rx * rx + rz * rz, 0.0)))
+    return lip, e
 
 
 def _rebuild_state(state: State, chute: Chute, skin: float) -> State:

@@ -83,8 +83,6 @@ def test_affine_shear_bound_is_exact_and_holds_every_contact(small_packing):
     mob = np.arange(chute.n) >= chute.n_base
     z = np.asarray(pos[:, 1])
     r_max = float(np.asarray(chute.radius)[mob].max())
-    base_top = float((z + np.asarray(chute.radius))[~mob].max())
-    near = mob & (z < base_top + r_max + 4 * SKIN)
     zlo = z[mob].min()
     rng = np.random.default_rng(3)
     jitter = rng.normal(0, 1.0, pos.shape)
@@ -93,9 +91,7 @@ def test_affine_shear_bound_is_exact_and_holds_every_contact(small_packing):
         shear = np.where(mob[:, None], np.stack([b * (z - zlo), np.zeros_like(z)], 1), 0.0)
         new = pos + jnp.asarray(shear)
         new = new.at[:, 0].set(jnp.mod(new[:, 0], chute.lx))
-        base_term = max(float(np.max(np.abs(shear[near, 0]))) / SKIN,
-                        float(np.max(np.abs(shear[mob & ~near, 0]), initial=0.0)) / (4 * SKIN))
-        expect = max(b * r_max / ((1 - b) * 0.5 * SKIN), base_term)
+        expect = max(b * r_max / ((1 - b) * 0.5 * SKIN), _base_ratio(shear, pos, chute))
         np.testing.assert_allclose(float(motion_ratio(new, pos, chute, SKIN)), expect, rtol=1e-4)
         for amp in (0.002, 0.01, 0.03):
             disp = shear + np.where(mob[:, None], amp * jitter, 0.0)
@@ -105,6 +101,93 @@ def test_affine_shear_bound_is_exact_and_holds_every_contact(small_packing):
                 assert _touching(new, chute) <= table
                 accepted_far += np.ptp(disp[mob, 0]) > 1.5 * SKIN
     assert accepted_far >= 3
+
+
+def _base_ratio(disp, pos, chute):
+    """The grain-base term of motion_ratio (numpy): max |d_i| / max(skin, z_i0 - base top - R_i)."""
+    mob = np.arange(chute.n) >= chute.n_base
+    z, r = np.asarray(pos[:, 1]), np.asarray(chute.radius)
+    top = float((z + r)[~mob].max())
+    lim = np.maximum(SKIN, z - top - r)
+    return float(np.max(np.hypot(*np.asarray(disp)[mob].T) / lim[mob]))
+
+
+def _affine_ratio(disp, pos, chute):
+    """The affine-field grain-grain ratio alone (numpy, as in motion_ratio): the bound a cubic
+    field improves on."""
+    mob = np.arange(chute.n) >= chute.n_base
+    z0, d = np.asarray(pos[:, 1])[mob], np.asarray(disp)[mob]
+    zc = z0 - z0.mean()
+    b = (zc @ d) / (zc @ zc)
+    res = d - zc[:, None] * b
+    res = res - 0.5 * (res.max(0) + res.min(0))
+    e, bb = np.sqrt((res**2).sum(1)).max(), np.hypot(*b)
+    r_max = float(np.asarray(chute.radius)[mob].max())
+    return (bb * r_max + e) / (1 - bb) / (0.5 * SKIN) if bb < 0.5 else np.inf
+
+
+def test_bagnold_displacement_keeps_every_contact_past_the_affine_bound(small_packing):
+    """The cubic-field bound: a pure cubic field of the rebuild heights gives the ratio
+    (L R_max) / ((1 - L) skin/2) exactly (L its largest slope); a Bagnold profile's displacement,
+    A (1 - (1 - z/h)^{3/2}), with jitter, is accepted at amplitudes the affine bound rejects
+    (its curvature), and every accepted configuration keeps every contact in the tables."""
+    chute, pos = _layer(small_packing[0])
+    c, _ = allocate(pos, chute, SKIN)
+    table = _table_pairs(c, chute.n)
+    mob = np.arange(chute.n) >= chute.n_base
+    z = np.asarray(pos[:, 1])
+    r_max = float(np.asarray(chute.radius)[mob].max())
+    base_top = float((z + np.asarray(chute.radius))[~mob].max())
+    near = mob & (z < base_top + r_max + 4 * SKIN)
+    lo, hi = z[mob].min(), z[mob].max()
+    zeta = np.clip((z - lo) / (hi - lo), 0.0, 1.0)
+
+    def ratio(disp):
+        new = pos + jnp.asarray(np.where(mob[:, None], disp, 0.0))
+        return float(motion_ratio(new.at[:, 0].set(jnp.mod(new[:, 0], chute.lx)), pos, chute, SKIN)), new
+
+    def base_term(disp):
+        return _base_ratio(disp, pos, chute)
+
+    def shift_ratio(disp):  # the common-shift bound alone
+        d = disp[mob]
+        return np.sqrt((((d - 0.5 * (d.max(0) + d.min(0))) ** 2).sum(1)).max()) / (0.5 * SKIN)
+
+    used_cubic = 0
+    for amp in (0.5, 1.0, 2.0):  # top displacement [d] (< L_x / 2: x wraps); the slope is largest at the top
+        disp = np.stack([amp * zeta**3, np.zeros_like(z)], 1)
+        lip = 3 * amp / (hi - lo)
+        cubic = lip * r_max / ((1 - lip) * 0.5 * SKIN) if lip < 0.5 else np.inf
+        grain = min(cubic, _affine_ratio(disp, pos, chute), shift_ratio(disp))
+        np.testing.assert_allclose(ratio(disp)[0], max(grain, base_term(disp)), rtol=2e-3)
+        used_cubic += grain == cubic
+    assert used_cubic >= 1
+    rng = np.random.default_rng(5)
+    jitter = rng.normal(0, 1.0, pos.shape)
+    past_affine = 0
+    z_far = z[near].max()  # the profile from above the grains the base bound watches (else it decides)
+    prof = 1 - (1 - np.clip((z - z_far) / (hi - z_far), 0.0, 1.0)) ** 1.5
+    for amp in np.linspace(0.2, 2.0, 19):
+        for jit in (0.0, 0.002):
+            disp = np.stack([amp * prof, np.zeros_like(z)], 1) + jit * jitter
+            disp = np.where(mob[:, None], disp, 0.0)
+            r, new = ratio(disp)
+            assert r <= _affine_ratio(disp, pos, chute) * (1 + 1e-6) or r <= base_term(disp) * (1 + 1e-6)
+            if r <= 1.0:
+                assert _touching(new, chute) <= table
+                past_affine += _affine_ratio(disp, pos, chute) > 1.0
+    assert past_affine >= 3
+    # a compaction toward the base, growing with height: the base term lets the upper grains move
+    # by up to their height above the base's reach; every accepted configuration keeps its contacts
+    accepted_far = 0
+    for amp in np.linspace(0.1, 2.0, 12):
+        disp = np.where(mob[:, None], np.stack([np.zeros_like(z), -amp * zeta], 1) + 0.002 * jitter, 0.0)
+        r, new = ratio(disp)
+        np.testing.assert_array_less(_base_ratio(disp, pos, chute) - 1e-9, r)
+        if r <= 1.0:
+            assert _touching(new, chute) <= table
+            accepted_far += amp > 4 * SKIN
+    assert accepted_far >= 1
 
 
 def test_flowing_layer_keeps_every_contact_with_the_driver_schedule(small_packing):
@@ -197,3 +280,4 @@ def test_resume_whose_tables_overflow_at_the_checkpoint_shapes_carries_its_sprin
     dev = lambda s: float(jnp.max(jnp.abs(s.state.vel - ref.state.vel)))  # noqa: E731
     print(f"velocity deviation after one chunk: carried {dev(cut):.2e}, lost {dev(lost):.2e}")
     assert dev(cut) < 1e-12 < 1e-6 < dev(lost)
+
