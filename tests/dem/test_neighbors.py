@@ -32,6 +32,14 @@ def _table_pairs(c, n):
     return pairs
 
 
+def _layer_tables(path):
+    """(chute, pos, the pairs of the tables built at pos, mobile mask, z, largest mobile radius)."""
+    chute, pos = _layer(path)
+    c, _ = allocate(pos, chute, SKIN)
+    mob = np.arange(chute.n) >= chute.n_base
+    return chute, pos, _table_pairs(c, chute.n), mob, np.asarray(pos[:, 1]), float(np.asarray(chute.radius)[mob].max())
+
+
 def _layer(path):
     sim = load_sim(path)[0]  # a settled packing (dense: many contacts)
     return sim.chute, sim.state.pos
@@ -77,12 +85,7 @@ def test_affine_shear_bound_is_exact_and_holds_every_contact(small_packing):
     grain-grain ratio (b R_max) / ((1 - b) skin/2) exactly, whatever the top's displacement
     (here up to 2.4 skin relative to the bottom, which the common-shift bound rejects); with
     jitter added, every accepted configuration keeps every contact in the tables."""
-    chute, pos = _layer(small_packing[0])
-    c, _ = allocate(pos, chute, SKIN)
-    table = _table_pairs(c, chute.n)
-    mob = np.arange(chute.n) >= chute.n_base
-    z = np.asarray(pos[:, 1])
-    r_max = float(np.asarray(chute.radius)[mob].max())
+    chute, pos, table, mob, z, r_max = _layer_tables(small_packing[0])
     zlo = z[mob].min()
     rng = np.random.default_rng(3)
     jitter = rng.normal(0, 1.0, pos.shape)
@@ -131,12 +134,7 @@ def test_bagnold_displacement_keeps_every_contact_past_the_affine_bound(small_pa
     (L R_max) / ((1 - L) skin/2) exactly (L its largest slope); a Bagnold profile's displacement,
     A (1 - (1 - z/h)^{3/2}), with jitter, is accepted at amplitudes the affine bound rejects
     (its curvature), and every accepted configuration keeps every contact in the tables."""
-    chute, pos = _layer(small_packing[0])
-    c, _ = allocate(pos, chute, SKIN)
-    table = _table_pairs(c, chute.n)
-    mob = np.arange(chute.n) >= chute.n_base
-    z = np.asarray(pos[:, 1])
-    r_max = float(np.asarray(chute.radius)[mob].max())
+    chute, pos, table, mob, z, r_max = _layer_tables(small_packing[0])
     base_top = float((z + np.asarray(chute.radius))[~mob].max())
     near = mob & (z < base_top + r_max + 4 * SKIN)
     lo, hi = z[mob].min(), z[mob].max()
