@@ -124,8 +124,10 @@ def main(argv=None):
             return batch_sims(sims), {"n_mobile": int(sims[0].chute.n_mobile), "n": int(sims[0].chute.n)}
         return fn
 
-    def do_s24(sim, cb):
-        sim = restart(sim, stack_members([Protocol.constant(24.0)] * b))
+    @resumable
+    def do_s24(sim, cb, resumed, carry):  # resumed: a mid-stage checkpoint (the steadiness test reads its series)
+        if not resumed:
+            sim = restart(sim, stack_members([Protocol.constant(24.0)] * b))
         sim, r = flow_until_steady(sim, a.preflow_s, window_s=st.steady_window_s, steady_tol=st.steady_tol,
                                    u_flow=st.u_flow, on_chunk=cb, what="the pre-flow")
         return sim, dict(u=[float(x) for x in np.atleast_1d(r["u_top_m_s"])], flowed_s=float(r["flowed_s"]),
