@@ -230,8 +230,9 @@ def motion_ratio(pos, ref_pos, chute: Chute, skin: float):
       |s'| <= L over the mobile grains' rebuild heights gives |d_i - d_j| <= 2 (L R_max + e) /
       (1 - L) the same way, e = max_i |d_i - s(z_i)|. A Bagnold profile's displacement,
       1 - (1 - z/h)^{3/2}, leaves an affine residual of 0.081 of the top's displacement and a
-      cubic one of 0.0045 (L 1.46 against 1.03 of the top's over h): at h = 110 d, 9 m/s, blocks
-      stay fresh about 7 times longer.
+      cubic one of 0.0045 (L 1.46 against 1.03 of the top's over h). Measured at h = 110 d,
+      9 m/s, with the base bound below: blocks of 80 steps instead of 50, the grains' velocity
+      fluctuations (e = 0.08 d after 80 steps) now the limit.
     Grain-base (reach R_i + R_k + skin, base fixed): a pair missing from the table needs
     |d_i| > skin; and a base grain k lies below the base top (z_k + R_k <= top), so grain i
     touches it only once z_i0 + d_z < top + R_i: |d_i| > z_i0 - top - R_i. Each grain may move
@@ -280,7 +281,8 @@ def _cubic_field(z0, dx, dz, w, mid):
     hi = jnp.max(jnp.where(on, z0, -jnp.inf))
     half = jnp.maximum(0.5 * (hi - lo), 1e-6)
     t = jnp.where(on, (z0 - 0.5 * (lo + hi)) / half, 0.0)
-    x = jnp.stack([jnp.ones_like(t), t, t * t, t * t * t], axis=1) * w[:, None]  # (N, 4)
+    basis = jnp.stack([jnp.ones_like(t), t, t * t, t * t * t], axis=1)  # (N, 4)
+    x = basis * w[:, None]
     gram = x.T @ x + 1e-9 * jnp.eye(4, dtype=t.dtype)
     coef = jnp.linalg.solve(gram, x.T @ jnp.stack([dx * w, dz * w], axis=1))  # (4, 2)
 
@@ -290,7 +292,6 @@ def _cubic_field(z0, dx, dz, w, mid):
         return jnp.maximum(jnp.maximum(jnp.abs(q(-1.0)), jnp.abs(q(1.0))), jnp.abs(q(vertex))) / half
 
     lip = jnp.sqrt(max_slope(coef[:, 0]) ** 2 + max_slope(coef[:, 1]) ** 2)
-    basis = jnp.stack([jnp.ones_like(t), t, t * t, t * t * t], axis=1)
     rx, rz = dx - basis @ coef[:, 0], dz - basis @ coef[:, 1]
     rx, rz = rx - mid(rx), rz - mid(rz)
     e = jnp.sqrt(jnp.max(jnp.where(on, rx * rx + rz * rz, 0.0)))
