@@ -1,6 +1,7 @@
 """DEM speed: particle-steps per second (mobile grains x steps / wall time, after compile)
-of a 24 deg chute flow, single systems of about 400, 4000 and 20000 grains in float32 and
-float64, and a vmapped batch of 8 packings of 400; peak memory. Prints `key: value` lines.
+of a 24 deg chute flow, single systems of about 400, 4000 and 20000 grains (h = 20 d, L_x = 20,
+200 and 1000 d) in float32 and float64, and a vmapped batch of 8 packings of 400; peak memory.
+Prints `key: value` lines.
 
     python benchmarks/bench_dem.py [--quick] [--steps 2000] [--schedule-study] [--split]
         [--hlo-dump DIR] [--hlo-count FILE_OR_DIR]
@@ -25,6 +26,7 @@ JAX profiler) and prints the costliest as `profile_<label>_<op>_us` (names as in
 `--hlo-dump` shows what each fusion computes).
 --state NPZ (repeatable) also times a campaign stage's end state as it was saved (its batch,
 tables and block length: what the campaigns run), after min(--warmup, 7000) steps.
+--order also times N = 20 000 numbered at random and then in row order (granular_jax.dem.order).
 --devices 2 runs on two host devices (one per core, one XLA thread each) and spreads the batch
 case over them by member (``granular_jax.dem.sim.new_sim``): the figure for a whole 2-core CPU;
 then it checks that the spread batch runs its members bit for bit as one device does.
@@ -42,6 +44,27 @@ import resource
 import jax
 
 from granular_jax.dem.timing import batch_sim, loop_time, make_case, single_sim, timed
+
+
+def order_cases(steps, warmup, kw, out=print):
+    """N = 20 000 (h = 20 d, L_x = 1000 d) float32 with its mobile grains numbered at random, then
+    the same state renumbered in row order (``granular_jax.dem.order``), each timed as the other
+    cases; prints both rates, their ratio and the partners' mean index distance over N."""
+    import jax.numpy as jnp
+    import numpy as np
+
+    from granular_jax.dem.driver import advance
+    from granular_jax.dem.order import locality, renumber, spatial_order
+
+    sim, n = single_sim(20, 1000, jnp.float32, **kw)
+    nb = sim.chute.n_base
+    sim = renumber(sim, np.concatenate([np.arange(nb), nb + np.random.default_rng(0).permutation(sim.chute.n - nb)]))
+    sim = advance(sim, 1)
+    rates = {}
+    for label, s in (("N20000_f32_shuffled", sim), ("N20000_f32_row_order", spatial_order(sim))):
+        out(f"locality_{label}: {locality(s.state.contacts.nbrs.idx, s.chute.n):.4f}")
+        rates[label] = timed(s, n, label, steps=steps, warmup=warmup, out=out)
+    out(f"row_order_over_shuffled: {rates['N20000_f32_row_order'] / rates['N20000_f32_shuffled']:.3f}")
 
 
 def devices_check(n_dev, dtype, chunks=3, out=print):
@@ -261,6 +284,9 @@ def main(argv=None):
     ap.add_argument("--state", action="append", default=[], metavar="PKL",
                     help="also time a committed campaign stage state (a granular_jax.dem.stages file, e.g. "
                          "studies/dem_fig3/state/h40_100_float32_s24.npz), labelled campaign_<name>; repeatable")
+    ap.add_argument("--order", action="store_true",
+                    help="also N = 20 000 float32 numbered at random (as a pour leaves a wide box), before and "
+                         "after granular_jax.dem.order.spatial_order: N20000_f32_shuffled, N20000_f32_row_order")
     ap.add_argument("--devices", type=int, default=1, help="host devices (CPU: one per core, one XLA thread each); "
                     "the batch case is spread over them by member and labelled _<n>dev")
     a = ap.parse_args(argv)
@@ -303,11 +329,15 @@ def main(argv=None):
         sim, n = batch_sim(b, h, lx, dtype, schedule=schedule, **kw)
         return timed(sim, n, label, steps=a.steps, warmup=a.warmup, out=emit)
 
-    sizes = [("N400", 20, 20), ("N4000", 20, 200)] + ([] if a.quick else [("N20000", 40, 500)])
+    # one thickness (h = 20 d), longer boxes: the size alone changes, not the flow (a thicker layer
+    # flows faster, which shortens the blocks and adds rebuilds)
+    sizes = [("N400", 20, 20), ("N4000", 20, 200)] + ([] if a.quick else [("N20000", 20, 1000)])
     for dt_name, dtype in (("f32", jnp.float32), ("f64", jnp.float64)):
         for name, h, lx in sizes:
             single(h, lx, dtype, f"{name}_{dt_name}")
     batch(8, 20, 20, jnp.float32, "batch8x400_f32" + (f"_{a.devices}dev" if a.devices > 1 else ""))
+    if a.order:
+        order_cases(a.steps, a.warmup, kw, emit)
     for path in a.state:
         state_case(path, a.steps, min(a.warmup, 7000), emit)
     if a.devices > 1:

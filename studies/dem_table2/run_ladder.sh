@@ -5,7 +5,7 @@
 # runs from it (dem_calibration.py: each angle from the nearest one run before it on its side of 24 deg,
 # until steady by the drift test and the momentum balance over a WINDOW-second window, at most MAXS s, then
 # measured over 1 s), as the calibration's ladders (studies/dem_calibration).
-#   the thickness row:   studies/dem_table2/run_ladder.sh                   (HS="60 80", OUT=.../thick)
+#   the thickness row:   ANGLES=24,22,20 studies/dem_table2/run_ladder.sh   (HS="60 80", OUT=.../thick)
 #   the range row:       OUT=studies/dem_table2/range_low HS=20 ANGLES=24,22,20,19,18,17 studies/dem_table2/run_ladder.sh
 # CORE=0; FROZEN=dir: the code of one commit (`git archive COMMIT | tar -x -C dir`, FROZEN/COMMIT names
 # it), so that every stage is made by the same code while the tree changes.
