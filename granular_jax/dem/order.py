@@ -50,9 +50,10 @@ def locality(idx, n: int) -> float:
 
 def renumber(sim: Sim, perm) -> Sim:
     """``sim`` with grain ``perm[k]`` renamed k (a permutation that keeps the base grains in
-    place): the state, the chute's per-grain arrays and the contact history follow their grains;
-    tables are allocated again (sized to the new numbering), and the stored forces (those of the last
-    step, at its half-step velocities) are kept, so the run goes on as it would have. One chute (not a batch); its series and bookkeeping are kept."""
+    place): the state, the chute's per-grain arrays and the contact history follow their grains.
+    The tables are allocated again, sized to the new numbering. The stored forces (those of the
+    last step, at its half-step velocities) are kept, so the run goes on as it would have. One
+    chute, not a batch; its series and bookkeeping are kept."""
     if sim.batched:
         raise ValueError("renumber: one chute, not a batch (renumber each member before batching)")
     c, st = sim.chute, sim.state
