@@ -66,7 +66,7 @@ def main() -> int:
     print(f"rate_effect_inertia_deg_range: {t.rate_effect_inertia_deg.min():.3f} {t.rate_effect_inertia_deg.max():.3f}")
     print(f"rate_effect_reaction_deg: {t.rate_effect_reaction_deg.mean():.4f}")
     print(f"h_stop_fast_over_slow_range: {t.h_stop_fast_over_slow.min():.3f} {t.h_stop_fast_over_slow.max():.3f}")
-    for rate, col in ((SLOW, "slow"), (FAST, "fast")):
+    for _rate, col in ((SLOW, "slow"), (FAST, "fast")):
         g = t.groupby("h_start_over_d")
         thr = g.apply(lambda x, c=col: x[f"theta_start_{c}_deg"].iloc[-1] - x[f"theta_start_{c}_deg"].iloc[0])
         print(f"threshold_effect_{col}_deg_u_t_0.02_to_0.1: " + " ".join(f"{v:.3f}" for v in thr.values))
