@@ -48,41 +48,76 @@ def locality(idx, n: int) -> float:
     return float(np.mean(np.abs(idx[real] - i[real]))) / n
 
 
-def renumber(sim: Sim, perm) -> Sim:
-    """``sim`` with grain ``perm[k]`` renamed k (a permutation that keeps the base grains in
-    place): the state, the chute's per-grain arrays and the contact history follow their grains.
-    The tables are allocated again, sized to the new numbering. The stored forces (those of the
-    last step, at its half-step velocities) are kept, so the run goes on as it would have. One
-    chute, not a batch; its series and bookkeeping are kept."""
-    if sim.batched:
-        raise ValueError("renumber: one chute, not a batch (renumber each member before batching)")
-    c, st = sim.chute, sim.state
-    n = c.n
+def _check_perm(perm, n: int, n_base: int) -> np.ndarray:
     perm = np.asarray(perm, dtype=np.int64)
     if perm.shape != (n,) or not np.array_equal(np.sort(perm), np.arange(n)):
-        raise ValueError(f"renumber: perm must be a permutation of range({n})")
-    if not np.array_equal(perm[:c.n_base], np.arange(c.n_base)):
+        raise ValueError(f"renumber: perm must be a permutation of range({n}) (one per member of a batch)")
+    if not np.array_equal(perm[:n_base], np.arange(n_base)):
         raise ValueError("renumber: perm must keep the base grains (the first n_base) in place")
+    return perm
+
+
+def _renamed_history(perm, idx, shear, bi, bk, bshear):
+    """One chute's history (numpy) under the new names: row k is old row perm[k], and every
+    partner index j becomes its new name (the pad value n stays n)."""
+    n = perm.size
     inv = np.empty(n + 1, dtype=np.int64)
     inv[perm] = np.arange(n)
-    inv[n] = n  # the pad value stays the pad value
-    ct = st.contacts
-    idx = np.asarray(ct.nbrs.idx)
-    itype = idx.dtype
-    hist = History(jnp.asarray(inv[idx[perm]].astype(itype)), jnp.asarray(ct.shear)[perm],
-                   jnp.asarray(inv[np.asarray(ct.bi)].astype(itype)), ct.bk, ct.bshear)
-    pj = jnp.asarray(perm)
+    inv[n] = n
+    return (inv[idx[perm]].astype(idx.dtype), shear[perm], inv[bi].astype(bi.dtype), bk, bshear)
+
+
+def renumber(sim: Sim, perm) -> Sim:
+    """``sim`` with grain ``perm[k]`` renamed k (a permutation that keeps the base grains in
+    place; for a batch, (B, N): one per member): the state, the chute's per-grain arrays and the
+    contact history follow their grains. The tables are allocated again, sized to the new
+    numbering. The stored forces (those of the last step, at its half-step velocities) and the
+    step counter are kept, so the run goes on as it would have. Series and bookkeeping are kept."""
+    c, st, ct = sim.chute, sim.state, sim.state.contacts
+    n = c.n
+    if sim.batched:
+        b = st.pos.shape[0]
+        perm = np.asarray(perm)
+        if perm.shape != (b, n):
+            raise ValueError(f"renumber: a batch of {b} needs perm of shape ({b}, {n}), got {perm.shape}")
+        perm = np.stack([_check_perm(p, n, c.n_base) for p in perm])
+        steps = np.asarray(st.step)
+        if not np.all(steps == steps.flat[0]):
+            raise ValueError("renumber: the members of a batch must be at the same step")
+        step = int(steps.flat[0])
+        parts = [_renamed_history(perm[m], *(np.asarray(x[m]) for x in (ct.nbrs.idx, ct.shear, ct.bi, ct.bk,
+                                                                            ct.bshear))) for m in range(b)]
+        hist = History(*(jnp.asarray(np.stack([p[k] for p in parts])) for k in range(5)))
+        pj = jnp.asarray(perm)
+
+        def take(a):  # (B, N, ...) member-wise by perm
+            return jnp.take_along_axis(a, pj.reshape(pj.shape + (1,) * (a.ndim - 2)), axis=1)
+    else:
+        perm = _check_perm(perm, n, c.n_base)
+        step = st.step
+        hist = History(*(jnp.asarray(x) for x in _renamed_history(
+            perm, *(np.asarray(x) for x in (ct.nbrs.idx, ct.shear, ct.bi, ct.bk, ct.bshear)))))
+        pj = jnp.asarray(perm)
+
+        def take(a):
+            return a[pj]
+    hist = eqx.tree_at(lambda h: (h.shear, h.bshear), hist, (hist.shear.astype(st.pos.dtype),
+                                                             hist.bshear.astype(st.pos.dtype)))
     chute = eqx.tree_at(lambda ch: (ch.radius, ch.inv_mass, ch.inv_inertia), c,
-                        (c.radius[pj], c.inv_mass[pj], c.inv_inertia[pj]))
-    fresh = new_sim(st.pos[pj], st.vel[pj], st.omega[pj], chute, sim.law, sim.protocol, sim.units, skin=sim.skin,
-                    block_steps=sim.block_steps, blocks_per_chunk=sim.blocks_per_chunk, schedule=sim.schedule,
-                    history=hist, step=st.step, max_block_steps=sim.max_block_steps,
-                    force=st.force[pj], torque=st.torque[pj], n_sliding=st.n_sliding)
-    return sim.replace(state=fresh.state, chute=chute, n_realloc=sim.n_realloc + fresh.n_realloc)
+                        (take(c.radius), take(c.inv_mass), take(c.inv_inertia)))
+    fresh = new_sim(take(st.pos), take(st.vel), take(st.omega), chute, sim.law, sim.protocol, sim.units,
+                    skin=sim.skin, block_steps=sim.block_steps, blocks_per_chunk=sim.blocks_per_chunk,
+                    schedule=sim.schedule, history=hist, step=step, max_block_steps=sim.max_block_steps,
+                    force=take(st.force), torque=take(st.torque), n_sliding=st.n_sliding)
+    return sim.replace(state=fresh.state, chute=fresh.chute, n_realloc=sim.n_realloc + fresh.n_realloc)
 
 
 def spatial_order(sim: Sim, row: float = 1.0) -> Sim:
-    """``sim`` renumbered in row order (:func:`row_order`, :func:`renumber`)."""
+    """``sim`` renumbered in row order (:func:`row_order`, :func:`renumber`; each member of a
+    batch by its own positions)."""
+    if sim.batched:
+        pos = np.asarray(sim.state.pos)
+        return renumber(sim, np.stack([row_order(p, sim.chute.n_base, row) for p in pos]))
     return renumber(sim, row_order(sim.state.pos, sim.chute.n_base, row))
 
 

@@ -29,6 +29,19 @@ def _springs(sim):
     return grain, base
 
 
+def _same_springs(g0, b0, g1, b1, inv):
+    """The springs of the old tables under the new names are those of the new tables. The new
+    tables are built at the current positions, so they may hold pairs that came near since the
+    last rebuild, and lose pairs that moved apart: springs of 0 either way."""
+    for old, new in ((g0, g1), (b0, b1)):
+        renamed = {(int(inv[i]), int(inv[j]) if old is g0 else j): v for (i, j), v in old.items()}
+        for key in renamed.keys() & new.keys():
+            assert new[key] == renamed[key]
+        assert all(renamed[key] == 0.0 for key in renamed.keys() - new.keys())
+        assert all(new[key] == 0.0 for key in new.keys() - renamed.keys())
+        assert sum(v != 0.0 for v in new.values()) == sum(v != 0.0 for v in renamed.values())
+
+
 @pytest.fixture(scope="module")
 def flowing(small_packing):
     """The shared packing after two chunks of flow at 24 deg: moving grains, loaded springs."""
@@ -49,8 +62,7 @@ def test_renumbered_chute_is_the_same_state(flowing):
     g1, b1 = _springs(new)
     inv = np.argsort(perm)
     assert sum(abs(v) > 0 for v in g0.values()) > 20  # the test sees loaded springs
-    assert {(int(inv[i]), int(inv[j])): v for (i, j), v in g0.items()} == g1
-    assert {(int(inv[i]), k): v for (i, k), v in b0.items()} == b1
+    _same_springs(g0, b0, g1, b1, inv)
     # forces evaluated again from the new tables, at the same positions, velocities and springs:
     # equal to those from the old tables but for the order of the sums
     def evaluated(x):
@@ -119,3 +131,28 @@ def test_renumber_refuses_what_is_not_a_renumbering(flowing):
         renumber(flowing, moved)
     with pytest.raises(ValueError, match="row must be > 0"):
         row_order(flowing.state.pos, nb, row=0.0)
+
+
+def test_renumbered_batch_runs_each_member_as_before(packing_pair):
+    """A batch of two packings, each member renumbered by its own permutation: each member's
+    grains, springs and stored forces follow, and 100 steps on (a rebuild between two blocks) the
+    batch agrees with the one not renumbered to round-off."""
+    from granular_jax.dem.batch import batch_sims, member
+    sims = [load_sim(p, dtype=jnp.float64)[0] for p in packing_pair]
+    batch = advance(batch_sims(sims, Protocol.constant(24.0)), 1).replace(block_steps=50, blocks_per_chunk=2)
+    n, nb = batch.chute.n_base + sims[0].chute.n_mobile, batch.chute.n_base
+    perms = np.stack([_shuffle(n, nb, seed=7), _shuffle(n, nb, seed=8)])
+    new = renumber(batch, perms)
+    for m in range(2):
+        a, b = member(batch, m), member(new, m)
+        np.testing.assert_array_equal(np.asarray(b.state.pos), np.asarray(a.state.pos)[perms[m]])
+        np.testing.assert_array_equal(np.asarray(b.state.force), np.asarray(a.state.force)[perms[m]])
+        inv = np.argsort(perms[m])
+        _same_springs(*_springs(a), *_springs(b), inv)
+    a, b = advance(batch, 1), advance(new, 1)
+    for m in range(2):
+        dp = np.abs(np.asarray(b.state.pos[m]) - np.asarray(a.state.pos[m])[perms[m]])
+        assert dp.max() < 1e-12
+    np.testing.assert_array_equal(np.asarray(b.state.step), np.asarray(a.state.step))
+    with pytest.raises(ValueError, match="needs perm of shape"):
+        renumber(batch, perms[0])
