@@ -25,7 +25,6 @@ from .._checks import check_positive
 from ..params import Material
 from ..protocol import START_THETA0_DEG, STOP_THETA0_DEG, Protocol
 from .neighbors import dense_capacities
-from .order import spatial_order
 from .measure import STEADY_TOL, U_FLOW
 from .driver import advance, restart
 from .series import series_si
@@ -165,9 +164,7 @@ def pour(h: float, lx: float, seed: int, law: Law, units: Units, *, pour_s=Setti
          dtype=jnp.float64, on_chunk=None, log=print):
     """The first stage of :func:`prepare` only: the random pour at theta = 0, until the
     layer is nearly at rest (rms and surface velocity below 5 mm/s) or pour_s. Also a start
-    for steady runs, which need no 8 deg settling. The poured grains are then numbered in row
-    order (:func:`granular_jax.dem.order.spatial_order`), since falling scrambles the order
-    they started in. Returns (sim, info)."""
+    for steady runs, which need no 8 deg settling. Returns (sim, info)."""
     chute, pos = build_chute(h, lx, seed, polydispersity, dtype=dtype)
     rng = np.random.default_rng(seed + 1)
     vel = jnp.asarray(np.where(np.arange(chute.n)[:, None] >= chute.n_base,
@@ -177,7 +174,6 @@ def pour(h: float, lx: float, seed: int, law: Law, units: Units, *, pour_s=Setti
     info = {}
     sim, s = _run_stage(sim, 0.0, pour_s, until=at_rest(5e-3), on_chunk=on_chunk)
     info["pour_s"] = float(s["t_s"][-1])
-    sim = spatial_order(sim)
     log(f"poured: t = {info['pour_s']:.3f} s, z_max = {s['z_max_m'][-1] / units.length:.1f} d")
     info.update(h=float(h), lx=float(lx), seed=int(seed), n_mobile=chute.n_mobile, n_base=chute.n_base)
     return sim, info
